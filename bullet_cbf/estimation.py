@@ -1,0 +1,528 @@
+"""Trackers: every observer's estimates of the other cars, built on filterpy.
+
+Model (``NoiseParams.filter``):
+
+* ``"ukf"`` (default) — constant turn rate and velocity (CTRV), state
+  s = [x, y, v, ψ, ω] [m, m, m/s, rad, rad/s], measurement z = [x, y, v, ψ] = H s.
+  A car on a 25 m ring turns at up to 0.5 rad/s; CTRV carries ω, so the turn is
+  predicted instead of being absorbed as 5–6 m/s² of unexplained acceleration.
+  Process noise: white longitudinal acceleration (``accel_std``) and white yaw
+  acceleration (``yaw_accel_std``), mapped with the heading of the prior.
+  Unscented filter (Merwe points α = 1, β = 2, κ = 0: no negative weight);
+  angles are averaged as atan2(Σ w sin ψ, Σ w cos ψ) and every heading difference
+  is wrapped to [−π, π].
+* ``"kf"`` — constant velocity, s = [x, y, vx, vy]; z is converted to
+  [x, y, v cos ψ, v sin ψ] with R mapped through the Jacobian.  Cheaper, lags in turns.
+
+Measurement noise R = diag(max(σ, floor)²) with ``R_FLOOR_STD``: with zero sensor
+noise the filter then follows the measurements (gain ≈ 1) while every matrix
+it inverts stays positive definite.
+
+Two backends compute the same numbers: ``"filterpy"`` (one filterpy filter object
+per pair — the reference) and ``"batched"`` (the same equations on stacked
+arrays over all pairs, ~20× faster; the default).
+
+Alignment for learning: a causal filter's velocity at tick t describes the
+interval before t, while a control decided at t acts after t.  ``smooth`` (RTS)
+gives positions whose forward differences ``SmoothedTrack.forward_velocity`` are
+aligned with the control applied at each tick.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+from filterpy.kalman.kalman_filter import rts_smoother as linear_rts_smoother
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from bullet_cbf.observation import Estimate
+from bullet_cbf.sensing import DROPPED, OK, Measurements, NoiseParams, wrap_angle
+
+Backend = Literal["batched", "filterpy"]
+
+GATE = float(chi2.ppf(0.999, 4))
+"""Mahalanobis² gate on the 4-D innovation (χ² 99.9 %) [-]."""
+R_FLOOR_STD = np.array([0.01, 0.01, 0.01, 1e-3])
+"""Floor on the measurement std of [x, y, v, ψ] [m, m, m/s, rad]."""
+INIT_YAW_RATE_STD = 0.5
+"""Prior std of ω of a new CTRV track [rad/s] (the ring's largest yaw rate)."""
+_UKF_POINTS = dict(n=5, alpha=1.0, beta=2.0, kappa=0.0)
+
+
+# --- CTRV model, shared by both backends (works on (..., 5) arrays) ---------------
+
+
+def ctrv_fx(s: NDArray, dt: float) -> NDArray:
+    """CTRV transition over dt [s]: chord of the arc, written with sinc so ω = 0 is exact."""
+    v, psi, w = s[..., 2], s[..., 3], s[..., 4]
+    half = 0.5 * w * dt
+    step = v * dt * np.sinc(half / np.pi)  # chord length 2 (v/ω) sin(ω dt / 2)
+    out = s.copy()
+    out[..., 0] += step * np.cos(psi + half)
+    out[..., 1] += step * np.sin(psi + half)
+    out[..., 3] += w * dt
+    return out
+
+
+def ctrv_process_noise(psi: NDArray, dt: float, params: NoiseParams) -> NDArray:
+    """Q = G diag(σ_a², σ_ω̇²) Gᵀ for piecewise-constant accelerations, shape (m, 5, 5)."""
+    g = np.zeros((psi.shape[0], 5, 2))
+    g[:, 0, 0] = 0.5 * dt**2 * np.cos(psi)
+    g[:, 1, 0] = 0.5 * dt**2 * np.sin(psi)
+    g[:, 2, 0] = dt
+    g[:, 3, 1] = 0.5 * dt**2
+    g[:, 4, 1] = dt
+    var = np.array([params.accel_std**2, params.yaw_accel_std**2])
+    return (g * var) @ g.transpose(0, 2, 1)
+
+
+def mean_angles(sigmas: NDArray, w: NDArray) -> NDArray:
+    """Weighted mean of sigma points (..., k, d); component 3 (heading) circularly."""
+    m = w @ sigmas
+    m[..., 3] = np.arctan2(np.sin(sigmas[..., 3]) @ w, np.cos(sigmas[..., 3]) @ w)
+    return m
+
+
+def residual(a: NDArray, b: NDArray) -> NDArray:
+    """a − b with the heading difference (component 3) wrapped to [−π, π]."""
+    d = np.subtract(a, b)
+    d[..., 3] = wrap_angle(d[..., 3])
+    return d
+
+
+def state_add(s: NDArray, ds: NDArray) -> NDArray:
+    """s + ds with the heading wrapped."""
+    out = np.add(s, ds)
+    out[..., 3] = wrap_angle(out[..., 3])
+    return out
+
+
+def make_filterpy_ukf() -> UnscentedKalmanFilter:
+    """A filterpy UKF on the CTRV model (Q and R are set per call)."""
+    return UnscentedKalmanFilter(
+        dim_x=5, dim_z=4, dt=0.05, hx=lambda s: s[:4], fx=ctrv_fx,
+        points=MerweScaledSigmaPoints(**_UKF_POINTS), x_mean_fn=mean_angles,
+        z_mean_fn=mean_angles, residual_x=residual, residual_z=residual, state_add=state_add,
+    )  # fmt: skip
+
+
+class _Ctrv:
+    """Measurement preparation, initial state and reported (x, y, vx, vy) of CTRV."""
+
+    dim = 5
+
+    def __init__(self, params: NoiseParams) -> None:
+        self.params = params
+        self.r = np.diag(np.maximum(params.measurement_std, R_FLOOR_STD) ** 2)
+
+    def prepare(self, z: NDArray) -> tuple[NDArray, NDArray]:
+        return z, np.broadcast_to(self.r, (len(z), 4, 4))
+
+    def initial(self, z: NDArray, r: NDArray) -> tuple[NDArray, NDArray]:
+        x = np.concatenate([z, np.zeros((len(z), 1))], axis=1)
+        p = np.zeros((len(z), 5, 5))
+        p[:, :4, :4] = r
+        p[:, 4, 4] = INIT_YAW_RATE_STD**2
+        return x, p
+
+    def report(self, x: NDArray, p: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """Position (m, 2), velocity (m, 2) and the linearised covariance J P Jᵀ (m, 4, 4)."""
+        c, s, v = np.cos(x[:, 3]), np.sin(x[:, 3]), x[:, 2]
+        jac = np.zeros((len(x), 4, 5))
+        jac[:, 0, 0] = jac[:, 1, 1] = 1.0
+        jac[:, 2, 2], jac[:, 2, 3] = c, -v * s
+        jac[:, 3, 2], jac[:, 3, 3] = s, v * c
+        vel = np.stack([v * c, v * s], axis=1)
+        return x[:, :2].copy(), vel, jac @ p @ jac.transpose(0, 2, 1)
+
+
+class _Cv:
+    """The same for the constant-velocity model on [x, y, vx, vy]."""
+
+    dim = 4
+
+    def __init__(self, params: NoiseParams) -> None:
+        self.params = params
+        self.d = np.maximum(params.measurement_std, R_FLOOR_STD) ** 2
+        # z → [x, y, v cos ψ, v sin ψ]; the Jacobian's lateral column vanishes at v = 0,
+        # so a floor on the velocity block keeps R positive definite.
+        self.floor = np.diag([0.0, 0.0, R_FLOOR_STD[2] ** 2, R_FLOOR_STD[2] ** 2])
+
+    def prepare(self, z: NDArray) -> tuple[NDArray, NDArray]:
+        v, c, s = z[:, 2], np.cos(z[:, 3]), np.sin(z[:, 3])
+        jac = np.zeros((len(z), 4, 4))
+        jac[:, 0, 0] = jac[:, 1, 1] = 1.0
+        jac[:, 2, 2], jac[:, 2, 3], jac[:, 3, 2], jac[:, 3, 3] = c, -v * s, s, v * c
+        zc = np.stack([z[:, 0], z[:, 1], v * c, v * s], axis=1)
+        return zc, (jac * self.d) @ jac.transpose(0, 2, 1) + self.floor
+
+    def initial(self, z: NDArray, r: NDArray) -> tuple[NDArray, NDArray]:
+        return z.copy(), r.copy()
+
+    def report(self, x: NDArray, p: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        return x[:, :2].copy(), x[:, 2:].copy(), p.copy()
+
+    def matrices(self, dt: float) -> tuple[NDArray, NDArray]:
+        """F and Q over dt [s] (filterpy's discrete white-noise acceleration)."""
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        q = Q_discrete_white_noise(2, dt, self.params.accel_std**2, 2, order_by_dim=False)
+        return f, q
+
+
+# --- backends: the same filter equations, stacked or one filterpy object per pair --
+
+
+def _cholesky(m: NDArray) -> tuple[NDArray, NDArray]:
+    """Lower Cholesky factors of a stack and which ones exist (finite, positive definite)."""
+    ok = np.isfinite(m).all(axis=(1, 2))
+    if ok.all():
+        try:
+            return np.linalg.cholesky(m), ok
+        except np.linalg.LinAlgError:
+            pass
+    chol = np.zeros_like(m)
+    try:
+        chol[ok] = np.linalg.cholesky(m[ok])
+    except np.linalg.LinAlgError:  # rare: find the culprits one by one
+        for k in np.flatnonzero(ok):
+            try:
+                chol[k] = np.linalg.cholesky(m[k])
+            except np.linalg.LinAlgError:
+                ok[k] = False
+    return chol, ok
+
+
+class _BatchedUkf:
+    def __init__(self, model: _Ctrv, n: int) -> None:
+        pts = MerweScaledSigmaPoints(**_UKF_POINTS)
+        self.model, self.wm, self.wc = model, pts.Wm, pts.Wc
+        self.scale = pts.alpha**2 * (pts.n + pts.kappa)  # λ + n
+        self.x, self.p = np.zeros((n, 5)), np.zeros((n, 5, 5))
+        self.sigmas = np.zeros((n, 11, 5))
+
+    def _sigmas(self, x: NDArray, p: NDArray) -> tuple[NDArray, NDArray]:
+        # filterpy's points are x ± rows of the upper factor of (λ+n)P = columns of L.
+        chol, ok = _cholesky(self.scale * p)
+        u = chol.transpose(0, 2, 1)
+        x = (x if ok.all() else np.where(ok[:, None], x, 0.0))[:, None, :]
+        return np.concatenate([x, x + u, x - u], axis=1), ok
+
+    def initialise(self, idx: NDArray, x: NDArray, p: NDArray) -> None:
+        self.x[idx], self.p[idx] = x, p
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        x = self.x[idx]
+        sig, ok = self._sigmas(x, self.p[idx])
+        sf = ctrv_fx(sig, dt)
+        xm = mean_angles(sf, self.wm)
+        r = residual(sf, xm[:, None, :])
+        q = ctrv_process_noise(x[:, 3], dt, self.model.params)
+        pm = (r.transpose(0, 2, 1) * self.wc) @ r + q
+        self.sigmas[idx], ok2 = self._sigmas(xm, pm)  # filterpy redraws points from the prior
+        self.x[idx], self.p[idx] = xm, pm
+        return ~(ok & ok2)
+
+    def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
+        sig, x, p = self.sigmas[idx], self.x[idx], self.p[idx]
+        zp = mean_angles(sig[..., :4], self.wm)
+        rz = residual(sig[..., :4], zp[:, None, :])
+        s = (rz.transpose(0, 2, 1) * self.wc) @ rz + r
+        si = np.linalg.inv(s)
+        rx = residual(sig, x[:, None, :])
+        k = (rx.transpose(0, 2, 1) * self.wc) @ rz @ si
+        y = residual(z, zp)
+        accept = np.einsum("mi,mij,mj->m", y, si, y) <= GATE
+        a = idx[accept]
+        k, y, s = k[accept], y[accept], s[accept]
+        self.x[a] = state_add(x[accept], (k @ y[..., None])[..., 0])
+        self.p[a] = p[accept] - k @ s @ k.transpose(0, 2, 1)
+        return accept
+
+
+class _FilterpyUkf:
+    def __init__(self, model: _Ctrv, n: int) -> None:
+        self.model, self.filters = model, [make_filterpy_ukf() for _ in range(n)]
+        self.x, self.p = np.zeros((n, 5)), np.zeros((n, 5, 5))
+
+    def initialise(self, idx: NDArray, x: NDArray, p: NDArray) -> None:
+        for k, xk, pk in zip(idx, x, p, strict=True):
+            self.filters[k].x, self.filters[k].P = xk.copy(), pk.copy()
+            self.x[k], self.p[k] = xk, pk
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        failed = np.zeros(len(idx), dtype=bool)
+        for i, k in enumerate(idx):
+            f = self.filters[k]
+            f.Q = ctrv_process_noise(f.x[None, 3], dt, self.model.params)[0]
+            try:
+                f.predict(dt=dt)
+            except (np.linalg.LinAlgError, ValueError):  # scipy: not PD / not finite
+                failed[i] = True
+            self.x[k], self.p[k] = f.x, f.P
+        return failed
+
+    def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
+        accept = np.zeros(len(idx), dtype=bool)
+        for i, k in enumerate(idx):
+            f = self.filters[k]
+            f.update(z[i], R=np.array(r[i]))
+            accept[i] = f.y @ f.SI @ f.y <= GATE
+            if not accept[i]:  # undo: the gate needs the innovation first
+                f.x, f.P = f.x_prior.copy(), f.P_prior.copy()
+            self.x[k], self.p[k] = f.x, f.P
+        return accept
+
+
+class _BatchedKf:
+    def __init__(self, model: _Cv, n: int) -> None:
+        self.model = model
+        self.x, self.p = np.zeros((n, 4)), np.zeros((n, 4, 4))
+
+    def initialise(self, idx: NDArray, x: NDArray, p: NDArray) -> None:
+        self.x[idx], self.p[idx] = x, p
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        f, q = self.model.matrices(dt)
+        self.x[idx] = self.x[idx] @ f.T
+        self.p[idx] = f @ self.p[idx] @ f.T + q
+        return np.zeros(len(idx), dtype=bool)
+
+    def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
+        x, p = self.x[idx], self.p[idx]
+        y = z - x
+        si = np.linalg.inv(p + r)
+        k = p @ si
+        accept = np.einsum("mi,mij,mj->m", y, si, y) <= GATE
+        a = idx[accept]
+        k, x, p, y, r = k[accept], x[accept], p[accept], y[accept], r[accept]
+        ikh = np.eye(4) - k  # Joseph form, as filterpy's KalmanFilter
+        self.x[a] = x + (k @ y[..., None])[..., 0]
+        self.p[a] = ikh @ p @ ikh.transpose(0, 2, 1) + k @ r @ k.transpose(0, 2, 1)
+        return accept
+
+
+class _FilterpyKf(_FilterpyUkf):
+    def __init__(self, model: _Cv, n: int) -> None:
+        self.model, self.filters = model, [KalmanFilter(dim_x=4, dim_z=4) for _ in range(n)]
+        for f in self.filters:
+            f.H = np.eye(4)
+        self.x, self.p = np.zeros((n, 4)), np.zeros((n, 4, 4))
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        f_mat, q = self.model.matrices(dt)
+        for k in idx:
+            f = self.filters[k]
+            f.predict(F=f_mat, Q=q)
+            self.x[k], self.p[k] = f.x, f.P
+        return np.zeros(len(idx), dtype=bool)
+
+
+_CORES = {
+    ("ukf", "batched"): _BatchedUkf,
+    ("ukf", "filterpy"): _FilterpyUkf,
+    ("kf", "batched"): _BatchedKf,
+    ("kf", "filterpy"): _FilterpyKf,
+}
+
+
+# --- the bank of trackers ------------------------------------------------------------
+
+
+class TrackerBank:
+    """One tracker per (observer, target) pair, stepped together once per control tick.
+
+    ``update(t, m)`` takes :class:`~bullet_cbf.sensing.Measurements` whose ``z`` is
+    (len(observers), len(targets), 4) and returns, for every observer, the
+    :class:`~bullet_cbf.observation.Estimate` of each target it currently tracks.
+    A track starts from the first usable measurement (velocity from the measured
+    speed and heading), is predicted through missing ticks, skips measurements
+    that are non-finite (``nan_skipped``) or outside the χ² 99.9 % gate
+    (``gated``), is re-initialised after ``max_gated`` consecutive gated
+    measurements or a non-finite / non-positive-definite covariance (``resets``),
+    and is dropped after ``track_timeout`` s without an accepted measurement
+    (``timeouts``).  ``dropouts`` counts measurements lost by the sensor.
+    ``history`` > 0 keeps that many ticks of filter states for :meth:`smoothed`.
+    """
+
+    def __init__(
+        self,
+        params: NoiseParams,
+        observers: Sequence[str],
+        targets: Sequence[str],
+        backend: Backend = "batched",
+        history: int = 0,
+    ) -> None:
+        self.params, self.observers, self.targets = params, list(observers), list(targets)
+        pairs = [
+            (i, j)
+            for i, o in enumerate(self.observers)
+            for j, g in enumerate(self.targets)
+            if o != g
+        ]
+        self._oi = np.array([i for i, _ in pairs], dtype=int)
+        self._tj = np.array([j for _, j in pairs], dtype=int)
+        self._names = [(self.observers[i], self.targets[j]) for i, j in pairs]
+        self._pair = {name: k for k, name in enumerate(self._names)}
+        n = len(pairs)
+        self.model = _Ctrv(params) if params.filter == "ukf" else _Cv(params)
+        self.core = _CORES[(params.filter, backend)](self.model, n)
+        self.live = np.zeros(n, dtype=bool)
+        self.last = np.full(n, -np.inf)  # time of the last accepted measurement [s]
+        self.gated_run = np.zeros(n, dtype=int)
+        self.epoch = np.zeros(n, dtype=int)  # increments at every (re-)initialisation
+        self.stats = dict(nan_skipped=0, gated=0, resets=0, dropouts=0, timeouts=0)
+        self._t: float | None = None
+        self._history: deque | None = deque(maxlen=history) if history > 0 else None
+
+    def _start(self, idx: NDArray, z: NDArray, r: NDArray, t: float) -> None:
+        x0, p0 = self.model.initial(z, r)
+        self.core.initialise(idx, x0, p0)
+        self.live[idx], self.last[idx], self.gated_run[idx] = True, t, 0
+        self.epoch[idx] += 1
+
+    def update(self, t: float, m: Measurements) -> dict[str, dict[str, Estimate]]:
+        """Advance every track to time t [s] and fold in this tick's measurements."""
+        if m.z.shape != (len(self.observers), len(self.targets), 4):
+            raise ValueError(f"measurements of shape {m.z.shape}, expected (n_obs, n_tgt, 4)")
+        if self._t is not None and not t > self._t:
+            raise ValueError(f"time must increase: {t} after {self._t}")
+        z, status = m.z[self._oi, self._tj], m.status[self._oi, self._tj]
+        if self._t is not None and self.live.any():
+            idx = np.flatnonzero(self.live)
+            failed = idx[self.core.predict(idx, t - self._t)]
+            self.live[failed] = False
+            self.stats["resets"] += failed.size
+        self._t = t
+
+        sensed = status == OK
+        finite = np.isfinite(z).all(axis=1)
+        self.stats["nan_skipped"] += int(np.count_nonzero(sensed & ~finite))
+        self.stats["dropouts"] += int(np.count_nonzero(status == DROPPED))
+        good = np.flatnonzero(sensed & finite)
+        zm, r = self.model.prepare(z[good])
+        old = self.live[good]
+        self._start(good[~old], zm[~old], r[~old], t)
+        if old.any():
+            idx, zo, ro = good[old], zm[old], r[old]
+            accept = self.core.update(idx, zo, ro)
+            self.last[idx[accept]], self.gated_run[idx[accept]] = t, 0
+            self.gated_run[idx[~accept]] += 1
+            self.stats["gated"] += int(np.count_nonzero(~accept))
+            again = self.gated_run[idx] >= self.params.max_gated
+            self._start(idx[again], zo[again], ro[again], t)
+            self.stats["resets"] += int(np.count_nonzero(again))
+
+        x, p = self.core.x, self.core.p
+        diag = np.diagonal(p, axis1=1, axis2=2)
+        sane = np.isfinite(x).all(1) & np.isfinite(p).all((1, 2)) & (diag > 0).all(1)
+        broken = self.live & ~sane
+        self.stats["resets"] += int(np.count_nonzero(broken))
+        stale = self.live & sane & (t - self.last > self.params.track_timeout)
+        self.stats["timeouts"] += int(np.count_nonzero(stale))
+        self.live &= ~(broken | stale)
+        if self._history is not None:
+            self._history.append((t, self.live.copy(), self.epoch.copy(), x.copy(), p.copy()))
+        return self._estimates()
+
+    def _estimates(self) -> dict[str, dict[str, Estimate]]:
+        out: dict[str, dict[str, Estimate]] = {o: {} for o in self.observers}
+        idx = np.flatnonzero(self.live)
+        pos, vel, cov = self.model.report(self.core.x[idx], self.core.p[idx])
+        for a in (pos, vel, cov):
+            a.flags.writeable = False  # estimates are shared views: keep them immutable
+        for pair, pk, vk, ck in zip(idx.tolist(), pos, vel, cov, strict=True):
+            name = self._names[pair]
+            out[name[0]][name[1]] = Estimate(name[1], pk, vk, ck)
+        return out
+
+    def smoothed(self, observer: str, target: str) -> SmoothedTrack | None:
+        """RTS-smoothed recent history of one track (its latest unbroken segment)."""
+        if self._history is None:
+            raise ValueError("TrackerBank(history=0) keeps no history to smooth")
+        k = self._pair[(observer, target)]
+        rows = []
+        for t, live, epoch, x, p in reversed(self._history):
+            if not live[k] or (rows and epoch[k] != rows[-1][1]):
+                break
+            rows.append((t, epoch[k], x[k], p[k]))
+        if len(rows) < 2:
+            return None
+        rows.reverse()
+        t, _, x, p = (np.array(c) for c in zip(*rows, strict=True))
+        return smooth(self.params, t, x, p)
+
+
+# --- smoothing for the learner, and the log columns -----------------------------------
+
+
+@dataclass(frozen=True)
+class SmoothedTrack:
+    """RTS-smoothed states of one target over a window."""
+
+    t: NDArray
+    """(T,) tick times [s]."""
+    position: NDArray
+    """(T, 2) [m]."""
+    velocity: NDArray
+    """(T, 2) smoothed instantaneous velocity [m/s]."""
+    covariance: NDArray
+    """(T, 4, 4) of (x, y, vx, vy) [m², m²/s, m²/s²]."""
+
+    @property
+    def forward_velocity(self) -> NDArray:
+        """(T−1, 2) (p[k+1] − p[k]) / Δt [m/s]: the motion that the control at t[k] produced."""
+        return np.diff(self.position, axis=0) / np.diff(self.t)[:, None]
+
+
+def smooth(params: NoiseParams, t: NDArray, x: NDArray, p: NDArray) -> SmoothedTrack:
+    """Rauch–Tung–Striebel smoothing of filtered states x (T, dim), p (T, dim, dim) at times t.
+
+    The CTRV model uses filterpy's ``UnscentedKalmanFilter.rts_smoother`` one step at a
+    time, because that method applies a single ``self.Q`` to every step and CTRV's Q
+    depends on the heading; the CV model uses filterpy's linear ``rts_smoother``.
+    """
+    t, x, p = np.asarray(t, float), np.asarray(x, float), np.asarray(p, float)
+    dts = np.diff(t)
+    if params.filter == "ukf":
+        model, ukf = _Ctrv(params), make_filterpy_ukf()
+        xs, ps = x.copy(), p.copy()
+        for k in range(len(t) - 2, -1, -1):
+            ukf.Q = ctrv_process_noise(x[k, None, 3], dts[k], params)[0]
+            xk, pk, _ = ukf.rts_smoother(
+                np.stack([x[k], xs[k + 1]]), np.stack([p[k], ps[k + 1]]), dts=[dts[k]] * 2
+            )
+            xs[k], ps[k] = state_add(xk[0], 0.0), pk[0]
+    else:
+        model = _Cv(params)
+        mats = [model.matrices(dt) for dt in np.append(dts, dts[-1])]
+        xs, ps, _, _ = linear_rts_smoother(x, p, [f for f, _ in mats], [q for _, q in mats])
+    pos, vel, cov = model.report(xs, ps)
+    return SmoothedTrack(t, pos, vel, cov)
+
+
+def estimate_states(estimates: Mapping[str, Estimate], vehicles: Sequence[str]) -> dict:
+    """Log columns of one observer's estimates, aligned with ``vehicles`` (NaN if untracked).
+
+    Keys: ``est_x``, ``est_y`` [m], ``est_vx``, ``est_vy`` [m/s], ``est_pos_var`` = trace
+    of the 2×2 position covariance [m²], ``est_vel_var`` = trace of the velocity block
+    [m²/s²] (the 4×4 trace would add m² to m²/s²).
+    """
+    cols = {k: np.full(len(vehicles), np.nan) for k in
+            ("est_x", "est_y", "est_vx", "est_vy", "est_pos_var", "est_vel_var")}  # fmt: skip
+    for i, v in enumerate(vehicles):
+        e = estimates.get(v)
+        if e is None:
+            continue
+        cols["est_x"][i], cols["est_y"][i] = e.position
+        cols["est_vx"][i], cols["est_vy"][i] = e.velocity
+        cols["est_pos_var"][i] = e.covariance[0, 0] + e.covariance[1, 1]
+        cols["est_vel_var"][i] = e.covariance[2, 2] + e.covariance[3, 3]
+    return cols

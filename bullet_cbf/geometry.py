@@ -1,0 +1,161 @@
+"""Lane centrelines: resampled 3-D polylines with arc length, heading, curvature, elevation.
+
+Everything here is pure numpy (no pybullet), so scenario validation can ask a track
+for its routes without starting a physics client.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+SAMPLE_SPACING = 0.25
+"""Spacing of centreline samples [m]."""
+
+
+def line(p0: ArrayLike, heading: float, length: float) -> NDArray:
+    """Points of a straight segment from p0 along ``heading`` [rad], ``length`` [m]."""
+    n = max(2, math.ceil(length / SAMPLE_SPACING) + 1)
+    u = np.linspace(0.0, length, n)
+    p0 = np.asarray(p0, dtype=float)
+    return p0 + u[:, None] * np.array([math.cos(heading), math.sin(heading)])
+
+
+def arc(centre: ArrayLike, radius: float, theta0: float, theta1: float) -> NDArray:
+    """Points of a circular arc from angle theta0 to theta1 [rad] (ccw if theta1 > theta0)."""
+    n = max(2, math.ceil(abs(theta1 - theta0) * radius / SAMPLE_SPACING) + 1)
+    th = np.linspace(theta0, theta1, n)
+    return np.asarray(centre, dtype=float) + radius * np.column_stack([np.cos(th), np.sin(th)])
+
+
+def hermite(p0: ArrayLike, h0: float, p1: ArrayLike, h1: float, scale: float = 1.0) -> NDArray:
+    """A cubic Hermite curve from pose (p0, h0) to pose (p1, h1).
+
+    The tangent magnitude is ``scale`` × the chord length, which gives curvature
+    close to that of a circular arc for turns up to about 90°.
+    """
+    p0, p1 = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
+    chord = float(np.linalg.norm(p1 - p0))
+    m0 = scale * chord * np.array([math.cos(h0), math.sin(h0)])
+    m1 = scale * chord * np.array([math.cos(h1), math.sin(h1)])
+    n = max(8, math.ceil(1.6 * chord / SAMPLE_SPACING))
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    return (
+        (2 * t**3 - 3 * t**2 + 1) * p0
+        + (t**3 - 2 * t**2 + t) * m0
+        + (-2 * t**3 + 3 * t**2) * p1
+        + (t**3 - t**2) * m1
+    )
+
+
+def join(*pieces: NDArray) -> NDArray:
+    """Concatenate point sequences, dropping the duplicated joint points."""
+    out = [pieces[0]]
+    for piece in pieces[1:]:
+        start = 1 if np.allclose(out[-1][-1], piece[0], atol=1e-6) else 0
+        out.append(piece[start:])
+    return np.vstack(out)
+
+
+def smoothstep(x: ArrayLike) -> NDArray:
+    """C¹ ramp from 0 (x ≤ 0) to 1 (x ≥ 1)."""
+    x = np.clip(np.asarray(x, dtype=float), 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+@dataclass(frozen=True)
+class PathSample:
+    """A point of a path: position [m], heading [rad], curvature [1/m], grade [-]."""
+
+    x: float
+    y: float
+    z: float
+    heading: float
+    curvature: float
+    grade: float
+
+
+class Path:
+    """A centreline resampled at :data:`SAMPLE_SPACING`, indexed by arc length s [m]."""
+
+    def __init__(self, xy: ArrayLike, z: ArrayLike | None = None) -> None:
+        xy = np.asarray(xy, dtype=float)
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        keep = np.concatenate([[True], seg > 1e-9])
+        xy = xy[keep]
+        s_raw = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        z_raw = np.zeros(len(xy)) if z is None else np.asarray(z, dtype=float)[keep]
+        self.length = float(s_raw[-1])
+        n = max(2, round(self.length / SAMPLE_SPACING) + 1)
+        self.s = np.linspace(0.0, self.length, n)
+        self.ds = self.length / (n - 1)
+        self.xy = np.column_stack(
+            [np.interp(self.s, s_raw, xy[:, 0]), np.interp(self.s, s_raw, xy[:, 1])]
+        )
+        self.z = np.interp(self.s, s_raw, z_raw)
+        d = np.gradient(self.xy, self.ds, axis=0)
+        self.heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        self.curvature = np.gradient(self.heading, self.ds)
+        self.grade = np.gradient(self.z, self.ds)
+        # Python lists make the scalar look-ups of the per-tick hot path cheap.
+        self._cols = [c.tolist() for c in (self.xy[:, 0], self.xy[:, 1], self.z, self.heading)]
+        self._kappa = self.curvature.tolist()
+        self._grade = self.grade.tolist()
+
+    def with_elevation(self, z_of_s: NDArray) -> Path:
+        """The same plan-view path with elevation z(s) [m] (one value per sample)."""
+        return Path(self.xy, z_of_s)
+
+    def _index(self, s: float) -> tuple[int, float]:
+        u = min(max(s, 0.0), self.length) / self.ds
+        i = min(int(u), len(self.s) - 2)
+        return i, u - i
+
+    def sample(self, s: float) -> PathSample:
+        """Interpolated point at arc length s (clamped to [0, length])."""
+        i, f = self._index(s)
+        x, y, z, h = (c[i] + f * (c[i + 1] - c[i]) for c in self._cols)
+        return PathSample(x, y, z, h, self._kappa[i], self._grade[i])
+
+    def position(self, s: float) -> tuple[float, float, float]:
+        i, f = self._index(s)
+        x, y, z = (c[i] + f * (c[i + 1] - c[i]) for c in self._cols[:3])
+        return x, y, z
+
+    def max_curvature(self, s0: float, s1: float) -> float:
+        """max |κ| over [s0, s1] [1/m]."""
+        i0, _ = self._index(s0)
+        i1, _ = self._index(s1)
+        return float(np.max(np.abs(self.curvature[i0 : i1 + 2])))
+
+    def locate(self, xy: ArrayLike, s_hint: float, window: float = 6.0) -> tuple[float, float]:
+        """Arc length and signed lateral offset (left positive) [m] of the nearest point.
+
+        Searches ``window`` m around ``s_hint`` (cars move < 2 m per control tick).
+        """
+        i0 = max(0, int((s_hint - window) / self.ds))
+        i1 = min(len(self.s), int((s_hint + window) / self.ds) + 2)
+        pts = self.xy[i0:i1]
+        d2 = np.sum((pts - np.asarray(xy)) ** 2, axis=1)
+        k = int(np.argmin(d2))
+        i = i0 + k
+        # refine on the segment towards the closer neighbour
+        j = i + 1 if i + 1 < len(self.s) else i - 1
+        a, b = self.xy[min(i, j)], self.xy[max(i, j)]
+        ab = b - a
+        t = float(np.clip(np.dot(np.asarray(xy) - a, ab) / max(np.dot(ab, ab), 1e-12), 0, 1))
+        s = float(self.s[min(i, j)] + t * self.ds)
+        foot = a + t * ab
+        h = self.heading[i]
+        rel = np.asarray(xy) - foot
+        lateral = float(-rel[0] * math.sin(h) + rel[1] * math.cos(h))
+        return s, lateral
+
+    def lateral_offsets(self, xy: ArrayLike) -> NDArray:
+        """Unsigned distance [m] from each point of ``xy`` (m, 2) to the path (global search)."""
+        xy = np.asarray(xy, dtype=float)
+        d2 = np.sum((xy[:, None, :] - self.xy[None, ::4, :]) ** 2, axis=2)
+        return np.sqrt(np.min(d2, axis=1))

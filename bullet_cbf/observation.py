@@ -1,0 +1,95 @@
+"""What a controller receives each control tick: its own state and estimates of others.
+
+Ground truth never appears here: ``others`` holds the observer's tracker outputs
+(:mod:`bullet_cbf.estimation`), and ``learned`` / ``causality`` hold what the ego's
+learner publishes.  Angles in rad, positions in m (world frame, x east, y north),
+speeds in m/s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class SelfState:
+    """The observing car's own state (from its odometry: exact by assumption)."""
+
+    position: NDArray
+    """(x, y) of the chassis centre [m]."""
+    velocity: NDArray
+    """(vx, vy) [m/s]."""
+    speed: float
+    """Signed speed along the heading [m/s]."""
+    heading: float
+    """Yaw [rad]."""
+    route_s: float
+    """Distance travelled along the route's centreline [m]."""
+    route_length: float
+    """Length of the route [m]."""
+    tangent: NDArray
+    """Unit tangent of the route at ``route_s`` (the direction of v = s·t)."""
+    distance_to_merge: float
+    """Route distance to the route's merge point [m] (negative once past, inf if none)."""
+    speed_limit: float
+    """Curvature speed limit min over the preview horizon, √(a_lat,max/κ) [m/s]."""
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """An observer's estimate of another car (never ground truth)."""
+
+    vehicle: str
+    position: NDArray
+    """(x, y) [m]."""
+    velocity: NDArray
+    """(vx, vy) [m/s]."""
+    covariance: NDArray
+    """4×4 covariance of (x, y, vx, vy) [m², m²/s, m²/s²]."""
+
+    @property
+    def speed(self) -> float:
+        return float(np.hypot(*self.velocity))
+
+    @property
+    def heading(self) -> float:
+        return float(np.arctan2(self.velocity[1], self.velocity[0]))
+
+
+@dataclass(frozen=True)
+class LearnedAlpha:
+    """The learner's current estimate of a target's α [1/s] and its confidence."""
+
+    alpha: NDArray
+    samples: int
+    """Number of accepted estimates in D_jk (0 ⇒ ``alpha`` is the prior)."""
+    std: NDArray | None = None
+
+
+@dataclass(frozen=True)
+class Observation:
+    """Everything a controller may use at one control tick."""
+
+    t: float
+    """Simulation time [s]."""
+    dt: float
+    """Control period [s]."""
+    vehicle: str
+    me: SelfState
+    others: dict[str, Estimate]
+    """Estimated states of the cars in sensing range, by id."""
+    nominal_speed: float
+    """Cruise speed of this car, already capped by the curvature limit [m/s]."""
+    alpha: NDArray
+    """This car's own safety behaviour vector α [1/s]."""
+    safety_radius: float
+    """R_safe [m]."""
+    speed_range: tuple[float, float]
+    """Admissible speeds (min, max) along the route [m/s]."""
+    learned: dict[str, LearnedAlpha] = field(default_factory=dict)
+    """Learned α of other cars (ego only)."""
+    causality: dict[tuple[str, str], float] = field(default_factory=dict)
+    """CMS index per (target, neighbour) pair (ego only)."""

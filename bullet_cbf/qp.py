@@ -1,0 +1,283 @@
+"""Shared QP building blocks of the safety controllers: the 1-D speed QP.
+
+Every CBF controller in bullet_cbf decides one number, its speed s [m/s] along its
+route tangent, so each tick solves
+
+    min_s  ½ h s² + g s
+    s.t.   lbx ≤ s ≤ ubx                    (speed range [m/s])
+           a_k s ≥ c_k,  k = 1..n           (CBF rows, [1/s]; see
+                                             :func:`bullet_cbf.cbf.speed_constraint_rows`)
+
+with h > 0.  :class:`SpeedQp` builds a CasADi conic solver for this problem ONCE
+and re-solves it each tick with new numbers; :func:`solve_closed_form` solves the
+same problem exactly — the feasible set of a 1-D problem is an interval, so the
+answer is the unconstrained minimiser −g/h projected onto it.  The closed form is
+the reference of the tests and the documentation of what the solver must return.
+
+Feasibility is decided twice: the solver's own return status must be a success
+AND the returned s must satisfy every row and bound within ``tol`` (scaled by
+1 + |c_k|, [1/s]).  The second check catches solvers that report success on a
+problem they have only approximately solved.
+
+Which conic plugin (measured by :mod:`bullet_cbf.bench_qp`, CasADi 3.8): the
+default is **DAQP** (dense dual active set, made for small dense QPs).  It was the
+fastest plugin and agreed with the closed form to 1e-14 on 20 000 random
+instances.  qpOASES (``solver="qpoases"``) is a little slower and, through CasADi,
+always hot-starts from the previous call: on a sequence of unrelated problems it
+returned "Successful return." with a feasible but *sub-optimal* s on 4 of 20 000
+instances (one off by 10 m/s) — a flaw no feasibility check can catch.  OSQP is
+slower and only ~1e-8 accurate; qrqp misses infeasibility now and then.  All of
+them cost 25–50 µs a call, most of it CasADi's call overhead, not the solve.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from bullet_cbf.cbf import DEFAULT_Q, speed_constraint_rows
+from bullet_cbf.control import ControllerError
+from bullet_cbf.observation import Observation
+
+PAD_ROW_BOUND = -1e9
+"""Lower bound of a padding row 0·s ≥ −1e9 (trivially satisfied) [1/s]."""
+
+SOLVER_OPTIONS: dict[str, dict] = {
+    # error_on_fail False everywhere: an infeasible tick is an answer, not an error.
+    "daqp": {"error_on_fail": False},
+    # Dense, no Schur complement: the problem has one variable, so every sparse
+    # or Schur machinery is pure overhead.  printLevel none keeps logs clean.
+    "qpoases": {"printLevel": "none", "sparse": False, "schur": False, "error_on_fail": False},
+    "osqp": {
+        "error_on_fail": False,
+        # polish=False: OSQP's polisher prints to stdout even when not verbose.
+        "osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "polish": False},
+    },
+    "qrqp": {
+        "error_on_fail": False,
+        "print_iter": False,
+        "print_header": False,
+        "print_info": False,
+    },
+}
+"""CasADi conic plugins measured by :mod:`bullet_cbf.bench_qp` and their options."""
+
+DEFAULT_SOLVER = "daqp"
+
+_DAQP_EXIT = {
+    1: "optimal",
+    2: "soft optimal",
+    -1: "infeasible",
+    -2: "cycling",
+    -3: "unbounded",
+    -4: "iteration limit",
+    -5: "nonconvex",
+    -6: "overdetermined",
+}
+
+
+@dataclass(frozen=True)
+class QpResult:
+    """Outcome of one speed-QP solve."""
+
+    x: float
+    """Solution s [m/s], clipped onto [lbx, ubx] when feasible; otherwise the
+    solver's last iterate (NaN from the closed form or a solver error)."""
+    feasible: bool
+    """Solver reported success AND the constraints hold at ``x`` within tolerance."""
+    status: str
+    """Solver return status (or ``closed form`` / ``empty interval``)."""
+    solve_time_us: float
+    """Wall time of the solve including packing/unpacking the numbers [µs]."""
+    margin: NDArray
+    """a_k x − c_k per row [1/s] (the CBF constraint values at the solution)."""
+    c: NDArray
+    """Row bounds c_k [1/s] (the scale of the relative tolerances)."""
+
+    def active(self, tol: float = 1e-6) -> NDArray:
+        """Indices of the rows binding at the solution: margin ≤ tol·(1 + |c_k|)."""
+        return np.flatnonzero(self.margin <= tol * (1.0 + np.abs(self.c)))
+
+
+def _result(x: float, feasible: bool, status: str, t_us: float, a, c) -> QpResult:
+    a = np.asarray(a, dtype=float)
+    c = np.asarray(c, dtype=float)
+    margin = a * x - c if np.isfinite(x) else np.full_like(c, np.nan)
+    return QpResult(x, feasible, status, t_us, margin, c)
+
+
+def feasible_intervals(
+    a: ArrayLike, c: ArrayLike, lbx: float, ubx: float, zero: float = 1e-12
+) -> tuple[NDArray, NDArray]:
+    """{s ∈ [lbx, ubx] : a_k s ≥ c_k ∀k} as (lo, hi) per problem; lo > hi ⇒ empty.
+
+    Rows run along the last axis, problems along the leading ones.  A row with
+    |a_k| ≤ ``zero`` [1/m] does not depend on s: satisfied (c_k ≤ 0; c_k = −inf
+    is a disabled row) or the set is empty, returned as (inf, −inf).
+    """
+    a = np.asarray(a, dtype=float)
+    c = np.asarray(c, dtype=float)
+    flat = np.abs(a) <= zero
+    ratio = np.divide(c, a, out=np.zeros_like(c), where=~flat)
+    lo = np.max(np.where(a > zero, ratio, -np.inf), axis=-1, initial=-np.inf)
+    hi = np.min(np.where(a < -zero, ratio, np.inf), axis=-1, initial=np.inf)
+    empty = np.any(flat & (c > 0.0), axis=-1)
+    lo = np.where(empty, np.inf, np.maximum(lo, lbx))
+    hi = np.where(empty, -np.inf, np.minimum(hi, ubx))
+    return lo, hi
+
+
+def feasible_interval(a: ArrayLike, c: ArrayLike, lbx: float, ubx: float) -> tuple[float, float]:
+    """The feasible interval (lo, hi) of one problem; see :func:`feasible_intervals`."""
+    lo, hi = feasible_intervals(a, c, lbx, ubx)
+    return float(lo), float(hi)
+
+
+def solve_closed_form(
+    h: float, g: float, a: ArrayLike, c: ArrayLike, lbx: float, ubx: float
+) -> QpResult:
+    """Exact solution of min ½h s² + g s s.t. lbx ≤ s ≤ ubx, a_k s ≥ c_k (h > 0).
+
+    The objective is a parabola with vertex −g/h and the feasible set an interval,
+    so the minimiser is the vertex clipped onto the interval.
+    """
+    t0 = time.perf_counter()
+    lo, hi = feasible_interval(a, c, lbx, ubx)
+    if lo > hi:
+        x, ok, status = np.nan, False, "empty interval"
+    else:
+        x, ok, status = min(max(-g / h, lo), hi), True, "closed form"
+    return _result(x, ok, status, (time.perf_counter() - t0) * 1e6, a, c)
+
+
+class SpeedQp:
+    """The 1-D speed QP as a CasADi conic solver, built once and re-solved each tick.
+
+    The solver has room for ``max_rows`` constraint rows; unused rows are padded
+    with 0·s ≥ −1e9.  More rows than that rebuild the solver once with twice the
+    room (rare: neighbours are limited to sensing range).
+
+    The conic is wrapped in a CasADi Function of ONE packed parameter vector
+    [h, g, a (n), c (n), lbx, ubx]: one numpy → DM conversion per call instead of
+    seven halves the Python-side overhead (measured in :mod:`bullet_cbf.bench_qp`).
+    """
+
+    def __init__(self, max_rows: int = 16, solver: str = DEFAULT_SOLVER, tol: float = 1e-6) -> None:
+        if solver not in SOLVER_OPTIONS:
+            raise ValueError(f"unknown QP solver '{solver}' (known: {', '.join(SOLVER_OPTIONS)})")
+        self.solver = solver
+        self.tol = tol
+        """Feasibility tolerance on rows and bounds, relative to 1 + |c_k| [1/s]."""
+        self.last_problem: tuple | None = None
+        """(h, g, a, c, lbx, ubx) of the last solve, for replay (bench, debugging)."""
+        self._build(max_rows)
+
+    def _build(self, rows: int) -> None:
+        self.max_rows = rows
+        # CasADi routes its plugins' printing (qpOASES' licence banner, printed
+        # whatever printLevel) through Python's sys.stdout: swallow it here.
+        with contextlib.redirect_stdout(io.StringIO()):
+            conic = ca.conic(
+                "speed_qp",
+                self.solver,
+                {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity.dense(rows, 1)},
+                SOLVER_OPTIONS[self.solver],
+            )
+            p = ca.MX.sym("p", 2 * rows + 4)
+            sol = conic(
+                h=p[0],
+                g=p[1],
+                a=p[2 : 2 + rows],
+                lba=p[2 + rows : 2 + 2 * rows],
+                uba=ca.DM.inf(rows),
+                lbx=p[2 + 2 * rows],
+                ubx=p[3 + 2 * rows],
+            )
+            self._fn = ca.Function("speed_qp_packed", [p], [sol["x"]])
+            self._buf = np.zeros(2 * rows + 4)
+            # qpOASES allocates (and prints its banner) on the first evaluation:
+            # do it here, silenced, so that no tick pays the one-off cost.
+            self.solve(2.0, 0.0, np.zeros(0), np.zeros(0), 0.0, 1.0)
+
+    def solve(
+        self, h: float, g: float, a: ArrayLike, c: ArrayLike, lbx: float, ubx: float
+    ) -> QpResult:
+        """Solve min ½h s² + g s s.t. lbx ≤ s ≤ ubx, a_k s ≥ c_k; see :class:`QpResult`."""
+        a = np.asarray(a, dtype=float).ravel()
+        c = np.asarray(c, dtype=float).ravel()
+        n = a.size
+        if n > self.max_rows:
+            self._build(max(n, 2 * self.max_rows))
+        self.last_problem = (h, g, a, c, lbx, ubx)
+        rows, buf = self.max_rows, self._buf
+        t0 = time.perf_counter()
+        buf[0], buf[1] = h, g
+        buf[2 : 2 + n] = a
+        buf[2 + n : 2 + rows] = 0.0
+        buf[2 + rows : 2 + rows + n] = c
+        buf[2 + rows + n : 2 + 2 * rows] = PAD_ROW_BOUND
+        buf[2 + 2 * rows], buf[3 + 2 * rows] = lbx, ubx
+        try:
+            x = float(self._fn(buf))
+        except RuntimeError:
+            # qpOASES' failure flag makes the wrapping Function raise on an
+            # infeasible QP (error_on_fail only covers direct calls); the
+            # solver's stats are still filled in.
+            x = np.nan
+        stats = self._fn.stats()
+        t_us = (time.perf_counter() - t0) * 1e6
+        ok = bool(stats.get("success", False))
+        # Verify on the result: the solver's word is necessary, not sufficient.
+        viol = max(lbx - x, x - ubx, 0.0)
+        if n:
+            viol = max(viol, float(np.max((c - a * x) / (1.0 + np.abs(c)))))
+        feasible = ok and np.isfinite(x) and viol <= self.tol
+        if feasible:
+            x = min(max(x, lbx), ubx)
+        status = stats.get("return_status", "")
+        status = _DAQP_EXIT.get(status, str(status)) if isinstance(status, int) else str(status)
+        return _result(x, feasible, status, t_us, a, c)
+
+
+def padded_alpha(alpha: ArrayLike, q: int = DEFAULT_Q) -> NDArray:
+    """α [1/s] as a q-vector: shorter α get zero high-order terms (α = [γ] is κ = γh).
+
+    Longer α are a user error (:class:`ControllerError`): dropping terms would
+    silently change the driver.
+    """
+    alpha = np.atleast_1d(np.asarray(alpha, dtype=float))
+    if alpha.size > q:
+        raise ControllerError(f"alpha has {alpha.size} terms but the basis H has q = {q}")
+    # np.pad costs ~30 µs; this runs for every target on every tick.
+    return alpha if alpha.size == q else np.concatenate((alpha, np.zeros(q - alpha.size)))
+
+
+def observation_rows(
+    obs: Observation, alpha: ArrayLike, ids: list[str] | None = None
+) -> tuple[list[str], NDArray, NDArray]:
+    """CBF rows of the observing car against its neighbours: (ids, a [1/m], c [1/s]).
+
+    Row k is ḣ_ik(s) + α·H(h_ik) ≥ 0 ⇔ a_k s ≥ c_k for v_i = s·t_i (paper Def. 2),
+    with neighbour k's estimated position and velocity.  ``ids`` defaults to every
+    car in ``obs.others`` (already limited to sensing range), in sorted order so
+    that equal observations give equal problems.
+    """
+    ids = sorted(obs.others) if ids is None else ids
+    if not ids:
+        return [], np.zeros(0), np.zeros(0)
+    p = np.array([obs.others[k].position for k in ids], dtype=float)
+    v = np.array([obs.others[k].velocity for k in ids], dtype=float)
+    a, c = speed_constraint_rows(obs.me.position, obs.me.tangent, p, v, alpha, obs.safety_radius)
+    return ids, a, c
+
+
+def active_ids(ids: list[str], idx: ArrayLike) -> tuple[int, str]:
+    """(count, ';'-joined ids) of the rows ``idx`` — the per-tick activity label."""
+    names = [ids[k] for k in np.asarray(idx, dtype=int)]
+    return len(names), ";".join(names)

@@ -1,0 +1,419 @@
+"""The steppable Simulation: one loop that the CLI, batch trials and gymnasium envs share.
+
+One control tick (``step``):
+
+1. read every car's true state from pybullet (for metrics, logs, low level);
+2. sense and estimate: each car observes the others through noise and its own
+   trackers (:mod:`bullet_cbf.sensing`, :mod:`bullet_cbf.estimation`) — controllers
+   see only these estimates;
+3. each controller decides a desired speed; one that raises or returns NaN/inf is
+   logged and its car brakes; infeasible safety QPs brake too (flagged);
+4. motion noise N(0, σ_m) perturbs each driver's command (the paper's uncertainty);
+5. the low level turns speeds into steering and wheel-motor commands;
+6. physics substeps; contacts become collisions; off-road and completion checks;
+7. hooks run with the tick's record.
+"""
+
+from __future__ import annotations
+
+import math
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bullet_cbf import control
+from bullet_cbf.estimation import TrackerBank
+from bullet_cbf.lowlevel import LowLevel, LowLevelParams
+from bullet_cbf.observation import Estimate, Observation, SelfState
+from bullet_cbf.scenario import Scenario, ScenarioError, VehicleSpec
+from bullet_cbf.sensing import NoiseParams, Sensor
+from bullet_cbf.track import Route
+from bullet_cbf.vehicle import Car, CarState
+from bullet_cbf.world import NEAR_DISTANCE, World
+
+DEADLOCK_SPEED = 0.5
+"""Below this speed [m/s] a car counts as stopped (for deadlock detection)."""
+
+
+@dataclass
+class Agent:
+    """A car in a running simulation: its body, route, low level and controller."""
+
+    spec: VehicleSpec
+    route: Route
+    car: Car
+    low: LowLevel
+    controller: control.Controller
+    alpha: np.ndarray
+    radius: float
+    nominal: float
+    s: float
+    state: CarState | None = None
+    lateral: float = 0.0
+    cmd: float = 0.0
+    steer: float = 0.0
+    emergency: bool = False
+    infeasible_steps: int = 0
+    emergency_brakes: int = 0
+    errors: int = 0
+    completed: float | None = None
+    off_road: bool = False
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def id(self) -> str:
+        return self.spec.id
+
+    def goal_s(self) -> float:
+        if self.route.merge_s is None:
+            return self.route.length - 10.0
+        return min(self.route.merge_s + self.spec.goal_after_merge, self.route.length - 10.0)
+
+
+@dataclass
+class Tick:
+    """The record of one control tick: one row per vehicle, and the tick's events."""
+
+    t: float
+    rows: list[dict[str, Any]]
+    collisions: list[dict[str, Any]]
+    done: bool
+
+
+Hook = Callable[["Simulation", Tick], None]
+
+
+class Simulation:
+    """A scenario running in its own pybullet client; ``step()`` advances one control tick."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        seed: int | None = None,
+        controllers: dict[str, str] | None = None,
+        gui: bool = False,
+        duration: float | None = None,
+        lowlevel: LowLevelParams | None = None,
+    ) -> None:
+        if controllers:
+            unknown = sorted(set(controllers) - set(scenario.vehicle_ids))
+            if unknown:
+                raise ScenarioError(
+                    f"--controller: no vehicle '{unknown[0]}' in {scenario.source} "
+                    f"(vehicles: {', '.join(scenario.vehicle_ids)})"
+                )
+            scenario = scenario.with_controllers(controllers)
+        self.scenario = scenario
+        self.gui = gui
+        self.duration = duration if duration is not None else scenario.spec.duration
+        self.lowlevel_params = lowlevel or LowLevelParams()
+        self.noise = NoiseParams.model_validate(scenario.spec.noise)
+        self.hooks: list[Hook] = []
+        self.world: World | None = None
+        self.reset(scenario.spec.seed if seed is None else seed)
+
+    # -- lifecycle -------------------------------------------------------------------
+    def reset(self, seed: int) -> None:
+        """Rebuild the world and every car for trial ``seed``."""
+        self.close()
+        sc, spec = self.scenario, self.scenario.spec
+        self.seed = int(seed)
+        phys = spec.physics
+        control_rate = phys.control_rate
+        if abs(control_rate / self.noise.rate - round(control_rate / self.noise.rate)) > 1e-9:
+            raise ScenarioError(f"{sc.source}: noise.rate: must divide the control rate")
+        self.dt = 1.0 / control_rate
+        self.world = World(sc.track, phys.rate, control_rate, phys.solver_iterations, self.gui)
+        starts = sc.starts(self.seed)
+        self.agents: dict[str, Agent] = {}
+        for v in spec.vehicles:
+            route = sc.track.route(v.route)
+            q = route.path.sample(starts[v.id])
+            car = self.world.add_car(v.id)
+            car.spawn(q.x, q.y, q.z, q.heading, q.grade, v.speed)
+            self.world.register(v.id)
+            ctrl = control.create(sc.resolve(v, "controller"), v.params)
+            ctrl.reset(v.id, self.seed)
+            agent = Agent(
+                spec=v,
+                route=route,
+                car=car,
+                low=LowLevel(route.path, car.params, self.lowlevel_params, self.dt, v.speed),
+                controller=ctrl,
+                alpha=np.asarray(sc.resolve(v, "alpha"), dtype=float),
+                radius=float(sc.resolve(v, "safety_radius")),
+                nominal=float(sc.resolve(v, "nominal_speed")),
+                s=starts[v.id],
+            )
+            self.agents[v.id] = agent
+        self.ids = list(self.agents)
+        ss = np.random.SeedSequence([self.seed, 0xB0C])
+        sense_seed, motion_seed = ss.spawn(2)
+        self.sensor = Sensor(self.noise, np.random.default_rng(sense_seed))
+        self.motion_rng = np.random.default_rng(motion_seed)
+        self.trackers = TrackerBank(self.noise, self.ids, self.ids)
+        self.estimates: dict[str, dict[str, Estimate]] = {i: {} for i in self.ids}
+        self.t = 0.0
+        self.ticks = 0
+        self.collisions: list[dict[str, Any]] = []
+        self._touching: set[tuple[str, str]] = set()
+        self.min_distance = math.inf
+        self.min_distance_pair: tuple[str, str] | None = None
+        self.controller_errors: list[dict[str, Any]] = []
+        self.events: list[dict[str, Any]] = []
+        self.stopped_since: float | None = None
+        self.deadlock = False
+        self.learned: dict[str, Any] = {}
+        self.causality: dict[tuple[str, str], float] = {}
+        self._read_states()
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()
+            self.world = None
+
+    def __enter__(self) -> Simulation:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- one tick ----------------------------------------------------------------------
+    def _read_states(self) -> None:
+        for a in self.agents.values():
+            a.state = a.car.state()
+            a.s, a.lateral = a.route.path.locate((a.state.x, a.state.y), a.s)
+
+    def _truth_array(self) -> np.ndarray:
+        rows = []
+        for a in self.agents.values():
+            st = a.state
+            rows.append([st.x, st.y, math.hypot(st.vx, st.vy), math.atan2(st.vy, st.vx)])
+        return np.array(rows)
+
+    def _observation(self, a: Agent) -> Observation:
+        st = a.state
+        q = a.route.path.sample(a.s)
+        limit = a.low.speed_limit(a.s)
+        merge = math.inf if a.route.merge_s is None else a.route.merge_s - a.s
+        me = SelfState(
+            position=np.array([st.x, st.y]),
+            velocity=np.array([st.vx, st.vy]),
+            speed=st.speed,
+            heading=st.yaw,
+            route_s=a.s,
+            route_length=a.route.length,
+            tangent=np.array([math.cos(q.heading), math.sin(q.heading)]),
+            distance_to_merge=merge,
+            speed_limit=limit,
+        )
+        return Observation(
+            t=self.t,
+            dt=self.dt,
+            vehicle=a.id,
+            me=me,
+            others=self.estimates[a.id],
+            nominal_speed=min(a.nominal, limit),
+            alpha=a.alpha,
+            safety_radius=a.radius,
+            speed_range=(0.0, self.scenario.spec.defaults.speed_max),
+            learned=self.learned if a.id == self.ids[0] else {},
+            causality=self.causality if a.id == self.ids[0] else {},
+        )
+
+    def _decide(self, a: Agent, obs: Observation) -> None:
+        """Run the controller; failures and infeasibility become an emergency brake."""
+        a.info = {}
+        try:
+            out = a.controller.act(obs)
+            if isinstance(out, control.Decision):
+                speed, infeasible, a.info = float(out.speed), out.infeasible, dict(out.info)
+            else:
+                speed, infeasible = float(out), False
+            if not math.isfinite(speed):
+                raise ValueError(f"returned a non-finite speed ({speed})")
+        except Exception as exc:
+            a.errors += 1
+            if len(self.controller_errors) < 100:
+                self.controller_errors.append(
+                    {
+                        "t": round(self.t, 4),
+                        "vehicle": a.id,
+                        "error": f"{type(exc).__name__}: {exc}",
+                        "traceback": traceback.format_exc(limit=3),
+                    }
+                )
+            speed, infeasible = 0.0, True
+            a.info = {"error": type(exc).__name__}
+        if infeasible:
+            a.infeasible_steps += 1
+            if not a.emergency:
+                a.emergency_brakes += 1
+        a.emergency = infeasible
+        a.cmd = min(max(speed, 0.0), obs.speed_range[1])
+
+    def step(self) -> Tick:
+        """Advance one control tick and return its record."""
+        assert self.world is not None, "simulation is closed"
+        truth = self._truth_array()
+        meas = self.sensor.measure(self.t, truth)
+        self.estimates = self.trackers.update(self.t, meas)
+        for a in self.agents.values():
+            self._decide(a, self._observation(a))
+        noise = self.noise.motion_perturbation(self.motion_rng, len(self.ids))
+        for k, a in enumerate(self.agents.values()):
+            st = a.state
+            cmd = a.cmd if a.emergency else max(a.cmd + noise[k], 0.0)
+            a.steer = a.low.steering(st, a.s)
+            left, right = a.low.ackermann(a.steer)
+            grade = a.route.path.sample(a.s).grade
+            omega, torque, braking = a.low.wheel_command(st, cmd, grade, a.emergency)
+            a.car.command(left, right, omega, torque, braking)
+        near = self._near_pairs()
+        contacts = self.world.step(near)
+        self.t = round((self.ticks + 1) * self.dt, 9)
+        self.ticks += 1
+        self._read_states()
+        new = self._record_contacts(contacts)
+        self._update_metrics()
+        rows = [self._row(a) for a in self.agents.values()]
+        done = self.t >= self.duration - 1e-9
+        tick = Tick(self.t, rows, new, done)
+        for hook in self.hooks:
+            hook(self, tick)
+        return tick
+
+    def _near_pairs(self) -> list[tuple[str, str]]:
+        out = []
+        ids = self.ids
+        for i, a in enumerate(ids):
+            sa = self.agents[a].state
+            for b in ids[i + 1 :]:
+                sb = self.agents[b].state
+                if abs(sa.x - sb.x) < NEAR_DISTANCE and abs(sa.y - sb.y) < NEAR_DISTANCE:
+                    out.append((a, b))
+        return out
+
+    def _record_contacts(self, contacts: list) -> list[dict[str, Any]]:
+        touching = {(c.a, c.b) for c in contacts}
+        new = []
+        for c in contacts:
+            if (c.a, c.b) not in self._touching:
+                ev = {"t": round(c.t, 4), "a": c.a, "b": c.b, "impulse": round(c.impulse, 3)}
+                self.collisions.append(ev)
+                new.append(ev)
+        self._touching = touching
+        return new
+
+    def _update_metrics(self) -> None:
+        ids = self.ids
+        for i, a in enumerate(ids):
+            sa = self.agents[a].state
+            for b in ids[i + 1 :]:
+                sb = self.agents[b].state
+                d = math.hypot(sa.x - sb.x, sa.y - sb.y)
+                if d < self.min_distance:
+                    self.min_distance, self.min_distance_pair = d, (a, b)
+        moving = False
+        for a in self.agents.values():
+            if a.completed is None and a.s >= a.goal_s():
+                a.completed = self.t
+            if a.completed is None and a.state.speed > DEADLOCK_SPEED:
+                moving = True
+            if not a.off_road and self.scenario.track.off_road(a.state.x, a.state.y, a.route, a.s):
+                a.off_road = True
+                self.events.append({"t": self.t, "event": "off_road", "vehicle": a.id})
+        if moving or all(a.completed is not None for a in self.agents.values()):
+            self.stopped_since = None
+        elif self.stopped_since is None:
+            self.stopped_since = self.t
+
+    def _row(self, a: Agent) -> dict[str, Any]:
+        st = a.state
+        row = {
+            "t": self.t,
+            "vehicle": a.id,
+            "x": st.x,
+            "y": st.y,
+            "z": st.z,
+            "yaw": st.yaw,
+            "speed": st.speed,
+            "cmd_speed": a.cmd,
+            "steer": a.steer,
+            "route_s": a.s,
+            "lateral": a.lateral,
+            "nominal_speed": a.info.get("nominal", min(a.nominal, a.low.speed_limit(a.s))),
+            "infeasible": int(a.emergency),
+            "off_road": int(a.off_road),
+        }
+        ego = self.ids[0]
+        est = self.estimates.get(ego, {}).get(a.id)
+        if est is not None:
+            row.update(
+                est_x=est.position[0],
+                est_y=est.position[1],
+                est_vx=est.velocity[0],
+                est_vy=est.velocity[1],
+                est_cov_trace=float(np.trace(est.covariance)),
+            )
+        else:
+            row.update(est_x=None, est_y=None, est_vx=None, est_vy=None, est_cov_trace=None)
+        row["active"] = a.info.get("active", "")
+        row["solve_us"] = a.info.get("solve_us")
+        return row
+
+    # -- whole runs ----------------------------------------------------------------------
+    def run(self, progress: bool = False) -> list[Tick]:
+        """Step until the duration; return every tick (see :mod:`bullet_cbf.output`)."""
+        n = round(self.duration / self.dt)
+        ticks = []
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n, unit="tick", desc=self.scenario.spec.name, leave=False)
+        for _ in range(n):
+            tick = self.step()
+            ticks.append(tick)
+            if bar is not None:
+                bar.update(1)
+            if tick.done:
+                break
+        if bar is not None:
+            bar.close()
+        return ticks
+
+    def summary(self) -> dict[str, Any]:
+        """Metrics of the run so far (the content of ``summary.json``)."""
+        from bullet_cbf.output import versions
+
+        task = [a for a in self.agents.values() if a.spec.task]
+        task_time = None
+        if task and all(a.completed is not None for a in task):
+            task_time = max(a.completed for a in task)
+        completion = {a.id: a.completed for a in self.agents.values()}
+        completion["task"] = task_time
+        return {
+            "scenario": self.scenario.spec.name,
+            "scenario_sha256": self.scenario.sha256,
+            "seed": self.seed,
+            "versions": versions(),
+            "duration": self.t,
+            "physics_rate": self.scenario.spec.physics.rate,
+            "control_rate": self.scenario.spec.physics.control_rate,
+            "controllers": {
+                a.id: self.scenario.resolve(a.spec, "controller") for a in self.agents.values()
+            },
+            "collisions": self.collisions,
+            "min_distance": None if math.isinf(self.min_distance) else self.min_distance,
+            "min_distance_pair": self.min_distance_pair,
+            "completion_time": completion,
+            "infeasible_steps": {a.id: a.infeasible_steps for a in self.agents.values()},
+            "emergency_brakes": {a.id: a.emergency_brakes for a in self.agents.values()},
+            "off_road": [e for e in self.events if e["event"] == "off_road"],
+            "controller_errors": self.controller_errors,
+            "estimation": self.trackers.stats if hasattr(self.trackers, "stats") else {},
+        }

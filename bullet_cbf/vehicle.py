@@ -1,0 +1,180 @@
+"""A full-size car body in pybullet: spawn, state read-out, and joint-motor actuation.
+
+After :meth:`Car.spawn` the car moves only through its joint motors (steering
+hinges in position control, wheels in velocity control with a per-tick torque
+limit) and its contacts.  Nothing here sets a pose or a velocity during a run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pybullet as p
+
+from bullet_cbf.paths import ASSETS_DIR
+
+CAR_URDF = ASSETS_DIR / "car.urdf"
+
+
+@dataclass(frozen=True)
+class CarParams:
+    """Physical constants of the car (must match ``assets/car.urdf``)."""
+
+    mass: float = 1590.0
+    """Total mass: chassis 1500 + four 20 kg wheels + two 5 kg hinges [kg]."""
+    wheel_radius: float = 0.32
+    """[m]"""
+    wheelbase: float = 2.7
+    """[m]"""
+    track: float = 1.55
+    """[m]"""
+    chassis_height: float = 0.55
+    """Chassis centre above the road surface [m]."""
+    length: float = 4.5
+    """[m]"""
+    width: float = 1.8
+    """[m]"""
+    tyre_friction: float = 0.95
+    """Tyre–road friction coefficient μ [-] (the road's own coefficient is 1)."""
+    rolling_friction: float = 0.004
+    """Bullet rolling-friction length [m]: C_rr ≈ 0.004/0.32 ≈ 0.0125."""
+    drive_torque: float = 1500.0
+    """Peak drive torque per rear wheel [N·m]."""
+    brake_torque: float = 2500.0
+    """Peak brake torque per wheel [N·m] (enough to lock the wheels at μ ≈ 1)."""
+    steer_force: float = 5000.0
+    """Steering hinge motor force [N·m]."""
+    steer_max: float = 0.6
+    """Steering angle limit [rad]."""
+
+
+WHEELS = ("front_left", "front_right", "rear_left", "rear_right")
+
+
+@dataclass
+class CarState:
+    """True state of a car read from pybullet (for metrics, logs and the low level)."""
+
+    x: float
+    y: float
+    z: float
+    yaw: float
+    pitch: float
+    roll: float
+    vx: float
+    vy: float
+    vz: float
+    speed: float
+    """Signed speed along the heading [m/s]."""
+    yaw_rate: float
+
+
+class Car:
+    """One car body in one pybullet client."""
+
+    def __init__(self, client: int, params: CarParams | None = None) -> None:
+        self.client = client
+        self.params = params or CarParams()
+        self.body = -1
+        self.steer_joints: list[int] = []
+        self.wheel_joints: list[int] = []
+
+    def spawn(
+        self, x: float, y: float, z_road: float, yaw: float, grade: float, speed: float
+    ) -> None:
+        """Place the car on the road at (x, y) with heading ``yaw`` moving at ``speed``.
+
+        This is the only place a pose and a velocity are set (spawn time).
+        """
+        c, prm = self.client, self.params
+        pitch = -math.atan(grade)
+        orn = p.getQuaternionFromEuler([0.0, pitch, yaw])
+        self.body = p.loadURDF(
+            str(CAR_URDF),
+            [x, y, z_road + prm.chassis_height + 0.003],
+            orn,
+            flags=p.URDF_USE_INERTIA_FROM_FILE,
+            physicsClientId=c,
+        )
+        names = {}
+        for j in range(p.getNumJoints(self.body, physicsClientId=c)):
+            info = p.getJointInfo(self.body, j, physicsClientId=c)
+            names[info[1].decode()] = j
+        self.steer_joints = [names["front_left_steer"], names["front_right_steer"]]
+        self.wheel_joints = [names[f"{w}_axle"] for w in WHEELS]
+        for j in self.wheel_joints:
+            p.changeDynamics(
+                self.body,
+                j,
+                lateralFriction=prm.tyre_friction,
+                rollingFriction=prm.rolling_friction,
+                spinningFriction=0.0,
+                physicsClientId=c,
+            )
+        p.changeDynamics(self.body, -1, lateralFriction=0.6, physicsClientId=c)
+        # pybullet damps every link's velocity by default (0.04): on wheels spinning at
+        # 60 rad/s that is a phantom brake of several m/s² — the car must lose speed
+        # only to its tyres, rolling resistance and gravity.
+        for link in range(-1, p.getNumJoints(self.body, physicsClientId=c)):
+            p.changeDynamics(
+                self.body, link, linearDamping=0.0, angularDamping=0.0, physicsClientId=c
+            )
+        # initial motion (spawn only)
+        cp = math.cos(pitch)
+        v = [speed * math.cos(yaw) * cp, speed * math.sin(yaw) * cp, speed * math.sin(-pitch)]
+        p.resetBaseVelocity(self.body, v, [0, 0, 0], physicsClientId=c)
+        omega = speed / prm.wheel_radius
+        for j in self.wheel_joints:
+            p.resetJointState(self.body, j, 0.0, omega, physicsClientId=c)
+        # free-rolling wheels, centred steering until the first command
+        p.setJointMotorControlArray(
+            self.body,
+            self.wheel_joints,
+            p.VELOCITY_CONTROL,
+            targetVelocities=[omega] * 4,
+            forces=[0.0] * 4,
+            physicsClientId=c,
+        )
+        self.command(0.0, 0.0, omega, 0.0, brake=False)
+
+    def state(self) -> CarState:
+        c = self.client
+        pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=c)
+        lin, ang = p.getBaseVelocity(self.body, physicsClientId=c)
+        roll, pitch, yaw = p.getEulerFromQuaternion(orn)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        speed = lin[0] * cy + lin[1] * sy
+        return CarState(
+            pos[0], pos[1], pos[2], yaw, pitch, roll, lin[0], lin[1], lin[2], speed, ang[2]
+        )
+
+    def command(
+        self, steer_left: float, steer_right: float, omega: float, torque: float, brake: bool
+    ) -> None:
+        """Set the joint motors until the next command.
+
+        ``omega`` is the wheel speed target [rad/s] and ``torque`` the per-wheel torque
+        limit [N·m]: when driving, the rear wheels chase ``omega`` with at most
+        ``torque`` and the front wheels roll free; when braking, all four wheels are
+        held towards ``omega`` with at most ``torque`` (``omega`` = 0 and the full
+        brake torque lock the wheels: a friction-limited stop).
+        """
+        c = self.client
+        p.setJointMotorControlArray(
+            self.body,
+            self.steer_joints,
+            p.POSITION_CONTROL,
+            targetPositions=[steer_left, steer_right],
+            forces=[self.params.steer_force] * 2,
+            physicsClientId=c,
+        )
+        front = torque if brake else 0.0
+        p.setJointMotorControlArray(
+            self.body,
+            self.wheel_joints,
+            p.VELOCITY_CONTROL,
+            targetVelocities=[omega] * 4,
+            forces=[front, front, torque, torque],
+            physicsClientId=c,
+        )

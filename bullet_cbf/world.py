@@ -1,0 +1,130 @@
+"""The physical world of one trial: its own pybullet client, the track bodies, the cars.
+
+Physics runs at a fixed step ``1/physics_rate`` under the control step
+``1/control_rate`` (an integer number of substeps).  Default 120 Hz physics under
+20 Hz control: the car tests (braking distance, lap tracking, grade, diagonal
+drive) pass at 240, 120 and 60 Hz alike, and per-step cost barely depends on the
+rate, so the rate is the lever on speed; 120 Hz keeps a margin for contacts at
+25 m/s (0.21 m per step, well under the 0.32 m wheel radius).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import pybullet as p
+
+from bullet_cbf.track import Track, TrackBodies
+from bullet_cbf.vehicle import Car, CarParams
+
+NEAR_DISTANCE = 7.0
+"""Centre distance under which two cars are checked for contact each substep [m]."""
+
+
+@dataclass(frozen=True)
+class Contact:
+    """A recorded collision: time [s], the two bodies' names, normal impulse [N·s]."""
+
+    t: float
+    a: str
+    b: str
+    impulse: float
+
+
+class World:
+    """One pybullet client with a track and cars; never uses the default client."""
+
+    def __init__(
+        self,
+        track: Track,
+        physics_rate: float = 120.0,
+        control_rate: float = 20.0,
+        solver_iterations: int = 30,
+        gui: bool = False,
+    ) -> None:
+        self.track = track
+        self.physics_dt = 1.0 / physics_rate
+        self.substeps = round(physics_rate / control_rate)
+        self.client = p.connect(p.GUI if gui else p.DIRECT)
+        c = self.client
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=self.physics_dt,
+            numSubSteps=0,
+            numSolverIterations=solver_iterations,
+            enableConeFriction=0,
+            deterministicOverlappingPairs=1,
+            physicsClientId=c,
+        )
+        self.bodies: TrackBodies = track.build(c)
+        self.cars: dict[str, Car] = {}
+        self._names: dict[int, str] = {self.bodies.ground: "ground"}
+        self._names.update({b: "road" for b in self.bodies.road})
+        if self.bodies.island is not None:
+            self._names[self.bodies.island] = "island"
+        self.time = 0.0
+
+    def add_car(self, name: str, params: CarParams | None = None) -> Car:
+        car = Car(self.client, params)
+        self.cars[name] = car
+        return car
+
+    def register(self, name: str) -> None:
+        self._names[self.cars[name].body] = name
+
+    def step(self, near_pairs: list[tuple[str, str]]) -> list[Contact]:
+        """Advance one control step (``substeps`` physics steps); return new contacts.
+
+        ``near_pairs`` are the car pairs close enough to touch; they (and every car
+        against the island) are checked after each substep, so brief impacts are not
+        missed.  The impulse of a contact event is the sum over its substeps.
+        """
+        c = self.client
+        impulses: dict[tuple[str, str], float] = {}
+        first: dict[tuple[str, str], float] = {}
+        island = self.bodies.island
+        for k in range(self.substeps):
+            p.stepSimulation(physicsClientId=c)
+            t = self.time + (k + 1) * self.physics_dt
+            for a, b in near_pairs:
+                pts = p.getContactPoints(self.cars[a].body, self.cars[b].body, physicsClientId=c)
+                if pts:
+                    key = (a, b)
+                    impulses[key] = impulses.get(key, 0.0) + sum(pt[9] for pt in pts)
+                    first.setdefault(key, t)
+            if island is not None:
+                for name, car in self.cars.items():
+                    pts = p.getContactPoints(car.body, island, -1, -1, physicsClientId=c)
+                    if pts:
+                        key = (name, "island")
+                        impulses[key] = impulses.get(key, 0.0) + sum(pt[9] for pt in pts)
+                        first.setdefault(key, t)
+        self.time += self.substeps * self.physics_dt
+        return [Contact(first[k], k[0], k[1], impulses[k]) for k in sorted(impulses)]
+
+    def touches_ground(self, name: str) -> bool:
+        """True when any part of the car touches the grass (off the drivable surface)."""
+        return bool(
+            p.getContactPoints(
+                self.cars[name].body, self.bodies.ground, physicsClientId=self.client
+            )
+        )
+
+    def pairs(self) -> list[tuple[str, str]]:
+        return list(itertools.combinations(sorted(self.cars), 2))
+
+    def close(self) -> None:
+        if self.client >= 0:
+            try:
+                p.disconnect(physicsClientId=self.client)
+            except p.error:
+                pass
+            self.client = -1
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,85 @@
+"""CBF-QP driver: follow the nominal speed unless a parametric CBF says otherwise.
+
+The surrounding drivers of the paper (Sec. II-A, Def. 2; Sec. IV-B) decide, each
+control tick, their speed s [m/s] along their route tangent t_i (v_i = s·t_i):
+
+    min_s  (s − s̄)²
+    s.t.   ḣ_ik(s) + α·H(h_ik) ≥ 0     for every car k in sensing range
+           s_min ≤ s ≤ s_max           (``obs.speed_range``)
+
+with the car's own safety behaviour vector α [1/s] (``obs.alpha``) and h scaled by
+R² (:mod:`bullet_cbf.cbf`).  Neighbours are the *estimates* in ``obs.others``.
+
+Where the acceleration limits live: NOT in this QP.  Per-tick bounds
+s ∈ s_prev ± a_max·dt made the QP infeasible on most ticks near a merge in the
+kinematic prototype (DESIGN.md: thousands of emergency-brake ticks, deadlock),
+whereas the paper treats infeasibility as a rare, noise-driven event.  The low
+level already limits what the car can do (≈3 m/s² drive, ≈6–8 m/s² braking), so
+the QP states only what is safe to *want*; the speed range is its only bound, and
+every infeasible tick reported is a genuine conflict of the CBF rows.
+
+Infeasible ⇒ ``Decision(speed=0.0, infeasible=True)``: the low level treats it as
+an emergency brake (the paper's fallback).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from bullet_cbf.cbf import DEFAULT_Q
+from bullet_cbf.control import Controller, Decision, Params
+from bullet_cbf.observation import Observation
+from bullet_cbf.qp import SpeedQp, active_ids, observation_rows, padded_alpha
+
+
+class CbfQpParams(Params):
+    """Parameters of :class:`CbfQp`."""
+
+    q: int = Field(DEFAULT_Q, ge=1, le=6, description="Terms of the basis H = [h, h³, …] [-]")
+    solver: Literal["daqp", "qpoases", "osqp", "qrqp"] = Field(
+        "daqp", description="CasADi conic plugin of the QP (see bullet_cbf.qp)"
+    )
+    active_tol: float = Field(
+        1e-6,
+        gt=0.0,
+        description="A CBF row is active when its margin ≤ active_tol·(1 + |c_k|) [1/s]",
+    )
+
+
+class CbfQp(Controller):
+    """Minimum-deviation parametric CBF-QP over the speed along the route.
+
+    ``info`` per tick: ``nominal_speed`` and ``speed`` [m/s], ``n_constraints``,
+    ``n_active`` and ``active`` (';'-joined ids of the neighbours whose CBF row binds
+    at the solution: the ground-truth activity label scored by the causality
+    tests), ``infeasible``, ``status`` (solver) and ``solve_time_us`` [µs].
+    """
+
+    Params = CbfQpParams
+
+    def __init__(self, **params) -> None:
+        super().__init__(**params)
+        self.qp = SpeedQp(solver=self.params.solver)
+
+    def act(self, obs: Observation) -> Decision:
+        lo, hi = obs.speed_range
+        nominal = float(obs.nominal_speed)
+        # Own α padded to q terms (α = [γ] is the linear κ = γh).
+        ids, a, c = observation_rows(obs, padded_alpha(obs.alpha, self.params.q))
+        # (s − s̄)² = s² − 2 s̄ s + const ⇒ ½h s² + g s with h = 2, g = −2 s̄.
+        res = self.qp.solve(2.0, -2.0 * nominal, a, c, lo, hi)
+        info = {
+            "nominal_speed": nominal,
+            "n_constraints": len(ids),
+            "status": res.status,
+            "solve_time_us": res.solve_time_us,
+            "infeasible": not res.feasible,
+        }
+        if not res.feasible:
+            info.update(speed=0.0, n_active=0, active="")
+            return Decision(speed=0.0, infeasible=True, info=info)
+        info["n_active"], info["active"] = active_ids(ids, res.active(self.params.active_tol))
+        info["speed"] = res.x
+        return Decision(speed=res.x, infeasible=False, info=info)

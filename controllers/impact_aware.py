@@ -1,0 +1,235 @@
+"""Impact-aware ego controller (paper Sec. III-D, Eq. (7)) with learned target α.
+
+Each tick the ego i chooses its speed s [m/s] along its route tangent t_i:
+
+    min_s  c1 (s − s̄)²  +  c2 Σ_j m_j ḣ_ij(t; s)
+    s.t.   ḣ_ik(s) + α_i·H(h_ik) ≥ 0   for every neighbour k in range
+           s_min ≤ s ≤ s_max
+
+    m_j = min{ ḣ_ij(t_f) + ᾱ_j·H(h_ij(t_f)), 0 }                       [1/s]
+
+m_j is a *number* computed from a constant-velocity prediction t_f seconds ahead
+(paper: x^{t_f} = x^t + (t_f − t) ẋ^t), so the objective is linear in s on top of
+the quadratic and each tick is the same 1-D QP as the CBF-QP drivers
+(:class:`bullet_cbf.qp.SpeedQp`).  Since ḣ_ij(t; s) = a_ij s + b_ij, the term adds
+c2 m_j a_ij to the linear coefficient; with m_j < 0 it rewards a larger ḣ_ij, i.e.
+the ego makes room for a target that is predicted to have to react.
+
+Choices the paper leaves open (documented defaults):
+
+* **Targets.**  ``targets=None`` makes every neighbour in range a target, each
+  with its own term (the paper's roundabout has 7 agents; a car that will not be
+  disturbed contributes m_j = 0, so extra targets cost nothing).  A list of ids
+  restricts the terms to those cars (when in range); the constraints always cover
+  every neighbour.
+* **ᾱ_j.**  ``obs.learned[j].alpha`` when the learner has accepted estimates
+  (``samples > 0``), otherwise ``prior_alpha``.
+* **Whose velocity the target controls.**  h_ij and ḣ_ij are symmetric in (i, j),
+  so the target's constraint value ḣ_ji + ᾱ_j H(h_ji) at t_f equals the m_j above
+  evaluated with the predicted velocities.  But the target only decides *its own*
+  speed s_j along its heading v_j/|v_j|: in the target's rows the ego's predicted
+  velocity is a fixed term, and the ego's decision enters the objective only
+  through its current ḣ_ij(t; s).  The ego is predicted with its previous chosen
+  speed along its tangent (``ego_prediction``; nominal on the first tick), the
+  target with its estimated velocity.
+* **Acting before the target's QP becomes infeasible.**  At t_f the ego also
+  builds the target's whole predicted CBF-QP: its rows against the ego and every
+  other car the ego sees (all at their predicted states, with ᾱ_j) over
+  s_j ∈ [0, s_max].  That feasible set is an interval, so the check is exact and
+  costs microseconds.  If it is empty the target would emergency-brake, which is
+  worse than any harsh reaction, so the ego (1) replaces m_j by min(m_j, −d_j),
+  where d_j is the ego row's deficit at the target's best remaining speed — the
+  amount by which the target's constraint against the ego must rise for its
+  problem to become feasible again (the constraint value at the best speed the
+  target can still choose), and (2) multiplies it by ``infeasible_gain``.
+  Both keep the problem a QP and push in the paper's direction (larger ḣ_ij);
+  neither adds a constraint, so the lookahead can never make the ego's own QP
+  infeasible (a hard "keep the target feasible" constraint could).  When the
+  conflict is between the target and third cars only (d_j = 0) the ego cannot
+  resolve it alone; the gain still applies to m_j.  Limitations: the ego only
+  knows the cars in *its* sensing range, and a target slower than
+  ``min_target_speed`` has no measurable heading, so it is not checked.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field, field_validator
+
+from bullet_cbf.cbf import DEFAULT_Q, barrier, barrier_rate, basis, rate_affine_in_speed
+from bullet_cbf.control import Controller, Decision, Params
+from bullet_cbf.observation import Observation
+from bullet_cbf.qp import (
+    SpeedQp,
+    active_ids,
+    feasible_intervals,
+    observation_rows,
+    padded_alpha,
+)
+
+
+class ImpactAwareParams(Params):
+    """Parameters of :class:`ImpactAware` (paper Eq. (7))."""
+
+    c1: float = Field(1.0, gt=0.0, description="Weight of (s − s̄)² [-]")
+    c2: float = Field(20.0, ge=0.0, description="Weight of m_j·ḣ_ij [m²], so both terms are m²/s²")
+    t_f: float = Field(1.0, ge=0.0, description="Lookahead of the prediction [s]")
+    targets: tuple[str, ...] | None = Field(
+        None, description="Target ids; None = every neighbour in range"
+    )
+    prior_alpha: tuple[float, ...] = Field(
+        (1.0, 0.05), description="ᾱ_j when the learner has none [1/s]"
+    )
+    q: int = Field(DEFAULT_Q, ge=1, le=6, description="Terms of the basis H [-]")
+    ego_prediction: Literal["previous", "nominal", "measured"] = Field(
+        "previous",
+        description="Ego speed for the t_f prediction: last chosen (nominal at first), "
+        "nominal, or measured odometry [m/s]",
+    )
+    infeasible_gain: float = Field(
+        2.0, ge=1.0, description="Factor on m_j when the target's QP is predicted infeasible [-]"
+    )
+    target_max_speed: float | None = Field(
+        None, gt=0.0, description="Target's s_max in its predicted QP [m/s]; None = own s_max"
+    )
+    min_target_speed: float = Field(
+        0.5, ge=0.0, description="Below this the target's heading is unknown [m/s]"
+    )
+    solver: Literal["daqp", "qpoases", "osqp", "qrqp"] = Field(
+        "daqp", description="CasADi conic plugin of the QP (see bullet_cbf.qp)"
+    )
+    active_tol: float = Field(
+        1e-6, gt=0.0, description="Row active when margin ≤ active_tol·(1 + |c_k|) [1/s]"
+    )
+
+    @field_validator("prior_alpha")
+    @classmethod
+    def _nonnegative(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if not v or min(v) < 0.0:
+            raise ValueError("must be a non-empty list of values ≥ 0 [1/s]")
+        return v
+
+
+class ImpactAware(Controller):
+    """Impact-aware ego (Eq. (7)); see the module docstring for the choices.
+
+    ``info`` per tick: ``nominal_speed``, ``speed`` [m/s]; ``m`` (dict id → m_j
+    [1/s], after the infeasibility rule), ``m_min``; ``predicted_infeasible`` and
+    ``predicted_infeasible_targets`` (';'-joined); ``n_constraints``, ``n_active``,
+    ``active`` (';'-joined ids binding at the solution); ``infeasible``,
+    ``status`` and ``solve_time_us`` [µs] of the QP.
+    """
+
+    Params = ImpactAwareParams
+
+    def __init__(self, **params) -> None:
+        super().__init__(**params)
+        self.qp = SpeedQp(solver=self.params.solver)
+        self._previous: float | None = None
+
+    def reset(self, vehicle: str, seed: int) -> None:
+        super().reset(vehicle, seed)
+        self._previous = None
+
+    def target_alpha(self, obs: Observation, j: str) -> NDArray:
+        """ᾱ_j [1/s]: the learned estimate when it has samples, else the prior."""
+        learned = obs.learned.get(j)
+        alpha = learned.alpha if learned is not None and learned.samples > 0 else None
+        return padded_alpha(self.params.prior_alpha if alpha is None else alpha, self.params.q)
+
+    def _ego_speed_prediction(self, obs: Observation) -> float:
+        mode = self.params.ego_prediction
+        if mode == "measured":
+            return float(obs.me.speed)
+        if mode == "previous" and self._previous is not None:
+            return self._previous
+        return float(obs.nominal_speed)
+
+    def lookahead(
+        self, obs: Observation, targets: list[str], alphas: NDArray, v_i: NDArray
+    ) -> tuple[NDArray, NDArray, NDArray]:
+        """Per target j, at t_f: m_j [1/s], target QP predicted infeasible, ego deficit d_j [1/s].
+
+        ``alphas``: ᾱ_j per target, (len(targets), q) [1/s]; ``v_i``: the ego's
+        predicted velocity [m/s].  Vectorised over targets: one target's problem
+        is a handful of numbers, so Python loops would cost more than the QP.
+        """
+        par, r = self.params, obs.safety_radius
+        ids = sorted(obs.others)
+        # Nodes at t_f under constant velocity: 0 is the ego, then every neighbour.
+        vel = np.array([v_i] + [obs.others[k].velocity for k in ids], dtype=float)
+        pos = np.array([obs.me.position] + [obs.others[k].position for k in ids], dtype=float)
+        pos = pos + par.t_f * vel
+        col = np.array([1 + ids.index(j) for j in targets])
+        p_j, v_j = pos[col], vel[col]
+
+        # m_j = min{ḣ_ij + ᾱ_j·H(h_ij), 0} at t_f (h, ḣ symmetric in i, j).
+        h_ij = barrier(pos[0], p_j, r)
+        f = barrier_rate(pos[0], p_j, vel[0], v_j, r)
+        f = f + np.einsum("jq,jq->j", basis(h_ij, par.q), alphas)
+        m = np.minimum(f, 0.0)
+
+        # The target's own predicted CBF-QP in ITS decision s_j along its heading:
+        # rows of target j against every node k ≠ j (row 0: the ego, whose
+        # predicted velocity is a fixed term there), s_j ∈ [0, s_max].
+        speed_j = np.hypot(v_j[:, 0], v_j[:, 1])
+        known = speed_j >= max(par.min_target_speed, 1e-9)
+        t_j = v_j / np.where(known, speed_j, 1.0)[:, None]
+        a, b = rate_affine_in_speed(p_j[:, None], t_j[:, None], pos[None], vel[None], r)
+        h = barrier(p_j[:, None], pos[None], r)
+        c = -b - np.einsum("jkq,jq->jk", basis(h, par.q), alphas)
+        rows = np.arange(len(targets))
+        a[rows, col], c[rows, col] = 0.0, -np.inf  # a car has no row against itself
+        s_max = par.target_max_speed or obs.speed_range[1]
+        lo, hi = feasible_intervals(a, c, 0.0, s_max)
+        infeasible = known & (lo > hi)
+        # Without the ego's row: if feasible, the ego alone can restore feasibility,
+        # and d_j is its row's shortfall at the target's best remaining speed.
+        lo_r, hi_r = feasible_intervals(a[:, 1:], c[:, 1:], 0.0, s_max)
+        best = np.clip(np.where(a[:, 0] > 0.0, hi_r, lo_r), 0.0, s_max)
+        fixable = infeasible & (lo_r <= hi_r)
+        deficit = np.where(fixable, np.maximum(c[:, 0] - a[:, 0] * best, 0.0), 0.0)
+        return m, infeasible, deficit
+
+    def act(self, obs: Observation) -> Decision:
+        par = self.params
+        lo, hi = obs.speed_range
+        nominal = float(obs.nominal_speed)
+        ids, a, c = observation_rows(obs, padded_alpha(obs.alpha, par.q))
+        row = {k: n for n, k in enumerate(ids)}
+        v_i = self._ego_speed_prediction(obs) * np.asarray(obs.me.tangent, dtype=float)
+
+        # c1 (s − s̄)² + c2 Σ m_j (a_ij s + b_ij) ⇒ h = 2 c1, g = −2 c1 s̄ + c2 Σ m_j a_ij.
+        g = -2.0 * par.c1 * nominal
+        targets = ids if par.targets is None else [j for j in par.targets if j in row]
+        flagged: list[str] = []
+        m = np.zeros(0)
+        if targets:
+            alphas = np.array([self.target_alpha(obs, j) for j in targets])
+            m, infeasible, deficit = self.lookahead(obs, targets, alphas, v_i)
+            m = np.where(infeasible, par.infeasible_gain * np.minimum(m, -deficit), m)
+            g += par.c2 * float(m @ a[[row[j] for j in targets]])
+            flagged = [j for j, bad in zip(targets, infeasible, strict=True) if bad]
+
+        res = self.qp.solve(2.0 * par.c1, g, a, c, lo, hi)
+        info = {
+            "nominal_speed": nominal,
+            "m": dict(zip(targets, m.tolist(), strict=True)),
+            "m_min": float(m.min(initial=0.0)),
+            "predicted_infeasible": bool(flagged),
+            "predicted_infeasible_targets": ";".join(flagged),
+            "n_constraints": len(ids),
+            "status": res.status,
+            "solve_time_us": res.solve_time_us,
+            "infeasible": not res.feasible,
+        }
+        if not res.feasible:
+            self._previous = 0.0
+            info.update(speed=0.0, n_active=0, active="")
+            return Decision(speed=0.0, infeasible=True, info=info)
+        info["n_active"], info["active"] = active_ids(ids, res.active(par.active_tol))
+        info["speed"] = self._previous = res.x
+        return Decision(speed=res.x, infeasible=False, info=info)

@@ -1,0 +1,244 @@
+"""The speed QP and the safety controllers: what must hold at their solutions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bullet_cbf import control
+from bullet_cbf.cbf import barrier, barrier_rate, kappa, speed_constraint_rows
+from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
+from bullet_cbf.qp import SpeedQp, feasible_interval, solve_closed_form
+
+R = 5.0
+ALPHA = np.array([1.0, 0.05])
+
+
+def make_obs(
+    position=(0.0, 0.0),
+    tangent=(1.0, 0.0),
+    speed=20.0,
+    others=None,
+    alpha=ALPHA,
+    nominal=20.0,
+    speed_range=(0.0, 25.0),
+    learned=None,
+) -> Observation:
+    """An Observation built by hand; ``others`` maps id → (position, velocity)."""
+    t = np.asarray(tangent, dtype=float) / np.hypot(*tangent)
+    me = SelfState(
+        position=np.asarray(position, dtype=float),
+        velocity=speed * t,
+        speed=speed,
+        heading=float(np.arctan2(t[1], t[0])),
+        route_s=0.0,
+        route_length=200.0,
+        tangent=t,
+        distance_to_merge=np.inf,
+        speed_limit=30.0,
+    )
+    est = {
+        k: Estimate(k, np.asarray(p, dtype=float), np.asarray(v, dtype=float), np.eye(4))
+        for k, (p, v) in (others or {}).items()
+    }
+    return Observation(
+        t=0.0,
+        dt=0.05,
+        vehicle="ego",
+        me=me,
+        others=est,
+        nominal_speed=nominal,
+        alpha=np.asarray(alpha, dtype=float),
+        safety_radius=R,
+        speed_range=speed_range,
+        learned=learned or {},
+    )
+
+
+def ramp(distance: float, speed: float = 20.0, angle_deg: float = 20.0):
+    """(position, velocity) of a car on a ramp ``distance`` m before the merge at (0, 0)."""
+    u = np.array([np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))])
+    return -distance * u, speed * u
+
+
+def constraint_at(obs: Observation, s: float, k: str, alpha=ALPHA) -> float:
+    """ḣ_ik + α·H(h_ik) [1/s] with v_i = s·t_i, straight from the cbf formulas."""
+    e = obs.others[k]
+    h = barrier(obs.me.position, e.position, R)
+    hd = barrier_rate(obs.me.position, e.position, s * obs.me.tangent, e.velocity, R)
+    return float(hd + kappa(h, alpha))
+
+
+def rate_at(obs: Observation, s: float, k: str) -> float:
+    e = obs.others[k]
+    return float(barrier_rate(obs.me.position, e.position, s * obs.me.tangent, e.velocity, R))
+
+
+def test_rows_are_the_cbf_condition():
+    rng = np.random.default_rng(3)
+    p_i, t_i = rng.normal(size=2), np.array([0.6, 0.8])
+    p_k, v_k = rng.normal(scale=10, size=(5, 2)), rng.normal(scale=10, size=(5, 2))
+    a, c = speed_constraint_rows(p_i, t_i, p_k, v_k, ALPHA, R)
+    for s in (0.0, 7.5, 21.0):
+        f = barrier_rate(p_i, p_k, s * t_i, v_k, R) + kappa(barrier(p_i, p_k, R), ALPHA)
+        np.testing.assert_allclose(a * s - c, f, rtol=1e-12, atol=1e-12)
+
+
+def test_casadi_qp_agrees_with_closed_form():
+    rng = np.random.default_rng(0)
+    qp = SpeedQp(max_rows=8)
+    kinds = {"active": 0, "inactive": 0, "infeasible": 0}
+    for _ in range(1000):
+        n = int(rng.integers(1, 9))
+        a = rng.normal(size=n)
+        # Rows through a random feasible point, sometimes pushed to infeasibility.
+        c = a * rng.uniform(0.0, 25.0) - rng.exponential(4.0, size=n)
+        if rng.random() < 0.15:
+            c += rng.exponential(30.0, size=n)
+        h, g = rng.uniform(0.5, 4.0), -rng.uniform(0.0, 80.0)
+        res = qp.solve(h, g, a, c, 0.0, 25.0)
+        ref = solve_closed_form(h, g, a, c, 0.0, 25.0)
+        assert res.feasible == ref.feasible
+        if not ref.feasible:
+            kinds["infeasible"] += 1
+            continue
+        assert abs(res.x - ref.x) <= 1e-6
+        assert np.all(res.margin >= -1e-6 * (1 + np.abs(c)))
+        np.testing.assert_array_equal(res.active(), ref.active())
+        kinds["active" if ref.active().size else "inactive"] += 1
+    assert min(kinds.values()) >= 50, kinds
+
+
+def test_more_rows_than_room_rebuilds():
+    qp = SpeedQp(max_rows=2)
+    a, c = np.ones(5), np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    res = qp.solve(2.0, 0.0, a, c, 0.0, 25.0)
+    assert res.feasible and res.x == pytest.approx(5.0) and qp.max_rows >= 5
+
+
+@pytest.mark.parametrize("solver", ["daqp", "qpoases"])
+def test_infeasible_problem_is_reported(solver):
+    # s ≥ 20 and s ≤ 10 at once.
+    a, c = np.array([1.0, -1.0]), np.array([20.0, -10.0])
+    lo, hi = feasible_interval(a, c, 0.0, 25.0)
+    assert lo > hi and not solve_closed_form(2.0, -40.0, a, c, 0.0, 25.0).feasible
+    qp = SpeedQp(solver=solver)
+    assert not qp.solve(2.0, -40.0, a, c, 0.0, 25.0).feasible
+    # ... and the next, feasible tick is solved again.
+    assert qp.solve(2.0, -40.0, a[:1], c[:1], 0.0, 25.0).x == pytest.approx(20.0)
+
+
+def test_cbf_qp_infeasible_means_stop_and_flag():
+    # Oncoming car 5.5 m ahead at 20 m/s: even standing still violates ḣ + αH ≥ 0.
+    obs = make_obs(others={"car1": ((5.5, 0.0), (-20.0, 0.0))})
+    assert constraint_at(obs, 0.0, "car1") < 0
+    d = control.create("cbf_qp").act(obs)
+    assert d.infeasible and d.speed == 0.0 and d.info["infeasible"] is True
+
+
+def test_cbf_qp_merge_respects_the_barrier():
+    obs = make_obs(position=(-15.0, 0.0), others={"car1": ramp(14.0)})
+    assert constraint_at(obs, 20.0, "car1") < 0  # the nominal speed would be unsafe
+    d = control.create("cbf_qp").act(obs)
+    assert not d.infeasible
+    assert constraint_at(obs, d.speed, "car1") >= -1e-6
+    assert d.speed < 20.0 and d.info["active"] == "car1" and d.info["n_active"] == 1
+    assert d.info["nominal_speed"] == 20.0 and d.info["solve_time_us"] > 0
+
+
+def test_cbf_qp_head_on_respects_the_barrier():
+    # A car 15 m ahead coming towards us; a far car behind stays inactive.
+    obs = make_obs(others={"car1": ((15.0, 0.5), (-15.0, 0.0)), "car2": ((-40.0, 0.0), (5.0, 0))})
+    assert constraint_at(obs, 20.0, "car1") < 0
+    d = control.create("cbf_qp").act(obs)
+    for k in ("car1", "car2"):
+        assert constraint_at(obs, d.speed, k) >= -1e-6
+    assert d.speed < 20.0 and d.info["active"] == "car1"
+
+
+def several_neighbours() -> Observation:
+    return make_obs(
+        position=(-15.0, 0.0),
+        others={
+            "car1": ramp(14.0),
+            "car2": ((10.0, 3.0), (-10.0, 0.0)),
+            "car3": ((-30.0, 0.0), (18.0, 0.0)),
+        },
+    )
+
+
+def test_impact_aware_without_c2_is_the_cbf_qp():
+    obs = several_neighbours()
+    base = control.create("cbf_qp").act(obs)
+    ia = control.create("impact_aware", {"c2": 0.0}).act(obs)
+    assert ia.speed == pytest.approx(base.speed, abs=1e-9)
+    assert ia.info["active"] == base.info["active"] and ia.infeasible == base.infeasible
+
+
+def test_solver_choice_does_not_change_the_answer():
+    obs = several_neighbours()
+    speeds = [control.create("cbf_qp", {"solver": s}).act(obs).speed for s in ("daqp", "qpoases")]
+    assert speeds[0] == pytest.approx(speeds[1], abs=1e-9)
+
+
+def test_impact_aware_yields_to_a_target_predicted_to_violate():
+    obs = make_obs(position=(-40.0, 0.0), others={"tgt": ramp(38.0)})
+    plain = control.create("impact_aware", {"c2": 0.0}).act(obs)
+    aware = control.create("impact_aware").act(obs)
+    assert aware.info["m"]["tgt"] < 0  # the target would have to react at t_f
+    assert rate_at(obs, aware.speed, "tgt") > rate_at(obs, plain.speed, "tgt") + 1e-3
+    assert constraint_at(obs, aware.speed, "tgt") >= -1e-6  # still safe itself
+
+
+def test_impact_aware_uses_learned_alpha_only_with_samples():
+    ctrl = control.create("impact_aware", {"prior_alpha": [0.5, 0.0]})
+    obs = make_obs(
+        others={"a": ((20, 0), (0, 0)), "b": ((0, 20), (0, 0))},
+        learned={
+            "a": LearnedAlpha(np.array([3.0, 0.1]), samples=4),
+            "b": LearnedAlpha(np.array([3.0, 0.1]), samples=0),
+        },
+    )
+    np.testing.assert_array_equal(ctrl.target_alpha(obs, "a"), [3.0, 0.1])
+    np.testing.assert_array_equal(ctrl.target_alpha(obs, "b"), [0.5, 0.0])
+
+
+def test_impact_aware_acts_on_predicted_target_infeasibility():
+    # Ego fast behind a slow target that is closing on a stopped car: at t_f the
+    # target can neither speed up (car ahead) nor stay slow (ego behind).
+    obs = make_obs(others={"tgt": ((20.0, 0.0), (5.0, 0.0)), "stop": ((36.0, 0.0), (0.0, 0.0))})
+    aware = control.create("impact_aware").act(obs)
+    assert (
+        aware.info["predicted_infeasible"] and "tgt" in aware.info["predicted_infeasible_targets"]
+    )
+    plain = control.create("impact_aware", {"c2": 0.0}).act(obs)
+    assert aware.speed < plain.speed  # backs off to give the target room
+
+
+@pytest.mark.parametrize(
+    ("name", "bad"), [("cbf_qp", "alhpa"), ("impact_aware", "c3"), ("idm", "headway")]
+)
+def test_unknown_parameter_is_named(name, bad):
+    with pytest.raises(control.ControllerError, match=bad):
+        control.create(name, {bad: 1.0})
+
+
+def test_alpha_longer_than_basis_is_an_error():
+    with pytest.raises(control.ControllerError, match="alpha"):
+        control.create("cbf_qp").act(make_obs(alpha=[1.0, 0.1, 0.01]))
+
+
+def test_idm_brakes_behind_a_slower_leader():
+    obs = make_obs(others={"lead": ((15.0, 0.5), (10.0, 0.0))})
+    d = control.create("idm").act(obs)
+    assert d.speed < obs.me.speed and d.info["accel"] < 0
+
+
+def test_idm_cruises_when_free():
+    # Cars behind, beside and far off the cone are not leaders.
+    others = {"behind": ((-10.0, 0.0), (25.0, 0)), "side": ((5.0, 10.0), (0.0, 0.0))}
+    idm = control.create("idm")
+    at_v0 = idm.act(make_obs(others=others))
+    assert at_v0.speed == pytest.approx(20.0) and at_v0.info["leader_gap"] is None
+    slow = idm.act(make_obs(speed=10.0, others=others))
+    assert slow.speed > 10.0
