@@ -200,50 +200,56 @@ def _cholesky(m: NDArray) -> tuple[NDArray, NDArray]:
     return chol, ok
 
 
+def _store(core: _BatchedUkf | _BatchedKf, idx: NDArray, accept: NDArray, x: NDArray,
+           p: NDArray) -> None:  # fmt: skip
+    """Write the posteriors of the accepted rows (gated rows keep their prior)."""
+    if not accept.all():
+        idx, x, p = idx[accept], x[accept], p[accept]
+    core.x[idx], core.p[idx] = x, p
+
+
 class _BatchedUkf:
+    """The filterpy UKF's equations on stacked arrays.
+
+    Predict: sigma points x ± columns of chol((λ+n)P), f, circular mean, + Q.
+    Update: h(s) = s[:4] is linear and the points are symmetric about x, so the
+    unscented update is exactly the Kalman one, ẑ = h(x), S = P_zz + R, P_xz = P[:, :4]
+    (to rounding, while the heading spread of the points stays below π/2); that closed
+    form saves redrawing the points.  ``test_backends_agree`` checks it against filterpy.
+    """
+
     def __init__(self, model: _Ctrv, n: int) -> None:
         pts = MerweScaledSigmaPoints(**_UKF_POINTS)
         self.model, self.wm, self.wc = model, pts.Wm, pts.Wc
         self.scale = pts.alpha**2 * (pts.n + pts.kappa)  # λ + n
         self.x, self.p = np.zeros((n, 5)), np.zeros((n, 5, 5))
-        self.sigmas = np.zeros((n, 11, 5))
-
-    def _sigmas(self, x: NDArray, p: NDArray) -> tuple[NDArray, NDArray]:
-        # filterpy's points are x ± rows of the upper factor of (λ+n)P = columns of L.
-        chol, ok = _cholesky(self.scale * p)
-        u = chol.transpose(0, 2, 1)
-        x = (x if ok.all() else np.where(ok[:, None], x, 0.0))[:, None, :]
-        return np.concatenate([x, x + u, x - u], axis=1), ok
 
     def initialise(self, idx: NDArray, x: NDArray, p: NDArray) -> None:
         self.x[idx], self.p[idx] = x, p
 
     def predict(self, idx: NDArray, dt: float) -> NDArray:
         x = self.x[idx]
-        sig, ok = self._sigmas(x, self.p[idx])
-        sf = ctrv_fx(sig, dt)
+        # filterpy's points are x ± rows of the upper factor of (λ+n)P = columns of L.
+        chol, ok = _cholesky(self.scale * self.p[idx])
+        u = chol.transpose(0, 2, 1)
+        xc = (x if ok.all() else np.where(ok[:, None], x, 0.0))[:, None, :]
+        sf = ctrv_fx(np.concatenate([xc, xc + u, xc - u], axis=1), dt)
         xm = mean_angles(sf, self.wm)
         r = residual(sf, xm[:, None, :])
         q = ctrv_process_noise(x[:, 3], dt, self.model.params)
-        pm = (r.transpose(0, 2, 1) * self.wc) @ r + q
-        self.sigmas[idx], ok2 = self._sigmas(xm, pm)  # filterpy redraws points from the prior
-        self.x[idx], self.p[idx] = xm, pm
-        return ~(ok & ok2)
+        self.x[idx], self.p[idx] = xm, (r.transpose(0, 2, 1) * self.wc) @ r + q
+        return ~ok
 
     def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
-        sig, x, p = self.sigmas[idx], self.x[idx], self.p[idx]
-        zp = mean_angles(sig[..., :4], self.wm)
-        rz = residual(sig[..., :4], zp[:, None, :])
-        s = (rz.transpose(0, 2, 1) * self.wc) @ rz + r
+        x, p = self.x[idx], self.p[idx]
+        s = p[:, :4, :4] + r
         si = np.linalg.inv(s)
-        rx = residual(sig, x[:, None, :])
-        k = (rx.transpose(0, 2, 1) * self.wc) @ rz @ si
-        y = residual(z, zp)
+        y = residual(z, x[:, :4])
         accept = np.einsum("mi,mij,mj->m", y, si, y) <= GATE
-        a = idx[accept]
-        k, y, s = k[accept], y[accept], s[accept]
-        self.x[a] = state_add(x[accept], (k @ y[..., None])[..., 0])
-        self.p[a] = p[accept] - k @ s @ k.transpose(0, 2, 1)
+        k = p[:, :, :4] @ si
+        x = state_add(x, (k @ y[..., None])[..., 0])
+        p = p - k @ s @ k.transpose(0, 2, 1)
+        _store(self, idx, accept, x, p)
         return accept
 
 
@@ -301,11 +307,9 @@ class _BatchedKf:
         si = np.linalg.inv(p + r)
         k = p @ si
         accept = np.einsum("mi,mij,mj->m", y, si, y) <= GATE
-        a = idx[accept]
-        k, x, p, y, r = k[accept], x[accept], p[accept], y[accept], r[accept]
         ikh = np.eye(4) - k  # Joseph form, as filterpy's KalmanFilter
-        self.x[a] = x + (k @ y[..., None])[..., 0]
-        self.p[a] = ikh @ p @ ikh.transpose(0, 2, 1) + k @ r @ k.transpose(0, 2, 1)
+        p = ikh @ p @ ikh.transpose(0, 2, 1) + k @ r @ k.transpose(0, 2, 1)
+        _store(self, idx, accept, x + (k @ y[..., None])[..., 0], p)
         return accept
 
 
@@ -383,6 +387,8 @@ class TrackerBank:
         self._history: deque | None = deque(maxlen=history) if history > 0 else None
 
     def _start(self, idx: NDArray, z: NDArray, r: NDArray, t: float) -> None:
+        if idx.size == 0:
+            return
         x0, p0 = self.model.initial(z, r)
         self.core.initialise(idx, x0, p0)
         self.live[idx], self.last[idx], self.gated_run[idx] = True, t, 0

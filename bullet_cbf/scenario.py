@@ -63,7 +63,7 @@ class TrackSpec(_Model):
 
 
 class PhysicsSpec(_Model):
-    rate: Annotated[float, Field(ge=30, le=1000)] = 120.0
+    rate: Annotated[float, Field(ge=30, le=1000)] = 60.0
     """Physics rate [Hz]."""
     control_rate: Annotated[float, Field(gt=0, le=100)] = 20.0
     """Control rate [Hz]; must divide the physics rate."""

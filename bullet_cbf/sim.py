@@ -17,6 +17,7 @@ One control tick (``step``):
 from __future__ import annotations
 
 import math
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -158,6 +159,10 @@ class Simulation:
         self.estimates: dict[str, dict[str, Estimate]] = {i: {} for i in self.ids}
         self.t = 0.0
         self.ticks = 0
+        self.timing = dict.fromkeys(
+            ("sensing", "control", "lowlevel", "physics", "bookkeeping"), 0.0
+        )
+        """Wall time per phase of the tick [s] (for ``bullet-cbf bench``; never logged)."""
         self.collisions: list[dict[str, Any]] = []
         self._touching: set[tuple[str, str]] = set()
         self.min_distance = math.inf
@@ -258,11 +263,15 @@ class Simulation:
     def step(self) -> Tick:
         """Advance one control tick and return its record."""
         assert self.world is not None, "simulation is closed"
+        clock = time.perf_counter
+        t0 = clock()
         truth = self._truth_array()
         meas = self.sensor.measure(self.t, truth)
         self.estimates = self.trackers.update(self.t, meas)
+        t1 = clock()
         for a in self.agents.values():
             self._decide(a, self._observation(a))
+        t2 = clock()
         noise = self.noise.motion_perturbation(self.motion_rng, len(self.ids))
         for k, a in enumerate(self.agents.values()):
             st = a.state
@@ -273,7 +282,9 @@ class Simulation:
             omega, torque, braking = a.low.wheel_command(st, cmd, grade, a.emergency)
             a.car.command(left, right, omega, torque, braking)
         near = self._near_pairs()
+        t3 = clock()
         contacts = self.world.step(near)
+        t4 = clock()
         self.t = round((self.ticks + 1) * self.dt, 9)
         self.ticks += 1
         self._read_states()
@@ -282,6 +293,12 @@ class Simulation:
         rows = [self._row(a) for a in self.agents.values()]
         done = self.t >= self.duration - 1e-9
         tick = Tick(self.t, rows, new, done)
+        timing = self.timing
+        timing["sensing"] += t1 - t0
+        timing["control"] += t2 - t1
+        timing["lowlevel"] += t3 - t2
+        timing["physics"] += t4 - t3
+        timing["bookkeeping"] += clock() - t4
         for hook in self.hooks:
             hook(self, tick)
         return tick
@@ -323,7 +340,7 @@ class Simulation:
                 a.completed = self.t
             if a.completed is None and a.state.speed > DEADLOCK_SPEED:
                 moving = True
-            if not a.off_road and self.scenario.track.off_road(a.state.x, a.state.y, a.route, a.s):
+            if not a.off_road and self.scenario.track.off_road(a.state.x, a.state.y, a.lateral):
                 a.off_road = True
                 self.events.append({"t": self.t, "event": "off_road", "vehicle": a.id})
         if moving or all(a.completed is not None for a in self.agents.values()):

@@ -123,9 +123,12 @@ class Track:
             float(pts[:, 1].max()),
         )
 
-    def off_road(self, x: float, y: float, route: Route, s_hint: float) -> bool:
-        """True when (x, y) is outside every paved strip (checks the car's own lane first)."""
-        _, lateral = route.path.locate((x, y), s_hint)
+    def off_road(self, x: float, y: float, lateral: float) -> bool:
+        """True when (x, y) is outside every paved strip.
+
+        ``lateral`` is the offset from the car's own route [m]; within half the
+        narrowest lane the answer is known without searching the other strips.
+        """
         if abs(lateral) <= min(st.width for st in self.strips) / 2:
             return False
         pt = np.array([[x, y]])
