@@ -7,6 +7,7 @@ naming the file and the field and exit with status 2; nothing half-written is le
 from __future__ import annotations
 
 import argparse
+import math
 import shutil
 import sys
 import tempfile
@@ -52,8 +53,10 @@ def run_trial(
             control.resolve(spec)
         except control.ControllerError as exc:
             raise UserError(f"--controller {vid}={spec}: {exc}") from None
-    if duration is not None and duration <= 0:
-        raise UserError("--duration: must be > 0")
+    if duration is not None and not 0 < duration < math.inf:
+        raise UserError("--duration: must be a positive number of seconds")
+    if seed is not None and seed < 0:
+        raise UserError("--seed: must be >= 0")
     seed = sc.spec.seed if seed is None else seed
     out = out or Path("runs") / f"{sc.spec.name}-seed{seed}"
     try:

@@ -133,7 +133,7 @@ def resolve(spec: str) -> type[Controller]:
     else:
         try:
             module = importlib.import_module(target)
-        except ImportError as exc:
+        except Exception as exc:
             raise ControllerError(f"cannot import controller module '{target}': {exc}") from exc
     try:
         cls = getattr(module, cls_name)
@@ -155,5 +155,5 @@ def create(spec: str, params: dict[str, Any] | None = None) -> Controller:
         return cls(**(params or {}))
     except ControllerError:
         raise
-    except TypeError as exc:
-        raise ControllerError(f"controller '{spec}': {exc}") from exc
+    except Exception as exc:
+        raise ControllerError(f"controller '{spec}': {type(exc).__name__}: {exc}") from exc

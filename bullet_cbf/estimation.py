@@ -61,26 +61,28 @@ _UKF_POINTS = dict(n=5, alpha=1.0, beta=2.0, kappa=0.0)
 
 def ctrv_fx(s: NDArray, dt: float) -> NDArray:
     """CTRV transition over dt [s]: chord of the arc, written with sinc so ω = 0 is exact."""
-    v, psi, w = s[..., 2], s[..., 3], s[..., 4]
-    half = 0.5 * w * dt
-    step = v * dt * np.sinc(half / np.pi)  # chord length 2 (v/ω) sin(ω dt / 2)
+    half = s[..., 4] * (0.5 * dt)
+    mid = s[..., 3] + half  # heading at mid-step: the direction of the chord
+    step = (s[..., 2] * dt) * np.sinc(half * (1.0 / np.pi))  # chord 2 (v/ω) sin(ω dt/2)
     out = s.copy()
-    out[..., 0] += step * np.cos(psi + half)
-    out[..., 1] += step * np.sin(psi + half)
-    out[..., 3] += w * dt
+    out[..., 0] += step * np.cos(mid)
+    out[..., 1] += step * np.sin(mid)
+    out[..., 3] = mid + half
     return out
 
 
 def ctrv_process_noise(psi: NDArray, dt: float, params: NoiseParams) -> NDArray:
-    """Q = G diag(σ_a², σ_ω̇²) Gᵀ for piecewise-constant accelerations, shape (m, 5, 5)."""
-    g = np.zeros((psi.shape[0], 5, 2))
-    g[:, 0, 0] = 0.5 * dt**2 * np.cos(psi)
-    g[:, 1, 0] = 0.5 * dt**2 * np.sin(psi)
-    g[:, 2, 0] = dt
-    g[:, 3, 1] = 0.5 * dt**2
-    g[:, 4, 1] = dt
-    var = np.array([params.accel_std**2, params.yaw_accel_std**2])
-    return (g * var) @ g.transpose(0, 2, 1)
+    """Q = G diag(σ_a², σ_ω̇²) Gᵀ for piecewise-constant accelerations over dt, (m, 5, 5).
+
+    G = [[½dt² cos ψ, ½dt² sin ψ, dt, 0, 0], [0, 0, 0, ½dt², dt]]ᵀ: the longitudinal
+    acceleration drives x, y along the heading of the prior and v; the yaw one ψ and ω.
+    """
+    h = 0.5 * dt * dt
+    g = np.stack([h * np.cos(psi), h * np.sin(psi), np.full_like(psi, dt)], axis=1)
+    q = np.zeros((len(psi), 5, 5))
+    q[:, :3, :3] = params.accel_std**2 * (g[:, :, None] * g[:, None, :])
+    q[:, 3:, 3:] = params.yaw_accel_std**2 * np.array([[h * h, h * dt], [h * dt, dt * dt]])
+    return q
 
 
 def mean_angles(sigmas: NDArray, w: NDArray) -> NDArray:
@@ -123,9 +125,11 @@ class _Ctrv:
         self.r = np.diag(np.maximum(params.measurement_std, R_FLOOR_STD) ** 2)
 
     def prepare(self, z: NDArray) -> tuple[NDArray, NDArray]:
-        return z, np.broadcast_to(self.r, (len(z), 4, 4))
+        """z in the filter's measurement space and R: here z itself and one (4, 4) R."""
+        return z, self.r
 
     def initial(self, z: NDArray, r: NDArray) -> tuple[NDArray, NDArray]:
+        """A track from one measurement: ω = 0 ± INIT_YAW_RATE_STD, the rest from z, R."""
         x = np.concatenate([z, np.zeros((len(z), 1))], axis=1)
         p = np.zeros((len(z), 5, 5))
         p[:, :4, :4] = r
@@ -182,22 +186,24 @@ class _Cv:
 
 def _cholesky(m: NDArray) -> tuple[NDArray, NDArray]:
     """Lower Cholesky factors of a stack and which ones exist (finite, positive definite)."""
-    ok = np.isfinite(m).all(axis=(1, 2))
-    if ok.all():
+    if np.isfinite(m).all():
         try:
-            return np.linalg.cholesky(m), ok
+            return np.linalg.cholesky(m), np.ones(len(m), dtype=bool)
         except np.linalg.LinAlgError:
-            pass
+            pass  # rare: find the culprits one by one
+    ok = np.isfinite(m).all(axis=(1, 2))
     chol = np.zeros_like(m)
-    try:
-        chol[ok] = np.linalg.cholesky(m[ok])
-    except np.linalg.LinAlgError:  # rare: find the culprits one by one
-        for k in np.flatnonzero(ok):
-            try:
-                chol[k] = np.linalg.cholesky(m[k])
-            except np.linalg.LinAlgError:
-                ok[k] = False
+    for k in np.flatnonzero(ok):
+        try:
+            chol[k] = np.linalg.cholesky(m[k])
+        except np.linalg.LinAlgError:
+            ok[k] = False
     return chol, ok
+
+
+def _rows(r: NDArray, sel: NDArray) -> NDArray:
+    """Rows sel of a per-row R stack; a single (4, 4) R serves every row."""
+    return r if r.ndim == 2 else r[sel]
 
 
 def _store(core: _BatchedUkf | _BatchedKf, idx: NDArray, accept: NDArray, x: NDArray,
@@ -216,6 +222,7 @@ class _BatchedUkf:
     unscented update is exactly the Kalman one, ẑ = h(x), S = P_zz + R, P_xz = P[:, :4]
     (to rounding, while the heading spread of the points stays below π/2); that closed
     form saves redrawing the points.  ``test_backends_agree`` checks it against filterpy.
+    The cost is numpy's per-call overhead, so the code keeps the number of calls low.
     """
 
     def __init__(self, model: _Ctrv, n: int) -> None:
@@ -231,9 +238,12 @@ class _BatchedUkf:
         x = self.x[idx]
         # filterpy's points are x ± rows of the upper factor of (λ+n)P = columns of L.
         chol, ok = _cholesky(self.scale * self.p[idx])
-        u = chol.transpose(0, 2, 1)
         xc = (x if ok.all() else np.where(ok[:, None], x, 0.0))[:, None, :]
-        sf = ctrv_fx(np.concatenate([xc, xc + u, xc - u], axis=1), dt)
+        sig = np.empty((len(x), 11, 5))
+        sig[:, :1] = xc
+        np.add(xc, chol.transpose(0, 2, 1), out=sig[:, 1:6])
+        np.subtract(xc, chol.transpose(0, 2, 1), out=sig[:, 6:])
+        sf = ctrv_fx(sig, dt)
         xm = mean_angles(sf, self.wm)
         r = residual(sf, xm[:, None, :])
         q = ctrv_process_noise(x[:, 3], dt, self.model.params)
@@ -241,14 +251,22 @@ class _BatchedUkf:
         return ~ok
 
     def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
+        # R is diagonal, so the joint update equals four scalar updates in sequence (no
+        # matrix inverse), and Σ νⱼ²/sⱼ of the sequential innovations is exactly the joint
+        # Mahalanobis² yᵀS⁻¹y used by the gate.
         x, p = self.x[idx], self.p[idx]
-        s = p[:, :4, :4] + r
-        si = np.linalg.inv(s)
-        y = residual(z, x[:, :4])
-        accept = np.einsum("mi,mij,mj->m", y, si, y) <= GATE
-        k = p[:, :, :4] @ si
-        x = state_add(x, (k @ y[..., None])[..., 0])
-        p = p - k @ s @ k.transpose(0, 2, 1)
+        d2 = np.zeros(len(x))
+        for j in range(4):
+            nu = z[:, j] - x[:, j]
+            if j == 3:
+                nu = wrap_angle(nu)
+            s = p[:, j, j] + r[j, j]
+            k = p[:, :, j] / s[:, None]
+            x = x + k * nu[:, None]
+            p = p - (k[:, :, None] * k[:, None, :]) * s[:, None, None]
+            d2 += nu * nu / s
+        x[:, 3] = wrap_angle(x[:, 3])
+        accept = d2 <= GATE
         _store(self, idx, accept, x, p)
         return accept
 
@@ -279,7 +297,7 @@ class _FilterpyUkf:
         accept = np.zeros(len(idx), dtype=bool)
         for i, k in enumerate(idx):
             f = self.filters[k]
-            f.update(z[i], R=np.array(r[i]))
+            f.update(z[i], R=np.array(r if r.ndim == 2 else r[i]))
             accept[i] = f.y @ f.SI @ f.y <= GATE
             if not accept[i]:  # undo: the gate needs the innovation first
                 f.x, f.P = f.x_prior.copy(), f.P_prior.copy()
@@ -387,6 +405,7 @@ class TrackerBank:
         self._history: deque | None = deque(maxlen=history) if history > 0 else None
 
     def _start(self, idx: NDArray, z: NDArray, r: NDArray, t: float) -> None:
+        """(Re-)initialise tracks idx from measurements z (model space) with noise r."""
         if idx.size == 0:
             return
         x0, p0 = self.model.initial(z, r)
@@ -409,34 +428,44 @@ class TrackerBank:
         self._t = t
 
         sensed = status == OK
-        finite = np.isfinite(z).all(axis=1)
-        self.stats["nan_skipped"] += int(np.count_nonzero(sensed & ~finite))
+        good = sensed & np.isfinite(z).all(axis=1)
+        self.stats["nan_skipped"] += int(np.count_nonzero(sensed) - np.count_nonzero(good))
         self.stats["dropouts"] += int(np.count_nonzero(status == DROPPED))
-        good = np.flatnonzero(sensed & finite)
+        good = np.flatnonzero(good)
         zm, r = self.model.prepare(z[good])
         old = self.live[good]
-        self._start(good[~old], zm[~old], r[~old], t)
+        if not old.all():
+            self._start(good[~old], zm[~old], _rows(r, ~old), t)
         if old.any():
-            idx, zo, ro = good[old], zm[old], r[old]
-            accept = self.core.update(idx, zo, ro)
-            self.last[idx[accept]], self.gated_run[idx[accept]] = t, 0
-            self.gated_run[idx[~accept]] += 1
-            self.stats["gated"] += int(np.count_nonzero(~accept))
-            again = self.gated_run[idx] >= self.params.max_gated
-            self._start(idx[again], zo[again], ro[again], t)
-            self.stats["resets"] += int(np.count_nonzero(again))
+            if not old.all():
+                good, zm, r = good[old], zm[old], _rows(r, old)
+            self._correct(t, good, zm, r)
 
         x, p = self.core.x, self.core.p
         diag = np.diagonal(p, axis1=1, axis2=2)
         sane = np.isfinite(x).all(1) & np.isfinite(p).all((1, 2)) & (diag > 0).all(1)
         broken = self.live & ~sane
+        stale = self.live & sane & (self.last < t - self.params.track_timeout)
         self.stats["resets"] += int(np.count_nonzero(broken))
-        stale = self.live & sane & (t - self.last > self.params.track_timeout)
         self.stats["timeouts"] += int(np.count_nonzero(stale))
         self.live &= ~(broken | stale)
         if self._history is not None:
             self._history.append((t, self.live.copy(), self.epoch.copy(), x.copy(), p.copy()))
         return self._estimates()
+
+    def _correct(self, t: float, idx: NDArray, z: NDArray, r: NDArray) -> None:
+        """Update live tracks idx; count gated measurements, re-initialise after a run."""
+        accept = self.core.update(idx, z, r)
+        if accept.all():  # the usual case
+            self.last[idx], self.gated_run[idx] = t, 0
+            return
+        ok, rejected = idx[accept], np.flatnonzero(~accept)
+        self.last[ok], self.gated_run[ok] = t, 0
+        self.gated_run[idx[rejected]] += 1
+        self.stats["gated"] += rejected.size
+        again = rejected[self.gated_run[idx[rejected]] >= self.params.max_gated]
+        self._start(idx[again], z[again], _rows(r, again), t)
+        self.stats["resets"] += again.size
 
     def _estimates(self) -> dict[str, dict[str, Estimate]]:
         out: dict[str, dict[str, Estimate]] = {o: {} for o in self.observers}
@@ -444,20 +473,24 @@ class TrackerBank:
         pos, vel, cov = self.model.report(self.core.x[idx], self.core.p[idx])
         for a in (pos, vel, cov):
             a.flags.writeable = False  # estimates are shared views: keep them immutable
+        names = self._names
         for pair, pk, vk, ck in zip(idx.tolist(), pos, vel, cov, strict=True):
-            name = self._names[pair]
-            out[name[0]][name[1]] = Estimate(name[1], pk, vk, ck)
+            observer, target = names[pair]
+            out[observer][target] = Estimate(target, pk, vk, ck)
         return out
 
     def smoothed(self, observer: str, target: str) -> SmoothedTrack | None:
-        """RTS-smoothed recent history of one track (its latest unbroken segment)."""
+        """RTS-smoothed kept history of one track: its latest unbroken segment (no reset,
+        no drop), or None if that has fewer than two ticks."""
         if self._history is None:
             raise ValueError("TrackerBank(history=0) keeps no history to smooth")
         k = self._pair[(observer, target)]
-        rows = []
+        rows: list = []
         for t, live, epoch, x, p in reversed(self._history):
             if not live[k] or (rows and epoch[k] != rows[-1][1]):
-                break
+                if rows:
+                    break
+                continue  # skip the ticks after the segment ended
             rows.append((t, epoch[k], x[k], p[k]))
         if len(rows) < 2:
             return None

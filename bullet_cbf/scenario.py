@@ -27,7 +27,7 @@ class ScenarioError(ValueError):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 PosFloat = Annotated[float, Field(gt=0)]
@@ -291,9 +291,17 @@ def _check_semantics(sc: Scenario, data: dict) -> None:
             )
         spec_name = sc.resolve(v, "controller")
         try:
-            control.resolve(spec_name)
+            cls = control.resolve(spec_name)
         except control.ControllerError as exc:
             raise ScenarioError(f"{where}.controller: {exc}") from None
+        params_model = getattr(cls, "Params", None)
+        if isinstance(params_model, type) and issubclass(params_model, BaseModel):
+            try:
+                params_model.model_validate(v.params)
+            except ValidationError as exc:
+                err = exc.errors()[0]
+                msg = "unknown parameter" if err["type"] == "extra_forbidden" else err["msg"]
+                raise ScenarioError(f"{where}.params.{_fmt_loc(err['loc'])}: {msg}") from None
         alpha = sc.resolve(v, "alpha")
         if len(alpha) < 1:
             raise ScenarioError(f"{where}.alpha: needs at least one component")
@@ -306,34 +314,55 @@ def _check_semantics(sc: Scenario, data: dict) -> None:
     _check_overlaps(sc)
 
 
+def _footprint(sc: Scenario, veh: VehicleSpec, s: float) -> np.ndarray:
+    """Corners (4, 2) of a car's rectangle, with a margin, at arc length s of its route."""
+    q = sc.track.route(veh.route).path.sample(s)
+    half_l, half_w = 4.5 / 2 + 0.25, 1.8 / 2 + 0.25  # car 4.5 × 1.8 m, 0.25 m margin
+    c, si = math.cos(q.heading), math.sin(q.heading)
+    u, n = np.array([c, si]), np.array([-si, c])
+    centre = np.array([q.x, q.y])
+    return np.array([centre + a * half_l * u + b * half_w * n for a, b in _CORNERS])
+
+
+_CORNERS = ((1, 1), (1, -1), (-1, -1), (-1, 1))
+
+
+def _rectangles_overlap(p: np.ndarray, q: np.ndarray) -> bool:
+    """Separating-axis test of two convex quadrilaterals."""
+    for poly in (p, q):
+        for i in range(4):
+            edge = poly[(i + 1) % 4] - poly[i]
+            axis = np.array([-edge[1], edge[0]])
+            a, b = p @ axis, q @ axis
+            if a.max() < b.min() or b.max() < a.min():
+                return False
+    return True
+
+
+def _start_range(sc: Scenario, veh: VehicleSpec) -> np.ndarray:
+    """Every start arc length a seed may draw for ``veh``, on a 0.25 m grid [m]."""
+    if veh.start.s is not None:
+        return np.array([veh.start.s])
+    d = veh.start.distance_to_merge
+    lo, hi = d if isinstance(d, tuple) else (d, d)
+    merge = sc.track.route(veh.route).merge_s
+    n = max(1, math.ceil((hi - lo) / 0.25) + 1)
+    return merge - np.linspace(lo, hi, n)
+
+
 def _check_overlaps(sc: Scenario) -> None:
-    """Two cars spawned overlapping (for every random start the seed may draw)."""
+    """Two cars whose rectangles (+0.25 m) can overlap at spawn, for any start a seed draws."""
     v = sc.spec.vehicles
-    # check the extremes of every random range and the scenario's own seed
-    candidates = [sc.starts(sc.spec.seed)]
-    for pick in (0, 1):
-        starts = {}
-        for veh in v:
-            d = veh.start.distance_to_merge
-            route = sc.track.route(veh.route)
-            if veh.start.s is not None:
-                starts[veh.id] = veh.start.s
-            else:
-                lo, hi = d if isinstance(d, tuple) else (d, d)
-                starts[veh.id] = route.merge_s - (lo, hi)[pick]
-        candidates.append(starts)
-    min_gap = 5.0  # car length 4.5 m + 0.5 m
-    for starts in candidates:
-        pos = {}
-        for veh in v:
-            q = sc.track.route(veh.route).path.sample(starts[veh.id])
-            pos[veh.id] = (q.x, q.y)
-        ids = [veh.id for veh in v]
-        for i, a in enumerate(ids):
-            for b in ids[i + 1 :]:
-                if math.dist(pos[a], pos[b]) < min_gap:
-                    ia, ib = ids.index(a), ids.index(b)
+    shapes = {veh.id: [_footprint(sc, veh, s) for s in _start_range(sc, veh)] for veh in v}
+    centres = {k: np.array([r.mean(axis=0) for r in rs]) for k, rs in shapes.items()}
+    for i, a in enumerate(v):
+        for j in range(i + 1, len(v)):
+            b = v[j]
+            ca, cb = centres[a.id], centres[b.id]
+            d = np.linalg.norm(ca[:, None, :] - cb[None, :, :], axis=2)
+            for ia, ib in zip(*np.nonzero(d < 5.5), strict=True):
+                if _rectangles_overlap(shapes[a.id][ia], shapes[b.id][ib]):
                     raise ScenarioError(
-                        f"{sc.source}: vehicles[{ib}].start: '{b}' overlaps '{a}' "
-                        f"(vehicles[{ia}]) at spawn ({math.dist(pos[a], pos[b]):.1f} m apart)"
+                        f"{sc.source}: vehicles[{j}].start: '{b.id}' overlaps '{a.id}' "
+                        f"(vehicles[{i}]) at spawn ({d[ia, ib]:.1f} m apart)"
                     )
