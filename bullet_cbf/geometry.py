@@ -96,9 +96,9 @@ class Path:
             [np.interp(self.s, s_raw, xy[:, 0]), np.interp(self.s, s_raw, xy[:, 1])]
         )
         self.z = np.interp(self.s, s_raw, z_raw)
-        d = np.gradient(self.xy, self.ds, axis=0)
+        d = np.gradient(self.xy, self.ds, axis=0, edge_order=2)
         self.heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-        self.curvature = np.gradient(self.heading, self.ds)
+        self.curvature = np.gradient(self.heading, self.ds, edge_order=2)
         self.grade = np.gradient(self.z, self.ds)
         # Python lists make the scalar look-ups of the per-tick hot path cheap.
         self._cols = [c.tolist() for c in (self.xy[:, 0], self.xy[:, 1], self.z, self.heading)]

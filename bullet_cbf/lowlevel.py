@@ -138,10 +138,10 @@ class LowLevel:
         self.integral = min(max(self.integral + prm.speed_ki * err * dt, -1.0), 1.0)
         v_wheel = max(self.v_ref + prm.speed_kp * err + self.integral, 0.0)
         omega = v_wheel / car.wheel_radius
-        load = G * (grade + car.rolling_friction / car.wheel_radius)
+        load = G * (grade + car.rolling_resistance)
         braking = v_wheel < st.speed - 0.05 and self.v_ref < st.speed
         if braking:
-            force = car.mass * max(prm.decel_max - load, 0.5) * 1.2
+            force = car.mass * max(prm.decel_max - load, 0.5)
             torque = min(force * car.wheel_radius / 4, car.brake_torque)
         else:
             force = car.mass * (prm.accel_max + max(load, 0.0)) * 1.2

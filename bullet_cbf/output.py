@@ -49,9 +49,23 @@ def trajectory_csv(ticks: list) -> str:
     return buf.getvalue()
 
 
+CAUSALITY_COLUMNS = ["t", "target", "neighbour", "h", "index", "causal", "truth_active"]
+"""Columns of ``causality.csv``: the ego's CMS index per tick and pair, its causal flag,
+and the ground truth (the target's QP had that constraint active)."""
+
+
+def causality_csv(records: list[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CAUSALITY_COLUMNS)
+    for r in records:
+        w.writerow([_fmt(r.get(c)) for c in CAUSALITY_COLUMNS])
+    return buf.getvalue()
+
+
 def _round(obj: Any) -> Any:
     if isinstance(obj, float):
-        return round(obj, 6)
+        return round(obj, 6) if math.isfinite(obj) else None
     if isinstance(obj, dict):
         return {k: _round(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):

@@ -18,8 +18,9 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from bullet_cbf.online import LearningSpec
 from bullet_cbf.paths import SCENARIOS_DIR
-from bullet_cbf.track import TRACKS, Track
+from bullet_cbf.track import ROUTE_END_MARGIN, TRACKS, Track
 
 
 class ScenarioError(ValueError):
@@ -140,6 +141,8 @@ class ScenarioSpec(_Model):
     defaults: Defaults = Defaults()
     noise: dict[str, Any] = Field(default_factory=dict)
     """Sensing and motion noise (see bullet_cbf.sensing.NoiseParams)."""
+    learning: LearningSpec = LearningSpec()
+    """The ego's online causality and α learning (see bullet_cbf.online)."""
     vehicles: list[VehicleSpec] = Field(min_length=1)
 
 
@@ -284,10 +287,11 @@ def _check_semantics(sc: Scenario, data: dict) -> None:
                     f"{where}.start.distance_to_merge: {far} m is beyond the start of route "
                     f"'{v.route}' (at most {route.merge_s - 5.0:.1f} m)"
                 )
-        elif v.start.s > route.length - 10.0:
+        elif v.start.s > route.length - ROUTE_END_MARGIN - 5.0:
             raise ScenarioError(
                 f"{where}.start.s: {v.start.s} m is beyond the end of route '{v.route}' "
-                f"({route.length:.1f} m long)"
+                f"({route.length:.1f} m long; starts must leave "
+                f"{ROUTE_END_MARGIN + 5.0:.0f} m)"
             )
         spec_name = sc.resolve(v, "controller")
         try:
@@ -305,6 +309,13 @@ def _check_semantics(sc: Scenario, data: dict) -> None:
         alpha = sc.resolve(v, "alpha")
         if len(alpha) < 1:
             raise ScenarioError(f"{where}.alpha: needs at least one component")
+    for key in ("target", "observer"):
+        vid = getattr(spec.learning, key)
+        if vid is not None and vid not in seen:
+            raise ScenarioError(f"{src}: learning.{key}: no vehicle '{vid}'")
+    obs = spec.learning.observer or spec.vehicles[0].id
+    if spec.learning.target is not None and spec.learning.target == obs:
+        raise ScenarioError(f"{src}: learning.target: the observer cannot learn about itself")
     try:
         sensing.NoiseParams.model_validate(spec.noise)
     except ValidationError as exc:

@@ -28,10 +28,11 @@ import numpy as np
 from bullet_cbf import control
 from bullet_cbf.estimation import TrackerBank
 from bullet_cbf.lowlevel import LowLevel, LowLevelParams
-from bullet_cbf.observation import Estimate, Observation, SelfState
+from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
+from bullet_cbf.online import OnlineLearning, alpha_mse
 from bullet_cbf.scenario import Scenario, ScenarioError, VehicleSpec
 from bullet_cbf.sensing import NoiseParams, Sensor
-from bullet_cbf.track import Route
+from bullet_cbf.track import ROUTE_END_MARGIN, Route
 from bullet_cbf.vehicle import Car, CarState
 from bullet_cbf.world import NEAR_DISTANCE, World
 
@@ -69,9 +70,10 @@ class Agent:
         return self.spec.id
 
     def goal_s(self) -> float:
+        end = self.route.length - ROUTE_END_MARGIN
         if self.route.merge_s is None:
-            return self.route.length - 10.0
-        return min(self.route.merge_s + self.spec.goal_after_merge, self.route.length - 10.0)
+            return end
+        return min(self.route.merge_s + self.spec.goal_after_merge, end)
 
 
 @dataclass
@@ -171,8 +173,23 @@ class Simulation:
         self.events: list[dict[str, Any]] = []
         self.stopped_since: float | None = None
         self.deadlock = False
-        self.learned: dict[str, Any] = {}
+        self.learned: dict[str, LearnedAlpha] = {}
         self.causality: dict[tuple[str, str], float] = {}
+        ls = spec.learning
+        self.observer = ls.observer or self.ids[0]
+        """The vehicle whose estimates are logged and who learns (the ego)."""
+        self.online: OnlineLearning | None = None
+        if ls.target is not None:
+            target = self.agents[ls.target]
+            self.online = OnlineLearning(
+                ls,
+                self.observer,
+                ls.target,
+                self.ids,
+                self.dt,
+                target.radius,
+                np.asarray(spec.defaults.alpha, dtype=float),
+            )
         self._read_states()
 
     def close(self) -> None:
@@ -225,8 +242,8 @@ class Simulation:
             alpha=a.alpha,
             safety_radius=a.radius,
             speed_range=(0.0, self.scenario.spec.defaults.speed_max),
-            learned=self.learned if a.id == self.ids[0] else {},
-            causality=self.causality if a.id == self.ids[0] else {},
+            learned=self.learned if a.id == self.observer else {},
+            causality=self.causality if a.id == self.observer else {},
         )
 
     def _decide(self, a: Agent, obs: Observation) -> None:
@@ -271,11 +288,22 @@ class Simulation:
         t1 = clock()
         for a in self.agents.values():
             self._decide(a, self._observation(a))
+        if self.online is not None:
+            me = self.agents[self.observer].state
+            active = self.agents[self.online.target].info.get("active", "")
+            self.learned, self.causality = self.online.update(
+                self.t,
+                np.array([me.x, me.y]),
+                self.estimates[self.observer],
+                set(filter(None, str(active).split(";"))),
+            )
         t2 = clock()
         noise = self.noise.motion_perturbation(self.motion_rng, len(self.ids))
         for k, a in enumerate(self.agents.values()):
             st = a.state
             cmd = a.cmd if a.emergency else max(a.cmd + noise[k], 0.0)
+            if a.s >= a.route.length - ROUTE_END_MARGIN:
+                cmd = 0.0  # end of the route: pull up and stay (a car never drives off it)
             a.steer = a.low.steering(st, a.s)
             left, right = a.low.ackermann(a.steer)
             grade = a.route.path.sample(a.s).grade
@@ -366,8 +394,7 @@ class Simulation:
             "infeasible": int(a.emergency),
             "off_road": int(a.off_road),
         }
-        ego = self.ids[0]
-        est = self.estimates.get(ego, {}).get(a.id)
+        est = self.estimates.get(self.observer, {}).get(a.id)
         if est is not None:
             row.update(
                 est_x=est.position[0],
@@ -432,5 +459,15 @@ class Simulation:
             "emergency_brakes": {a.id: a.emergency_brakes for a in self.agents.values()},
             "off_road": [e for e in self.events if e["event"] == "off_road"],
             "controller_errors": self.controller_errors,
-            "estimation": self.trackers.stats if hasattr(self.trackers, "stats") else {},
+            "estimation": dict(self.trackers.stats),
+            "learning": self._learning_summary(),
         }
+
+    def _learning_summary(self) -> dict[str, Any] | None:
+        if self.online is None:
+            return None
+        out = self.online.summary()
+        truth = self.agents[self.online.target].alpha
+        out["alpha_true"] = [float(x) for x in truth]
+        out["alpha_mse"] = alpha_mse(out["alpha_estimate"], truth)
+        return out

@@ -11,7 +11,8 @@ a convex-hull embankment were as bad (impulse spikes of 50× the wheel load).  S
 every flat road is the one infinite ground plane (z = 0, no seams at all), and a
 change of height is made of single boxes whose seams are only where the geometry
 really has a kink: a sag is one pitched box sunk into the plane (plane and box top
-intersect in a line; no edge is touched) and a crest is one box edge.  Lanes are
+intersect in a line; no edge is touched) and a crest is the convex edge of a deck
+that overhangs the next box by a few centimetres (see :class:`RampHighway`).  Lanes are
 drawn as visual-only slabs; leaving the paved strips is detected geometrically
 (:meth:`Track.off_road`).  The roundabout's central island is a raised cylinder
 with a :data:`CURB_HEIGHT` curb.
@@ -38,6 +39,8 @@ SLAB_MAX_LENGTH = 25.0
 """Longest visual lane slab on curves [m]."""
 COMPOUND_LIMIT = 16
 """pybullet keeps at most 16 children of a shape array (more are dropped silently)."""
+ROUTE_END_MARGIN = 25.0
+"""A car this close to the end of its route [m] brakes to a stop and stays there."""
 ROAD_FRICTION = 1.0
 """Friction coefficient of the road surface (pybullet multiplies it with the tyre's)."""
 
@@ -256,7 +259,7 @@ class Roundabout(Track):
         self,
         radius: float = 30.0,
         lane_width: float = 5.0,
-        arm_length: float = 110.0,
+        arm_length: float = 150.0,
         entry_angle: float = 35.0,
         exit_angle: float = 30.0,
         flare: float = 30.0,
@@ -374,8 +377,18 @@ class RampHighway(Track):
         self.strips.append(Strip(main, lane_width + 1.0))
         self.strips.append(Strip(plan, lane_width + 1.0))
         w = lane_width + 1.0
-        self.slopes.append(Slope((*deck_start, height), (*top, height), w, sink=height))
-        self.slopes.append(Slope((*top, height), (*bottom, 0.0), w))
+        # The crest.  A box edge lying ahead of a wheel at road level is an obstacle to
+        # Bullet's speculative contacts (within ~2·v·dt of it the wheel is pushed up and
+        # back): deck and descent edge to edge threw the car 0.27 m at 20 m/s.  So the
+        # descent box starts ``lip`` m past the crest, its start edge hidden 18 mm under
+        # the deck, which reaches ``lip + 0.1`` m past the crest: a wheel rolls off the
+        # deck's convex edge (moving away from it) and lands 2 cm lower on the descent's
+        # face, as a rigid car leaving a 3 % crest at 20 m/s would fly anyway.
+        lip = 0.6
+        self.slopes.append(
+            Slope((*deck_start, height), (*(top + (lip + 0.1) * e), height), w, sink=height)
+        )
+        self.slopes.append(Slope((*(top + lip * e), height - lip * grade), (*bottom, 0.0), w))
 
 
 TRACKS = {"roundabout": Roundabout, "ramp_merge": RampHighway}

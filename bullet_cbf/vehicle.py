@@ -37,8 +37,17 @@ class CarParams:
     """[m]"""
     tyre_friction: float = 0.95
     """Tyre–road friction coefficient μ [-] (the road's own coefficient is 1)."""
-    rolling_friction: float = 0.004
-    """Bullet rolling-friction length [m]: C_rr ≈ 0.004/0.32 ≈ 0.0125."""
+    rolling_resistance: float = 0.0125
+    """Rolling-resistance coefficient C_rr [-] (force = C_rr · m · g).
+
+    Applied to a coasting car as a constant retarding torque C_rr·m·g·r/4 on each
+    wheel (a velocity motor towards 0 with that force limit), not through Bullet's
+    rollingFriction, which acts about the world x and y axes separately (it slowed a
+    car 1.41× more at 45° than at 0°).  While the rear wheels are driven the rolling
+    loss is left to the speed servo and not applied as a separate drag: a front-axle
+    drag against the rear drive made the 30-iteration friction solver yaw the car on
+    diagonals (0.47 m drift over 150 m at 30°; it takes ≥ 100 iterations, half the
+    physics speed, to vanish), while symmetric or rear-only torques drift < 1 cm."""
     drive_torque: float = 1500.0
     """Peak drive torque per rear wheel [N·m]."""
     brake_torque: float = 2500.0
@@ -77,6 +86,9 @@ class Car:
         self.client = client
         self.params = params or CarParams()
         self.body = -1
+        prm = self.params
+        self.rolling_torque = prm.rolling_resistance * prm.mass * 9.81 * prm.wheel_radius / 4
+        """Rolling-resistance torque on each wheel of a coasting car [N·m]."""
         self.steer_joints: list[int] = []
         self.wheel_joints: list[int] = []
 
@@ -108,7 +120,7 @@ class Car:
                 self.body,
                 j,
                 lateralFriction=prm.tyre_friction,
-                rollingFriction=prm.rolling_friction,
+                rollingFriction=0.0,
                 spinningFriction=0.0,
                 physicsClientId=c,
             )
@@ -169,12 +181,17 @@ class Car:
             forces=[self.params.steer_force] * 2,
             physicsClientId=c,
         )
-        front = torque if brake else 0.0
+        if brake:  # all four wheels brake towards omega
+            targets, forces = [omega] * 4, [torque] * 4
+        elif torque > 0.0:  # rear drive, front wheels roll free
+            targets, forces = [0.0, 0.0, omega, omega], [0.0, 0.0, torque, torque]
+        else:  # coasting: rolling resistance on all four wheels (a motor towards 0)
+            targets, forces = [0.0] * 4, [self.rolling_torque] * 4
         p.setJointMotorControlArray(
             self.body,
             self.wheel_joints,
             p.VELOCITY_CONTROL,
-            targetVelocities=[omega] * 4,
-            forces=[front, front, torque, torque],
+            targetVelocities=targets,
+            forces=forces,
             physicsClientId=c,
         )

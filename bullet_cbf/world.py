@@ -89,6 +89,7 @@ class World:
         impulses: dict[tuple[str, str], float] = {}
         first: dict[tuple[str, str], float] = {}
         island = self.bodies.island
+        dt = self.physics_dt  # pybullet reports normal *forces* [N]; impulse = Σ F·dt
         for k in range(self.substeps):
             p.stepSimulation(physicsClientId=c)
             t = self.time + (k + 1) * self.physics_dt
@@ -96,14 +97,14 @@ class World:
                 pts = p.getContactPoints(self.cars[a].body, self.cars[b].body, physicsClientId=c)
                 if pts:
                     key = (a, b)
-                    impulses[key] = impulses.get(key, 0.0) + sum(pt[9] for pt in pts)
+                    impulses[key] = impulses.get(key, 0.0) + sum(pt[9] for pt in pts) * dt
                     first.setdefault(key, t)
             if island is not None:
                 for name, car in self.cars.items():
                     pts = p.getContactPoints(car.body, island, -1, -1, physicsClientId=c)
                     if pts:
                         key = (name, "island")
-                        impulses[key] = impulses.get(key, 0.0) + sum(pt[9] for pt in pts)
+                        impulses[key] = impulses.get(key, 0.0) + sum(pt[9] for pt in pts) * dt
                         first.setdefault(key, t)
         self.time += self.substeps * self.physics_dt
         return [Contact(first[k], k[0], k[1], impulses[k]) for k in sorted(impulses)]

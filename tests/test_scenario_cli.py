@@ -52,6 +52,10 @@ CONTROL_RATE = 20.0
 """control_rate of both shipped scenarios [Hz]."""
 
 
+RUN_FILES = ["causality.csv", "snapshot.png", "summary.json", "trajectory.csv"]
+"""What ``run`` writes for a scenario with a ``[learning]`` target (both shipped ones)."""
+
+
 # -- helpers ---------------------------------------------------------------------------
 def ramp_text() -> str:
     """The shipped ramp_merge.toml with s1 moved to 52–60 m before the merge (valid)."""
@@ -460,12 +464,8 @@ def test_same_seed_same_bytes_other_seed_other_trajectory(
 
 
 # -- 5. output contents ------------------------------------------------------------------
-def test_output_folder_holds_exactly_the_three_files(ramp_run: Path) -> None:
-    assert sorted(p.name for p in ramp_run.iterdir()) == [
-        "snapshot.png",
-        "summary.json",
-        "trajectory.csv",
-    ]
+def test_output_folder_holds_exactly_the_run_files(ramp_run: Path) -> None:
+    assert sorted(p.name for p in ramp_run.iterdir()) == RUN_FILES
     assert sorted(p.name for p in ramp_run.parent.iterdir()) == ["out", "ramp_merge.toml"]
 
 
@@ -539,11 +539,7 @@ def test_run_replaces_an_existing_output_folder(
     (out / "stale.txt").write_text("from an older run")
     rc, stdout, err = run_cli(capsys, "run", ramp_file, "--duration", 1, "--out", out)
     assert rc == 0, err
-    assert sorted(p.name for p in out.iterdir()) == [
-        "snapshot.png",
-        "summary.json",
-        "trajectory.csv",
-    ]
+    assert sorted(p.name for p in out.iterdir()) == RUN_FILES
     assert sorted(p.name for p in out.parent.iterdir()) == ["out", "ramp_merge.toml"]
     assert str(out) in stdout
 
@@ -821,11 +817,7 @@ def test_console_exit_status_in_a_subprocess(tmp_path: Path) -> None:
 
     res = run(good, "--duration", 1, "--no-progress", "--out", tmp_path / "good_out")
     assert res.returncode == 0, res.stderr
-    assert sorted(p.name for p in (tmp_path / "good_out").iterdir()) == [
-        "snapshot.png",
-        "summary.json",
-        "trajectory.csv",
-    ]
+    assert sorted(p.name for p in (tmp_path / "good_out").iterdir()) == RUN_FILES
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "bad.toml",
         "good_out",
