@@ -63,9 +63,9 @@ def _time_backend(params: NoiseParams, backend: str, ticks: int, seed: int) -> d
 
 
 def bench(ticks: int = 200, seed: int = 0) -> dict:
-    """Median µs per control tick for 8 observers × 7 targets, both backends and both models."""
+    """Median µs per control tick for 8 observers × 7 targets: both backends, every model."""
     out: dict = {"observers": N_CARS, "targets_each": N_CARS - 1, "ticks": ticks}
-    for kind in ("ukf", "kf"):
+    for kind in ("ekf", "ukf", "kf"):
         params = NoiseParams(filter=kind)
         batched = _time_backend(params, "batched", ticks, seed)
         reference = _time_backend(params, "filterpy", ticks, seed)

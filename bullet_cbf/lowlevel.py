@@ -33,9 +33,12 @@ class LowLevelParams:
 
     accel_max: float = 3.0
     """Largest commanded acceleration [m/s²]."""
-    decel_max: float = 6.0
-    """Largest service deceleration [m/s²] (an emergency brake uses full torque)."""
-    lat_accel_max: float = 3.0
+    decel_max: float = 8.0
+    """Largest commanded deceleration [m/s²] (μg ≈ 9.3; an emergency brake uses full torque).
+
+    Close to the friction limit so that the car can follow a CBF-QP speed drop; at
+    6 m/s² the lag let followers close in on a car that had stopped ahead."""
+    lat_accel_max: float = 4.0
     """Lateral acceleration allowed in curves [m/s²]: v ≤ √(a_lat/κ)."""
     preview_decel: float = 2.0
     """Deceleration assumed when slowing for a curve ahead [m/s²]."""

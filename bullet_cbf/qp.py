@@ -259,22 +259,49 @@ def padded_alpha(alpha: ArrayLike, q: int = DEFAULT_Q) -> NDArray:
 
 
 def observation_rows(
-    obs: Observation, alpha: ArrayLike, ids: list[str] | None = None
+    obs: Observation, alpha: ArrayLike, ids: list[str] | None = None, responsible: bool = True
 ) -> tuple[list[str], NDArray, NDArray]:
     """CBF rows of the observing car against its neighbours: (ids, a [1/m], c [1/s]).
 
     Row k is ḣ_ik(s) + α·H(h_ik) ≥ 0 ⇔ a_k s ≥ c_k for v_i = s·t_i (paper Def. 2),
     with neighbour k's estimated position and velocity.  ``ids`` defaults to every
     car in ``obs.others`` (already limited to sensing range), in sorted order so
-    that equal observations give equal problems.
+    that equal observations give equal problems.  With ``responsible`` (default) the
+    cars behind are dropped (:func:`behind`).
     """
     ids = sorted(obs.others) if ids is None else ids
     if not ids:
         return [], np.zeros(0), np.zeros(0)
     p = np.array([obs.others[k].position for k in ids], dtype=float)
+    if responsible:
+        keep = ~behind(obs.me.position, obs.me.tangent, p)
+        ids, p = [k for k, f in zip(ids, keep, strict=True) if f], p[keep]
+    if not ids:
+        return [], np.zeros(0), np.zeros(0)
     v = np.array([obs.others[k].velocity for k in ids], dtype=float)
     a, c = speed_constraint_rows(obs.me.position, obs.me.tangent, p, v, alpha, obs.safety_radius)
     return ids, a, c
+
+
+BEHIND_ANGLE = np.radians(110.0)
+"""Neighbours whose bearing from a car's heading exceeds this are *behind* it [rad]."""
+
+
+def behind(p_i: ArrayLike, t_i: ArrayLike, p_k: ArrayLike) -> NDArray:
+    """True for neighbours k behind car i (bearing from t_i beyond :data:`BEHIND_ANGLE`).
+
+    Responsibility rule: a driver keeps its CBF constraint against every car ahead
+    of or beside it, and leaves a car behind to that car's own constraint.  With
+    both cars of a pair constrained (the pairwise CBF taken literally), a car
+    with one car closing from behind and another ahead gets a lower and an upper
+    speed bound at once: on the roundabout that made the CBF-QP infeasible on
+    ~300 ticks per car and trial and the emergency brakes caused pile-ups; the
+    paper describes infeasibility as a rare, noise-driven event.  A car beside
+    (a merge) stays constrained both ways.
+    """
+    d = np.asarray(p_k, dtype=float) - np.asarray(p_i, dtype=float)
+    dist = np.maximum(np.linalg.norm(d, axis=-1), 1e-9)
+    return np.sum(d * np.asarray(t_i, dtype=float), axis=-1) / dist < np.cos(BEHIND_ANGLE)
 
 
 def active_ids(ids: list[str], idx: ArrayLike) -> tuple[int, str]:

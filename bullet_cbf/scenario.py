@@ -18,6 +18,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from bullet_cbf.events import EventSpec, check_events
 from bullet_cbf.online import LearningSpec
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.track import ROUTE_END_MARGIN, TRACKS, Track
@@ -125,7 +126,7 @@ class Defaults(_Model):
     controller: str = "nominal"
     nominal_speed: Annotated[float, Field(ge=0, le=40)] = 20.0
     alpha: tuple[Annotated[float, Field(ge=0)], ...] = (1.0, 0.05)
-    safety_radius: PosFloat = 5.0
+    safety_radius: PosFloat = 6.0
     speed_max: Annotated[float, Field(gt=0, le=40)] = 25.0
     """Upper end of every car's admissible speed range [m/s]."""
 
@@ -144,6 +145,8 @@ class ScenarioSpec(_Model):
     learning: LearningSpec = LearningSpec()
     """The ego's online causality and α learning (see bullet_cbf.online)."""
     vehicles: list[VehicleSpec] = Field(min_length=1)
+    events: list[EventSpec] = Field(default_factory=list)
+    """Scripted triggers and actions (see bullet_cbf.events)."""
 
 
 class Scenario:
@@ -322,6 +325,7 @@ def _check_semantics(sc: Scenario, data: dict) -> None:
         err = exc.errors()[0]
         msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
         raise ScenarioError(f"{src}: noise.{_fmt_loc(err['loc'])}: {msg}") from None
+    check_events(sc)
     _check_overlaps(sc)
 
 

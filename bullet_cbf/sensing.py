@@ -26,9 +26,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-FilterKind = Literal["ukf", "kf"]
-"""Tracker models (see :mod:`bullet_cbf.estimation`): ``ukf`` = CTRV unscented
-filter on [x, y, v, ψ, ω]; ``kf`` = constant-velocity linear filter on [x, y, vx, vy]."""
+FilterKind = Literal["ekf", "ukf", "kf"]
+"""Tracker models (see :mod:`bullet_cbf.estimation`): ``ekf`` / ``ukf`` = CTRV extended /
+unscented filter on [x, y, v, ψ, ω]; ``kf`` = constant-velocity filter on [x, y, vx, vy]."""
 
 OK, DROPPED, OUT_OF_RANGE, NOT_SAMPLED, SELF = 0, 1, 2, 3, 4
 """Values of :attr:`Measurements.status` (only ``OK`` rows hold numbers)."""
@@ -59,17 +59,21 @@ class NoiseParams(BaseModel):
         "speed each control tick [m/s] (the paper's motion uncertainty; applied by the "
         "simulator through motion_perturbation).",
     )
-    filter: FilterKind = Field("ukf", description="Tracker model: 'ukf' (CTRV) or 'kf' (CV).")
+    filter: FilterKind = Field(
+        "ekf", description="Tracker model: 'ekf' or 'ukf' (CTRV), 'kf' (constant velocity)."
+    )
     accel_std: float = Field(
         5.0,
         ge=0,
         description="Process noise: std of the white longitudinal acceleration [m/s²] "
-        "(for 'kf': of each Cartesian acceleration component).",
+        "(for 'kf': of each Cartesian acceleration component). 5 keeps a 10 m/s² brake "
+        "inside the gate at 20 Hz; raise it when sensing is sparser than the control rate.",
     )
     yaw_accel_std: float = Field(
         0.45,
         ge=0,
-        description="Process noise ('ukf' only): std of the white yaw acceleration [rad/s²].",
+        description="Process noise (CTRV only): std of the white yaw acceleration [rad/s²]; "
+        "with accel_std it gives NEES ≈ 4 on a 25 m-ring drive.",
     )
     track_timeout: float = Field(
         1.0,

@@ -27,6 +27,7 @@ import numpy as np
 
 from bullet_cbf import control
 from bullet_cbf.estimation import TrackerBank
+from bullet_cbf.events import EventEngine, Override
 from bullet_cbf.lowlevel import LowLevel, LowLevelParams
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
 from bullet_cbf.online import OnlineLearning, alpha_mse
@@ -64,6 +65,10 @@ class Agent:
     completed: float | None = None
     off_road: bool = False
     info: dict[str, Any] = field(default_factory=dict)
+    override: Override | None = None
+    """A scripted command (bullet_cbf.events) that replaces the controller's output."""
+    hard_brake: bool = False
+    """Full-torque brake this tick (infeasible/failed controller, or a scripted hard brake)."""
 
     @property
     def id(self) -> str:
@@ -115,6 +120,7 @@ class Simulation:
         self.lowlevel_params = lowlevel or LowLevelParams()
         self.noise = NoiseParams.model_validate(scenario.spec.noise)
         self.hooks: list[Hook] = []
+        self.scripts: EventEngine | None = None
         self.world: World | None = None
         self.reset(scenario.spec.seed if seed is None else seed)
 
@@ -122,6 +128,8 @@ class Simulation:
     def reset(self, seed: int) -> None:
         """Rebuild the world and every car for trial ``seed``."""
         self.close()
+        if self.scripts is not None:
+            self.scripts.undo(self)  # a noise burst must not outlive its trial
         sc, spec = self.scenario, self.scenario.spec
         self.seed = int(seed)
         phys = spec.physics
@@ -190,6 +198,9 @@ class Simulation:
                 target.radius,
                 np.asarray(spec.defaults.alpha, dtype=float),
             )
+        self.stop_reason: str | None = None
+        """Why the trial ended early (an ``end_trial`` event or :meth:`stop`), else None."""
+        self.scripts = EventEngine(spec.events)
         self._read_states()
 
     def close(self) -> None:
@@ -276,12 +287,16 @@ class Simulation:
                 a.emergency_brakes += 1
         a.emergency = infeasible
         a.cmd = min(max(speed, 0.0), obs.speed_range[1])
+        a.hard_brake = a.emergency
+        if a.override is not None:  # a scripted event drives this car (bullet_cbf.events)
+            a.cmd, a.hard_brake = a.override.command(self, a)
 
     def step(self) -> Tick:
         """Advance one control tick and return its record."""
         assert self.world is not None, "simulation is closed"
         clock = time.perf_counter
         t0 = clock()
+        self.scripts.before_control(self)
         truth = self._truth_array()
         meas = self.sensor.measure(self.t, truth)
         self.estimates = self.trackers.update(self.t, meas)
@@ -301,13 +316,14 @@ class Simulation:
         noise = self.noise.motion_perturbation(self.motion_rng, len(self.ids))
         for k, a in enumerate(self.agents.values()):
             st = a.state
-            cmd = a.cmd if a.emergency else max(a.cmd + noise[k], 0.0)
+            exact = a.hard_brake or a.override is not None  # scripted speeds: no motion noise
+            cmd = a.cmd if exact else max(a.cmd + noise[k], 0.0)
             if a.s >= a.route.length - ROUTE_END_MARGIN:
-                cmd = 0.0  # end of the route: pull up and stay (a car never drives off it)
+                cmd = a.cmd = 0.0  # end of the route: pull up and stay (never drive off it)
             a.steer = a.low.steering(st, a.s)
             left, right = a.low.ackermann(a.steer)
             grade = a.route.path.sample(a.s).grade
-            omega, torque, braking = a.low.wheel_command(st, cmd, grade, a.emergency)
+            omega, torque, braking = a.low.wheel_command(st, cmd, grade, a.hard_brake)
             a.car.command(left, right, omega, torque, braking)
         near = self._near_pairs()
         t3 = clock()
@@ -327,9 +343,16 @@ class Simulation:
         timing["lowlevel"] += t3 - t2
         timing["physics"] += t4 - t3
         timing["bookkeeping"] += clock() - t4
+        self.scripts.after_step(self, tick)  # scripted events fire here (bullet_cbf.events)
         for hook in self.hooks:
             hook(self, tick)
+        tick.done = tick.done or self.stop_reason is not None
         return tick
+
+    def stop(self, reason: str) -> None:
+        """End the trial after the current tick (``run()`` returns; ``tick.done`` is True)."""
+        if self.stop_reason is None:
+            self.stop_reason = reason
 
     def _near_pairs(self) -> list[tuple[str, str]]:
         out = []
@@ -390,7 +413,7 @@ class Simulation:
             "steer": a.steer,
             "route_s": a.s,
             "lateral": a.lateral,
-            "nominal_speed": a.info.get("nominal", min(a.nominal, a.low.speed_limit(a.s))),
+            "nominal_speed": a.info.get("nominal_speed", min(a.nominal, a.low.speed_limit(a.s))),
             "infeasible": int(a.emergency),
             "off_road": int(a.off_road),
         }
@@ -458,6 +481,8 @@ class Simulation:
             "infeasible_steps": {a.id: a.infeasible_steps for a in self.agents.values()},
             "emergency_brakes": {a.id: a.emergency_brakes for a in self.agents.values()},
             "off_road": [e for e in self.events if e["event"] == "off_road"],
+            "events": self.events,
+            "stop_reason": self.stop_reason,
             "controller_errors": self.controller_errors,
             "estimation": dict(self.trackers.stats),
             "learning": self._learning_summary(),

@@ -333,12 +333,13 @@ class RampHighway(Track):
         self,
         lane_width: float = 4.0,
         upstream: float = 260.0,
-        downstream: float = 160.0,
+        downstream: float = 400.0,
         height: float = 3.0,
         grade: float = 0.03,
-        merge_angle: float = 12.0,
+        merge_angle: float = 20.0,
         approach: float = 70.0,
         deck: float = 40.0,
+        blend_radius: float = 80.0,
     ) -> None:
         super().__init__()
         self.lane_width = lane_width
@@ -347,8 +348,12 @@ class RampHighway(Track):
         main = Path(line((-upstream, 0.0), 0.0, upstream + downstream))
         th = math.radians(merge_angle)
         d = np.array([math.cos(th), math.sin(th)])
-        blend = 24.0
-        q1 = -blend * d  # start of the blend (taper) into the main lane
+        # The taper: a circular arc of ``blend_radius`` tangent to the main lane at the
+        # merge point (x = 0).  A kinked 20° merge cannot be driven at 20 m/s; an arc
+        # of 80 m allows √(a_lat·80) ≈ 18 m/s and keeps the two cars ≥ 8 m apart when
+        # both are 38–46 m before the merge point (paper's start range).
+        rb = blend_radius
+        q1 = np.array([-rb * math.sin(th), -rb * (1.0 - math.cos(th))])  # start of the arc
         q0 = q1 - approach * d  # start of the straight approach
         h_desc = math.radians(50.0)
         e = np.array([math.cos(h_desc), math.sin(h_desc)])
@@ -361,16 +366,14 @@ class RampHighway(Track):
             line(top, h_desc, descent),
             hermite(bottom, h_desc, q0, th, 1.0),
             line(q0, th, approach),
-            hermite(q1, th, (blend * 0.9, 0.0), 0.0, 0.6),
-            line((blend * 0.9, 0.0), 0.0, downstream - blend * 0.9),
+            arc((0.0, -rb), rb, math.pi / 2 + th, math.pi / 2),
+            line((0.0, 0.0), 0.0, downstream),
         ]
         plan = Path(join(*pieces))
         z = np.interp(plan.s, [0.0, deck, deck + descent], [height, height, 0.0])
         ramp = plan.with_elevation(z)
-        on_main = np.flatnonzero(np.abs(ramp.xy[:, 1]) < 0.05)
-        merge_s = float(ramp.s[on_main[0]])
-        merge_x = float(ramp.xy[on_main[0], 0])
-        self.routes["main"] = Route("main", main, merge_s=upstream + merge_x)
+        merge_s, _ = ramp.locate((0.0, 0.0), float(ramp.length - downstream))
+        self.routes["main"] = Route("main", main, merge_s=upstream)
         self.routes["ramp"] = Route("ramp", ramp, merge_s=merge_s)
         back = Path(ramp.xy[::-1], ramp.z[::-1])
         self.routes["ramp_reverse"] = Route("ramp_reverse", back)

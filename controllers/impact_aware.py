@@ -20,8 +20,10 @@ Choices the paper leaves open (documented defaults):
 * **Targets.**  ``targets=None`` makes every neighbour in range a target, each
   with its own term (the paper's roundabout has 7 agents; a car that will not be
   disturbed contributes m_j = 0, so extra targets cost nothing).  A list of ids
-  restricts the terms to those cars (when in range); the constraints always cover
-  every neighbour.
+  restricts the terms to those cars (when in range).  Targets include the cars
+  behind the ego — those are the ones its merge forces to react — while the ego's
+  own constraints, like every CBF-QP driver's, cover the cars ahead of and beside
+  it (responsibility rule, :func:`bullet_cbf.qp.behind`).
 * **ᾱ_j.**  ``obs.learned[j].alpha`` when the learner has accepted estimates
   (``samples > 0``), otherwise ``prior_alpha``.
 * **Whose velocity the target controls.**  h_ij and ḣ_ij are symmetric in (i, j),
@@ -65,6 +67,7 @@ from bullet_cbf.observation import Observation
 from bullet_cbf.qp import (
     SpeedQp,
     active_ids,
+    behind,
     feasible_intervals,
     observation_rows,
     padded_alpha,
@@ -183,6 +186,9 @@ class ImpactAware(Controller):
         c = -b - np.einsum("jkq,jq->jk", basis(h, par.q), alphas)
         rows = np.arange(len(targets))
         a[rows, col], c[rows, col] = 0.0, -np.inf  # a car has no row against itself
+        # the target, like every CBF-QP driver, ignores the cars behind it
+        back = behind(p_j[:, None], t_j[:, None], pos[None])
+        a[back], c[back] = 0.0, -np.inf
         s_max = par.target_max_speed or obs.speed_range[1]
         lo, hi = feasible_intervals(a, c, 0.0, s_max)
         infeasible = known & (lo > hi)
@@ -198,20 +204,23 @@ class ImpactAware(Controller):
         par = self.params
         lo, hi = obs.speed_range
         nominal = float(obs.nominal_speed)
-        ids, a, c = observation_rows(obs, padded_alpha(obs.alpha, par.q))
-        row = {k: n for n, k in enumerate(ids)}
+        alpha_i = padded_alpha(obs.alpha, par.q)
+        ids, a, c = observation_rows(obs, alpha_i)  # the ego's own constraints
+        # every neighbour, behind ones included, can be a target: a_ij of each
+        every, a_all, _ = observation_rows(obs, alpha_i, responsible=False)
+        row = {k: n for n, k in enumerate(every)}
         v_i = self._ego_speed_prediction(obs) * np.asarray(obs.me.tangent, dtype=float)
 
         # c1 (s − s̄)² + c2 Σ m_j (a_ij s + b_ij) ⇒ h = 2 c1, g = −2 c1 s̄ + c2 Σ m_j a_ij.
         g = -2.0 * par.c1 * nominal
-        targets = ids if par.targets is None else [j for j in par.targets if j in row]
+        targets = every if par.targets is None else [j for j in par.targets if j in row]
         flagged: list[str] = []
         m = np.zeros(0)
         if targets:
             alphas = np.array([self.target_alpha(obs, j) for j in targets])
             m, infeasible, deficit = self.lookahead(obs, targets, alphas, v_i)
             m = np.where(infeasible, par.infeasible_gain * np.minimum(m, -deficit), m)
-            g += par.c2 * float(m @ a[[row[j] for j in targets]])
+            g += par.c2 * float(m @ a_all[[row[j] for j in targets]])
             flagged = [j for j, bad in zip(targets, infeasible, strict=True) if bad]
 
         res = self.qp.solve(2.0 * par.c1, g, a, c, lo, hi)

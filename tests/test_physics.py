@@ -286,7 +286,7 @@ def test_climb_loses_speed_and_follows_the_ramp(highway, gravity_share):
     """
     route = highway.route("ramp_reverse")
     foot, top = _slope_span(route)
-    s0, s1 = foot - 10.0, top + 5.0
+    s0, s1 = foot - 10.0, top - 4.0  # the front wheels stop short of the crest lip
     dist = s1 - s0
     v0 = 12.0
     with World(highway) as w:
@@ -299,14 +299,16 @@ def test_climb_loses_speed_and_follows_the_ramp(highway, gravity_share):
     assert v_climb < v_flat, (v_climb, v_flat)
 
     a = climb.log.arrays()
-    on = (a["s"] >= foot) & (a["s"] <= top)
+    # short of the deck: driven backwards, the crest's lip (the deck overhangs
+    # the descent by 0.1 m, 2 cm above it; see RampHighway) is a 2 cm step up
+    on = (a["s"] >= foot) & (a["s"] <= s1)
     assert on.sum() > 50
     road_z = np.array([route.path.sample(s).z for s in a["s"][on]])
-    assert road_z.max() > highway.height - 0.1  # the samples do span the climb
+    assert road_z.max() > highway.height - 0.15  # the samples do span the climb
     z_err = np.abs(a["z"][on] - road_z - PRM.chassis_height)
     assert z_err.max() <= 0.05, z_err.max()
 
-    dz = highway.height
+    dz = route.path.sample(s1).z - route.path.sample(s0).z
     loss = 0.5 * (v_twin**2 - v_climb**2)
     assert loss == pytest.approx(G * dz * gravity_share, rel=0.10), (loss, G * dz)
 

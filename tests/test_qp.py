@@ -204,15 +204,18 @@ def test_impact_aware_uses_learned_alpha_only_with_samples():
 
 
 def test_impact_aware_acts_on_predicted_target_infeasibility():
-    # Ego fast behind a slow target that is closing on a stopped car: at t_f the
-    # target can neither speed up (car ahead) nor stay slow (ego behind).
-    obs = make_obs(others={"tgt": ((20.0, 0.0), (5.0, 0.0)), "stop": ((36.0, 0.0), (0.0, 0.0))})
+    # The ego crawls (1 m/s) just ahead of the lane a target merges along at 6 m/s:
+    # at t_f the target is close behind the ego's flank with h < 0 and even
+    # stopping cannot restore its constraint against the ego -> its CBF-QP is
+    # predicted infeasible.  The only remedy is on the ego's side: clear the way.
+    obs = make_obs(speed=1.0, nominal=1.0, others={"tgt": ((-6.0, -1.5), (6.0, 0.0))})
     aware = control.create("impact_aware").act(obs)
     assert (
         aware.info["predicted_infeasible"] and "tgt" in aware.info["predicted_infeasible_targets"]
     )
     plain = control.create("impact_aware", {"c2": 0.0}).act(obs)
-    assert aware.speed < plain.speed  # backs off to give the target room
+    assert plain.speed == pytest.approx(1.0)  # the target is behind: no own constraint
+    assert aware.speed > plain.speed  # pulls ahead to give the target room
 
 
 @pytest.mark.parametrize(

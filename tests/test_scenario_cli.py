@@ -300,7 +300,7 @@ def test_random_ranges_that_can_overlap_are_rejected() -> None:
 @pytest.mark.parametrize(
     ("old", "new", "field"),
     [
-        ("safety_radius = 5.0", "safety_radius = inf", "defaults.safety_radius"),
+        ("safety_radius = 6.0    # [m]", "safety_radius = inf", "defaults.safety_radius"),
         ("alpha = [3.0, 0.1]", "alpha = [inf, 0.1]", "vehicles[1].alpha"),
     ],
 )
