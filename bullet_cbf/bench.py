@@ -14,11 +14,16 @@ from typing import Any
 import pybullet as p
 
 
-def _loop(controllers: str | None, seconds: float) -> dict[str, Any]:
+def _loop(controllers: str | None, seconds: float, learning: bool = True) -> dict[str, Any]:
     from bullet_cbf import scenario
     from bullet_cbf.sim import Simulation
 
     sc = scenario.load("roundabout")
+    if not learning:
+        spec = sc.spec.model_copy(
+            update={"learning": sc.spec.learning.model_copy(update={"target": None})}
+        )
+        sc = scenario.Scenario(spec, sc.source, sc.text + "\n# learning off")
     overrides = {v: controllers for v in sc.vehicle_ids} if controllers else None
     sim = Simulation(sc, seed=0, controllers=overrides, duration=seconds)
     with sim:
@@ -42,6 +47,7 @@ def _loop(controllers: str | None, seconds: float) -> dict[str, Any]:
         "share": {k: v / wall for k, v in tm.items()},
         "sensing_over_physics": tm["sensing"] / tm["physics"],
         "control_ms_per_tick": 1e3 * tm["control"] / sim.ticks,
+        "learning_share_of_tick": tm["learning"] / wall,
     }
 
 
@@ -56,7 +62,7 @@ def bench(quick: bool = False) -> dict[str, Any]:
             "python": platform.python_version(),
             "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
         },
-        "roundabout_nominal": _loop("nominal", seconds),
+        "roundabout_nominal": _loop("nominal", seconds, learning=False),
         "roundabout_scenario_controllers": _loop(None, seconds),
         "qp": bench_qp.bench(n=300 if quick else 2000),
         "estimation": bench_estimation.bench(),

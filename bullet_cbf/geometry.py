@@ -134,25 +134,41 @@ class Path:
     def locate(self, xy: ArrayLike, s_hint: float, window: float = 6.0) -> tuple[float, float]:
         """Arc length and signed lateral offset (left positive) [m] of the nearest point.
 
-        Searches ``window`` m around ``s_hint`` (cars move < 2 m per control tick).
+        Walks from ``s_hint`` to the nearest sample (at most ``window`` m: cars move
+        < 2 m per control tick), then projects onto the better adjacent segment.
+        Plain Python floats: this runs for every car every tick.
         """
-        i0 = max(0, int((s_hint - window) / self.ds))
-        i1 = min(len(self.s), int((s_hint + window) / self.ds) + 2)
-        pts = self.xy[i0:i1]
-        d2 = np.sum((pts - np.asarray(xy)) ** 2, axis=1)
-        k = int(np.argmin(d2))
-        i = i0 + k
-        # refine on the segment towards the closer neighbour
-        j = i + 1 if i + 1 < len(self.s) else i - 1
-        a, b = self.xy[min(i, j)], self.xy[max(i, j)]
-        ab = b - a
-        t = float(np.clip(np.dot(np.asarray(xy) - a, ab) / max(np.dot(ab, ab), 1e-12), 0, 1))
-        s = float(self.s[min(i, j)] + t * self.ds)
-        foot = a + t * ab
-        h = self.heading[i]
-        rel = np.asarray(xy) - foot
-        lateral = float(-rel[0] * math.sin(h) + rel[1] * math.cos(h))
-        return s, lateral
+        x, y = float(xy[0]), float(xy[1])
+        X, Y = self._cols[0], self._cols[1]
+        n = len(X)
+        i = min(max(int(s_hint / self.ds + 0.5), 0), n - 1)
+        best = (X[i] - x) ** 2 + (Y[i] - y) ** 2
+        steps = int(window / self.ds)
+        for step in (1, -1):
+            k, moved = i, False
+            while 0 <= k + step < n and abs(k + step - i) <= steps:
+                d = (X[k + step] - x) ** 2 + (Y[k + step] - y) ** 2
+                if d >= best:
+                    break
+                best, k, moved = d, k + step, True
+            if moved:
+                i = k
+                break
+        s_best, lat_best, d_best = self.s[i], 0.0, math.inf
+        for j0 in (i - 1, i):
+            if j0 < 0 or j0 + 1 >= n:
+                continue
+            ax, ay = X[j0], Y[j0]
+            bx, by = X[j0 + 1] - ax, Y[j0 + 1] - ay
+            t = ((x - ax) * bx + (y - ay) * by) / max(bx * bx + by * by, 1e-12)
+            t = min(max(t, 0.0), 1.0)
+            fx, fy = ax + t * bx, ay + t * by
+            d = (x - fx) ** 2 + (y - fy) ** 2
+            if d < d_best:
+                norm = math.sqrt(bx * bx + by * by) or 1.0
+                lat = ((y - fy) * bx - (x - fx) * by) / norm
+                s_best, lat_best, d_best = (j0 + t) * self.ds, lat, d
+        return float(s_best), float(lat_best)
 
     def lateral_offsets(self, xy: ArrayLike) -> NDArray:
         """Unsigned distance [m] from each point of ``xy`` (m, 2) to the path (global search)."""

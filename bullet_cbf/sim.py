@@ -16,6 +16,7 @@ One control tick (``step``):
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 import traceback
@@ -161,6 +162,9 @@ class Simulation:
             )
             self.agents[v.id] = agent
         self.ids = list(self.agents)
+        iu = np.triu_indices(len(self.ids), 1)
+        self._pair_index = iu
+        self._pairs = [(self.ids[i], self.ids[j]) for i, j in zip(*iu, strict=True)]
         ss = np.random.SeedSequence([self.seed, 0xB0C])
         sense_seed, motion_seed = ss.spawn(2)
         self.sensor = Sensor(self.noise, np.random.default_rng(sense_seed))
@@ -170,7 +174,7 @@ class Simulation:
         self.t = 0.0
         self.ticks = 0
         self.timing = dict.fromkeys(
-            ("sensing", "control", "lowlevel", "physics", "bookkeeping"), 0.0
+            ("sensing", "control", "learning", "lowlevel", "physics", "bookkeeping"), 0.0
         )
         """Wall time per phase of the tick [s] (for ``bullet-cbf bench``; never logged)."""
         self.collisions: list[dict[str, Any]] = []
@@ -202,6 +206,10 @@ class Simulation:
         """Why the trial ended early (an ``end_trial`` event or :meth:`stop`), else None."""
         self.scripts = EventEngine(spec.events)
         self._read_states()
+        # Everything built so far lives for the whole trial: keep it out of the
+        # garbage collector's scans (they cost ~60 µs per tick in the trackers).
+        gc.collect()
+        gc.freeze()
 
     def close(self) -> None:
         if self.world is not None:
@@ -303,6 +311,7 @@ class Simulation:
         t1 = clock()
         for a in self.agents.values():
             self._decide(a, self._observation(a))
+        t1b = clock()
         if self.online is not None:
             me = self.agents[self.observer].state
             active = self.agents[self.online.target].info.get("active", "")
@@ -339,7 +348,8 @@ class Simulation:
         tick = Tick(self.t, rows, new, done)
         timing = self.timing
         timing["sensing"] += t1 - t0
-        timing["control"] += t2 - t1
+        timing["control"] += t1b - t1
+        timing["learning"] += t2 - t1b
         timing["lowlevel"] += t3 - t2
         timing["physics"] += t4 - t3
         timing["bookkeeping"] += clock() - t4
@@ -354,16 +364,15 @@ class Simulation:
         if self.stop_reason is None:
             self.stop_reason = reason
 
+    def _distances(self) -> np.ndarray:
+        """Centre distances of every car pair (upper triangle order of ``self._pairs``) [m]."""
+        xy = np.array([(a.state.x, a.state.y) for a in self.agents.values()])
+        i, j = self._pair_index
+        return np.hypot(*(xy[i] - xy[j]).T)
+
     def _near_pairs(self) -> list[tuple[str, str]]:
-        out = []
-        ids = self.ids
-        for i, a in enumerate(ids):
-            sa = self.agents[a].state
-            for b in ids[i + 1 :]:
-                sb = self.agents[b].state
-                if abs(sa.x - sb.x) < NEAR_DISTANCE and abs(sa.y - sb.y) < NEAR_DISTANCE:
-                    out.append((a, b))
-        return out
+        d = self._distances()
+        return [self._pairs[k] for k in np.flatnonzero(d < NEAR_DISTANCE * 1.42)]
 
     def _record_contacts(self, contacts: list) -> list[dict[str, Any]]:
         touching = {(c.a, c.b) for c in contacts}
@@ -377,14 +386,11 @@ class Simulation:
         return new
 
     def _update_metrics(self) -> None:
-        ids = self.ids
-        for i, a in enumerate(ids):
-            sa = self.agents[a].state
-            for b in ids[i + 1 :]:
-                sb = self.agents[b].state
-                d = math.hypot(sa.x - sb.x, sa.y - sb.y)
-                if d < self.min_distance:
-                    self.min_distance, self.min_distance_pair = d, (a, b)
+        if self._pairs:
+            d = self._distances()
+            k = int(np.argmin(d))
+            if d[k] < self.min_distance:
+                self.min_distance, self.min_distance_pair = float(d[k]), self._pairs[k]
         moving = False
         for a in self.agents.values():
             if a.completed is None and a.s >= a.goal_s():

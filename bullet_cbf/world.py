@@ -89,6 +89,7 @@ class World:
         impulses: dict[tuple[str, str], float] = {}
         first: dict[tuple[str, str], float] = {}
         island = self.bodies.island
+        near_island = self._near_island() if island is not None else []
         dt = self.physics_dt  # pybullet reports normal *forces* [N]; impulse = Σ F·dt
         for k in range(self.substeps):
             p.stepSimulation(physicsClientId=c)
@@ -100,7 +101,8 @@ class World:
                     impulses[key] = impulses.get(key, 0.0) + sum(pt[9] for pt in pts) * dt
                     first.setdefault(key, t)
             if island is not None:
-                for name, car in self.cars.items():
+                for name in near_island:
+                    car = self.cars[name]
                     pts = p.getContactPoints(car.body, island, -1, -1, physicsClientId=c)
                     if pts:
                         key = (name, "island")
@@ -109,13 +111,16 @@ class World:
         self.time += self.substeps * self.physics_dt
         return [Contact(first[k], k[0], k[1], impulses[k]) for k in sorted(impulses)]
 
-    def touches_ground(self, name: str) -> bool:
-        """True when any part of the car touches the grass (off the drivable surface)."""
-        return bool(
-            p.getContactPoints(
-                self.cars[name].body, self.bodies.ground, physicsClientId=self.client
-            )
-        )
+    def _near_island(self) -> list[str]:
+        """Cars whose centre is within reach of the island's curb (checked each substep)."""
+        r = (self.track.island_radius or 0.0) + NEAR_DISTANCE
+        cx, cy = self.track.centre
+        out = []
+        for name, car in self.cars.items():
+            pos, _ = p.getBasePositionAndOrientation(car.body, physicsClientId=self.client)
+            if (pos[0] - cx) ** 2 + (pos[1] - cy) ** 2 < r * r:
+                out.append(name)
+        return out
 
     def pairs(self) -> list[tuple[str, str]]:
         return list(itertools.combinations(sorted(self.cars), 2))
