@@ -161,6 +161,23 @@ class Car:
             pos[0], pos[1], pos[2], yaw, pitch, roll, lin[0], lin[1], lin[2], speed, ang[2]
         )
 
+    def _brake_split(self, torque: float) -> list[float]:
+        """Per-wheel brake torques [N·m] for a mean of ``torque``, front-biased like a car's.
+
+        Under deceleration a the load moves forward, N_f/N = ½ + a·h/(g·L); equal torques
+        lock the unloaded rear axle first (at ≈ 6.8 m/s² here, capping the car at
+        7.1 m/s²), so the split follows the front share.  At the full brake torque
+        every wheel gets it (a friction-limited stop with locked wheels).
+        """
+        prm = self.params
+        if torque >= prm.brake_torque:
+            return [prm.brake_torque] * 4
+        decel = 4.0 * torque / (prm.mass * prm.wheel_radius)
+        front = min(0.5 + decel * prm.chassis_height / (9.81 * prm.wheelbase), 0.75)
+        tf = min(2.0 * torque * front, prm.brake_torque)
+        tr = min(2.0 * torque * (1.0 - front), prm.brake_torque)
+        return [tf, tf, tr, tr]
+
     def command(
         self, steer_left: float, steer_right: float, omega: float, torque: float, brake: bool
     ) -> None:
@@ -169,8 +186,9 @@ class Car:
         ``omega`` is the wheel speed target [rad/s] and ``torque`` the per-wheel torque
         limit [N·m]: when driving, the rear wheels chase ``omega`` with at most
         ``torque`` and the front wheels roll free; when braking, all four wheels are
-        held towards ``omega`` with at most ``torque`` (``omega`` = 0 and the full
-        brake torque lock the wheels: a friction-limited stop).
+        held towards ``omega`` with a mean of ``torque``, split front/rear by load
+        (``omega`` = 0 and the full brake torque lock the wheels: a friction-limited
+        stop).
         """
         c = self.client
         p.setJointMotorControlArray(
@@ -182,7 +200,7 @@ class Car:
             physicsClientId=c,
         )
         if brake:  # all four wheels brake towards omega
-            targets, forces = [omega] * 4, [torque] * 4
+            targets, forces = [omega] * 4, self._brake_split(torque)
         elif torque > 0.0:  # rear drive, front wheels roll free
             targets, forces = [0.0, 0.0, omega, omega], [0.0, 0.0, torque, torque]
         else:  # coasting: rolling resistance on all four wheels (a motor towards 0)

@@ -32,7 +32,9 @@ Choices the paper leaves open (documented defaults):
   speed s_j along its heading v_j/|v_j|: in the target's rows the ego's predicted
   velocity is a fixed term, and the ego's decision enters the objective only
   through its current ḣ_ij(t; s).  The ego is predicted with its previous chosen
-  speed along its tangent (``ego_prediction``; nominal on the first tick), the
+  speed along its tangent (``ego_prediction``: measured by default — on a physical
+  car the chosen speed can lie 10 m/s below the actual one while it brakes, and a
+  prediction from it saw the ego far behind and m_j = 0), the
   target with its estimated velocity.
 * **Acting before the target's QP becomes infeasible.**  At t_f the ego also
   builds the target's whole predicted CBF-QP: its rows against the ego and every
@@ -88,9 +90,9 @@ class ImpactAwareParams(Params):
     )
     q: int = Field(DEFAULT_Q, ge=1, le=6, description="Terms of the basis H [-]")
     ego_prediction: Literal["previous", "nominal", "measured"] = Field(
-        "previous",
-        description="Ego speed for the t_f prediction: last chosen (nominal at first), "
-        "nominal, or measured odometry [m/s]",
+        "measured",
+        description="Ego speed for the t_f prediction: measured odometry (the paper's "
+        "x(t_f) = x + t_f·ẋ), last chosen (nominal at first), or nominal [m/s]",
     )
     infeasible_gain: float = Field(
         2.0, ge=1.0, description="Factor on m_j when the target's QP is predicted infeasible [-]"
