@@ -306,7 +306,7 @@ class Simulation:
         t0 = clock()
         self.scripts.before_control(self)
         truth = self._truth_array()
-        meas = self.sensor.measure(self.t, truth)
+        meas = self.last_measurements = self.sensor.measure(self.t, truth)
         self.estimates = self.trackers.update(self.t, meas)
         t1 = clock()
         for a in self.agents.values():
