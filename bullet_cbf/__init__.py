@@ -3,3 +3,5 @@
 from __future__ import annotations
 
 __version__ = "0.1.0"
+
+from bullet_cbf import envs as envs  # registers the gymnasium ids (imports gymnasium only)
