@@ -73,6 +73,8 @@ def run_trial(
         try:
             output.write_atomic(tmp / "trajectory.csv", output.trajectory_csv(ticks))
             output.write_atomic(tmp / "summary.json", output.summary_json(summary))
+            if sim.online is not None:
+                output.write_atomic(tmp / "causality.csv", output.causality_csv(sim.online.records))
             target = "s5" if "s5" in sim.agents else None
             render.snapshot(sim.world, tmp / "snapshot.png", sim.ids[0], target)
             if out.exists():
@@ -148,7 +150,170 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.set_defaults(func=_cmd_bench)
+    _add_batch_commands(sub)
     return parser
+
+
+# -- batch, reproduce, plot (bullet_cbf.batch, .experiments, .plots, .video) -------------------
+def _batch_options(p: argparse.ArgumentParser, trials_default: int | None) -> None:
+    if trials_default is None:
+        p.add_argument("--trials", type=int, required=True, help="number of trials N (>= 1)")
+    else:
+        p.add_argument(
+            "--trials",
+            type=int,
+            default=trials_default,
+            help=f"trials per batch (>= 1; default {trials_default})",
+        )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="batch seed S (default 0); trial i's "
+        "seed is SeedSequence([S, i]).generate_state(1)[0]",
+    )
+    p.add_argument("--workers", type=int, help="parallel trials (default: all CPUs)")
+    p.add_argument(
+        "--backend",
+        choices=["local", "ray"],
+        default="local",
+        help="local process pool (default) or Ray",
+    )
+    p.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="HOST:PORT of a running Ray cluster (default: start a local one)",
+    )
+    p.add_argument("--duration", type=float, help="simulated time per trial [s]")
+    p.add_argument(
+        "--retry-failed", action="store_true", help="run the failed trials of the folder again"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", type=Path, required=True, help="batch folder (resumed if it exists)")
+
+
+def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
+    batch = sub.add_parser(
+        "batch",
+        help="run N seeded trials of a scenario into a resumable results folder",
+        description="Run N seeded trials (one row each in OUT/results.jsonl, fsynced as each "
+        "finishes). Rerunning the same command runs only the missing trials.",
+    )
+    batch.add_argument("scenario", help="a scenario file (.toml) or a shipped scenario name")
+    batch.add_argument(
+        "--controller",
+        action="append",
+        metavar="VEHICLE=SPEC",
+        help="replace a vehicle's controller (as for run); repeatable",
+    )
+    _batch_options(batch, None)
+    batch.set_defaults(func=_cmd_batch)
+
+    rep = sub.add_parser(
+        "reproduce",
+        help="reproduce a paper experiment: efficiency",
+        description="Reproduce a paper experiment and write its report beside the paper's "
+        "numbers (Markdown, CSV, JSON).",
+    )
+    rep.add_argument("experiment", choices=["efficiency"], help="which experiment")
+    _batch_options(rep, 100)
+    rep.set_defaults(func=_cmd_reproduce)
+
+    plot = sub.add_parser(
+        "plot",
+        help="paper-style figures of a run, batch or reproduce folder",
+        description="Figures (PNG and PDF) into DIR/figures: control deviation and "
+        "inter-car distance of a run; completion-time distributions of a batch or an "
+        "efficiency reproduction. --video re-runs the trial for a top-down GIF.",
+    )
+    plot.add_argument("folder", type=Path, help="a run, batch or reproduce output folder")
+    plot.add_argument("--out", type=Path, help="where to write (default: FOLDER/figures)")
+    plot.add_argument(
+        "--video", action="store_true", help="also an animated top-down GIF (re-runs the trial)"
+    )
+    plot.add_argument(
+        "--trial",
+        type=int,
+        default=0,
+        help="which trial of a batch folder --video re-runs (default 0)",
+    )
+    plot.set_defaults(func=_cmd_plot)
+
+
+def _cmd_batch(args: argparse.Namespace) -> None:
+    from bullet_cbf.batch import BatchError, run_batch
+
+    try:
+        res = run_batch(
+            args.scenario,
+            args.trials,
+            args.out,
+            seed=args.seed,
+            controllers=_controller_overrides(args.controller),
+            duration=args.duration,
+            workers=args.workers,
+            backend=args.backend,
+            ray_address=args.ray_address,
+            retry_failed=args.retry_failed,
+            progress=not args.no_progress,
+        )
+    except BatchError as exc:
+        raise UserError(str(exc)) from None
+    except KeyboardInterrupt:
+        print(
+            "interrupted: finished trials are saved; rerun the same command to finish",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
+    n = len(res.rows)
+    print(
+        f"{n} trial rows in {res.out} ({res.ran} run now, {res.failed} failed); "
+        f"wrote results.jsonl, results.csv, manifest.json"
+    )
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> None:
+    from bullet_cbf import experiments
+    from bullet_cbf.batch import BatchError
+
+    try:
+        paths = experiments.reproduce(
+            args.experiment,
+            args.out,
+            trials=args.trials,
+            seed=args.seed,
+            workers=args.workers,
+            backend=args.backend,
+            ray_address=args.ray_address,
+            duration=args.duration,
+            retry_failed=args.retry_failed,
+            progress=not args.no_progress,
+        )
+    except BatchError as exc:
+        raise UserError(str(exc)) from None
+    except KeyboardInterrupt:
+        print(
+            "interrupted: finished trials are saved; rerun the same command to finish",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
+    print(paths["md"].read_text(), end="")
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+
+
+def _cmd_plot(args: argparse.Namespace) -> None:
+    from bullet_cbf import plots
+
+    try:
+        written = plots.plot_folder(args.folder, args.out)
+        if args.video:
+            from bullet_cbf import video
+
+            written.append(video.video_of_folder(args.folder, args.out, trial=args.trial))
+    except plots.PlotError as exc:
+        raise UserError(str(exc)) from None
+    for path in written:
+        print(f"wrote {path}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,367 @@
+"""Paper-style figures (matplotlib, headless) from run, batch and reproduce folders.
+
+* A **run** folder (``trajectory.csv`` + ``summary.json``, from ``bullet-cbf run``):
+  ``control_deviation`` — commanded minus nominal speed over time per car [m/s]
+  (paper Fig. 3c/4c, top); ``distance`` — ego-to-car distance over time [m] with
+  the safety radius R_safe dashed and collisions marked (Fig. 3c/4c, bottom);
+  ``causality`` — the ego learner's CMS index per neighbour → target pair over
+  time with its causal flags against the ground truth, when the run wrote
+  ``causality.csv``; ``cms`` — the same from ``cms_*`` trajectory columns.
+* A **batch** folder (``results.jsonl``) or a **reproduce** folder
+  (``<scenario>/<method>/results.jsonl``): ``completion_times`` — the task
+  completion time distribution per method (violin, box and every trial as a
+  point), the paper's mean ± std beside each method when known.
+
+Every figure is written as PNG (200 dpi) and PDF into ``FOLDER/figures``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+DPI = 200
+"""Resolution of the PNGs [dots per inch]."""
+
+EGO_COLOUR = "#1f4fd8"
+"""The ego's colour in every figure (blue, as in the top-down renders)."""
+
+STYLE = {
+    "font.size": 9,
+    "axes.titlesize": 10,
+    "axes.labelsize": 9,
+    "legend.fontsize": 8,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "savefig.bbox": "tight",
+}
+
+
+METHOD_COLOURS = {"impact_aware": EGO_COLOUR, "cbf_qp": "#d8401f"}
+"""Fixed colours of the paper's two ego methods (the same in every figure)."""
+OTHER_COLOURS = ["#2a9d3c", "#8c4fd8", "#c98a00", "#555555"]
+
+
+class PlotError(ValueError):
+    """The folder has nothing to plot (a user error: exit 2)."""
+
+
+def _save(fig: plt.Figure, out: Path, stem: str) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / f"{stem}.png", out / f"{stem}.pdf"]
+    fig.savefig(paths[0], dpi=DPI)
+    fig.savefig(paths[1])
+    plt.close(fig)
+    return paths
+
+
+def _others_colours(n: int) -> list[Any]:
+    cmap = plt.get_cmap("tab10")
+    palette = [cmap(k) for k in (3, 1, 2, 4, 5, 6, 8, 9, 7)]  # tab10 without the ego's blue
+    return [palette[k % len(palette)] for k in range(n)]
+
+
+# -- run folders ----------------------------------------------------------------------------
+def read_trajectory(folder: Path) -> dict[str, dict[str, np.ndarray]]:
+    """``trajectory.csv`` as {vehicle: {column: array}} (empty cells are NaN)."""
+    path = folder / "trajectory.csv"
+    per: dict[str, dict[str, list]] = {}
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            cols = per.setdefault(row["vehicle"], {})
+            for k, v in row.items():
+                if k == "vehicle":
+                    continue
+                cols.setdefault(k, []).append(v)
+    out = {}
+    for vid, cols in per.items():
+        arrays = {}
+        for k, vs in cols.items():
+            try:
+                arrays[k] = np.array([float(v) if v != "" else math.nan for v in vs])
+            except ValueError:
+                arrays[k] = np.array(vs, dtype=object)  # text columns (``active``)
+        out[vid] = arrays
+    return out
+
+
+def safety_radius(folder: Path, summary: dict[str, Any], ego: str) -> tuple[float, str]:
+    """R_safe of the ego [m] and where it came from (summary, scenario copy, shipped)."""
+    if isinstance(summary.get("safety_radius"), dict) and ego in summary["safety_radius"]:
+        return float(summary["safety_radius"][ego]), "summary.json"
+    from bullet_cbf import scenario
+
+    candidates = [folder / "scenario.toml", folder.parent / "scenario.toml"]
+    if summary.get("scenario_path"):
+        candidates.append(Path(summary["scenario_path"]))
+    for path in candidates:
+        if path.exists():
+            try:
+                sc = scenario.load(path)
+                return float(sc.resolve(sc.vehicle(ego), "safety_radius")), path.name
+            except (scenario.ScenarioError, KeyError):
+                pass
+    try:
+        sc = scenario.load(summary.get("scenario", ""))
+        return float(sc.resolve(sc.vehicle(ego), "safety_radius")), f"{sc.source} (shipped)"
+    except (scenario.ScenarioError, KeyError):
+        return 5.0, "assumed"
+
+
+def plot_run(folder: Path, out: Path) -> list[Path]:
+    """The figures of one run folder (see the module docstring); returns the files."""
+    for name in ("trajectory.csv", "summary.json"):
+        if not (folder / name).exists():
+            raise PlotError(f"{folder}: no {name} (not a run folder)")
+    summary = json.loads((folder / "summary.json").read_text())
+    traj = read_trajectory(folder)
+    ids = list(traj)
+    ego, others = ids[0], ids[1:]
+    colours = dict(zip(others, _others_colours(len(others)), strict=True))
+    colours[ego] = EGO_COLOUR
+    task = (summary.get("completion_time") or {}).get("task")
+    title = f"{summary.get('scenario', folder.name)}, seed {summary.get('seed')}"
+    written: list[Path] = []
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(6.4, 3.0))
+        for vid in [*others, ego]:
+            c = traj[vid]
+            ax.plot(
+                c["t"],
+                c["cmd_speed"] - c["nominal_speed"],
+                color=colours[vid],
+                lw=1.8 if vid == ego else 1.0,
+                label=vid,
+                zorder=3 if vid == ego else 2,
+            )
+        ax.axhline(0.0, color="0.3", lw=0.8)
+        if task is not None:
+            ax.axvline(task, color="0.3", ls=":", lw=1.0, label=f"task done ({task:.2f} s)")
+        ax.set(
+            xlabel="time t [s]",
+            ylabel="u − ū  (commanded − nominal) [m/s]",
+            title=f"Control deviation — {title}",
+        )
+        _legend(ax, len(ids))
+        written += _save(fig, out, "control_deviation")
+
+        r_safe, source = safety_radius(folder, summary, ego)
+        fig, ax = plt.subplots(figsize=(6.4, 3.0))
+        e = traj[ego]
+        top = 0.0
+        for vid in others:
+            c = traj[vid]
+            n = min(len(c["t"]), len(e["t"]))
+            d = np.hypot(e["x"][:n] - c["x"][:n], e["y"][:n] - c["y"][:n])
+            ax.plot(e["t"][:n], d, color=colours[vid], lw=1.2, label=f"{ego}–{vid}")
+            top = max(top, float(np.nanmin(d)))
+        note = " (assumed)" if source == "assumed" else ""
+        ax.axhline(r_safe, color="k", ls="--", lw=1.2, label=f"R_safe = {r_safe:g} m{note}")
+        hits = [c for c in summary.get("collisions", []) if ego in (c.get("a"), c.get("b"))]
+        for k, hit in enumerate(hits):
+            ax.plot(
+                hit["t"],
+                0.0,
+                "rx",
+                ms=8,
+                mew=2,
+                clip_on=False,
+                label="collision" if k == 0 else None,
+            )
+        if task is not None:
+            ax.axvline(task, color="0.3", ls=":", lw=1.0, label=f"task done ({task:.2f} s)")
+        # the interaction is near R_safe: far-away cars would squash it to a line
+        ax.set_ylim(0.0, max(8.0 * r_safe, 1.3 * top))
+        ax.set(
+            xlabel="time t [s]", ylabel="distance to ego [m]", title=f"Inter-car distance — {title}"
+        )
+        _legend(ax, len(ids) + 1)
+        written += _save(fig, out, "distance")
+
+        if (folder / "causality.csv").exists():
+            written += plot_causality(folder / "causality.csv", out, title)
+        cms = sorted({k for c in traj.values() for k in c if k.startswith("cms_")})
+        if cms:
+            fig, ax = plt.subplots(figsize=(6.4, 3.0))
+            pal = _others_colours(len(cms))
+            for k, col in enumerate(cms):
+                c = traj[ego]
+                ax.plot(c["t"], c[col], lw=1.2, color=pal[k], label=col.removeprefix("cms_"))
+            ax.set(
+                xlabel="time t [s]",
+                ylabel="CMS index [-]",
+                ylim=(-0.02, 1.02),
+                title=f"CMS causality — {title}",
+            )
+            _legend(ax, len(cms))
+            written += _save(fig, out, "cms")
+    return written
+
+
+def plot_causality(path: Path, out: Path, title: str) -> list[Path]:
+    """CMS index of each neighbour → target pair over time (``causality.csv``), and below
+    it, per pair, the ticks flagged causal (CMS) against the ticks the target's QP truly
+    had that constraint active (ground truth)."""
+    per: dict[tuple[str, str], dict[str, list[float]]] = {}
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            d = per.setdefault((r["target"], r["neighbour"]), {"t": [], "i": [], "c": [], "a": []})
+            d["t"].append(float(r["t"]))
+            d["i"].append(float(r["index"]) if r["index"] else math.nan)
+            d["c"].append(float(r["causal"] or 0))
+            d["a"].append(float(r["truth_active"] or 0))
+    pairs = [k for k, d in per.items() if np.nanmax(d["i"] + [0]) > 0 or max(d["a"] + [0]) > 0]
+    if not pairs:
+        return []
+    pal = _others_colours(len(pairs))
+    fig, (ax, raster) = plt.subplots(
+        2,
+        1,
+        figsize=(6.4, 3.6 + 0.18 * len(pairs)),
+        sharex=True,
+        gridspec_kw={"height_ratios": [3, 0.5 + 0.35 * len(pairs)]},
+    )
+    for k, pair in enumerate(pairs):
+        d = {key: np.array(v) for key, v in per[pair].items()}
+        ax.plot(d["t"], d["i"], color=pal[k], lw=1.1, label=f"{pair[1]} → {pair[0]}")
+        for flag, dy, style in (("c", 0.15, {"color": pal[k]}), ("a", -0.15, {"color": "k"})):
+            on = d[flag] > 0
+            raster.scatter(d["t"][on], np.full(on.sum(), k + dy), marker="|", s=30, lw=1.2, **style)
+    ax.set(ylabel="CMS index [-]", ylim=(-0.02, 1.02), title=f"CMS causality — {title}")
+    _legend(ax, len(pairs) + 6)
+    raster.set_yticks(range(len(pairs)), [f"{p[1]}→{p[0]}" for p in pairs])
+    raster.set_ylim(-0.6, len(pairs) - 0.4)
+    raster.set(xlabel="time t [s]")
+    raster.grid(axis="y", visible=False)
+    raster.text(
+        1.0,
+        1.02,
+        "upper ticks: flagged causal (CMS); lower, black: truly active",
+        transform=raster.transAxes,
+        ha="right",
+        va="bottom",
+        fontsize=7,
+    )
+    fig.tight_layout()
+    return _save(fig, out, "causality")
+
+
+def _legend(ax: plt.Axes, n: int) -> None:
+    if n > 5:  # many cars: a legend row under the plot instead of over the curves
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=min(n, 5), frameon=False)
+    else:
+        ax.legend(loc="best", framealpha=0.9)
+
+
+# -- batch / reproduce folders --------------------------------------------------------------
+def plot_completion(grid: dict[tuple[str, str], list[dict[str, Any]]], out: Path) -> list[Path]:
+    """Completion-time distributions: one panel per scenario, one violin per method."""
+    from bullet_cbf.experiments import PAPER_EFFICIENCY
+
+    scenarios = list(dict.fromkeys(sc for sc, _ in grid))
+    rng = np.random.default_rng(0)  # jitter only
+    known = list(METHOD_COLOURS)
+    rank = {m: (known.index(m) if m in known else len(known), m) for _, m in grid}
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(
+            1, len(scenarios), figsize=(3.4 * len(scenarios) + 0.4, 3.4), squeeze=False
+        )
+        for ax, sc in zip(axes[0], scenarios, strict=True):
+            methods = sorted((m for s, m in grid if s == sc), key=rank.__getitem__)
+            paper = PAPER_EFFICIENCY.get(sc, {})
+            labels = []
+            for k, m in enumerate(methods):
+                rows = grid[sc, m]
+                t = np.array([r["task_time"] for r in rows if r.get("task_time") is not None])
+                missing = len(rows) - t.size
+                colour = METHOD_COLOURS.get(m, OTHER_COLOURS[k % len(OTHER_COLOURS)])
+                if t.size > 1:
+                    v = ax.violinplot([t], positions=[k], widths=0.7, showextrema=False)
+                    for body in v["bodies"]:
+                        body.set_facecolor(colour)
+                        body.set_alpha(0.25)
+                    ax.boxplot(
+                        [t],
+                        positions=[k],
+                        widths=0.18,
+                        showfliers=False,
+                        medianprops={"color": colour, "lw": 1.5},
+                    )
+                if t.size:
+                    ax.scatter(
+                        k + rng.uniform(-0.22, 0.22, t.size),
+                        t,
+                        s=9,
+                        color=colour,
+                        alpha=0.7,
+                        lw=0,
+                        zorder=3,
+                    )
+                    ax.errorbar(
+                        k - 0.42,
+                        t.mean(),
+                        yerr=t.std(ddof=1) if t.size > 1 else 0,
+                        fmt="o",
+                        color=colour,
+                        ms=5,
+                        capsize=3,
+                        zorder=4,
+                    )
+                if m in paper:
+                    mean, std = paper[m]
+                    ax.errorbar(
+                        k + 0.42, mean, yerr=std, fmt="D", color="k", ms=4, capsize=3, zorder=4
+                    )
+                labels.append(f"{m}\n(n={t.size}" + (f", {missing} not done)" if missing else ")"))
+            ax.set_xticks(range(len(methods)), labels)
+            ax.set_xlim(-0.7, len(methods) - 0.3)
+            ax.set(ylabel="task completion time [s]", title=sc)
+            ax.grid(axis="x", visible=False)
+        from matplotlib.lines import Line2D
+
+        handles = [
+            Line2D([], [], color="0.35", marker="o", ls="", ms=5, label="ours: mean ± std"),
+            Line2D([], [], color="0.35", marker=".", ls="", ms=6, label="ours: one trial"),
+            Line2D([], [], color="k", marker="D", ls="", ms=4, label="paper: mean ± std"),
+        ]
+        fig.legend(
+            handles=handles, loc="upper center", ncol=3, frameon=False, bbox_to_anchor=(0.5, 1.06)
+        )
+        fig.tight_layout()
+        return _save(fig, out, "completion_times")
+
+
+def plot_folder(folder: Path, out: Path | None = None) -> list[Path]:
+    """Every figure that ``folder`` supports, into ``out`` (default ``folder/figures``)."""
+    from bullet_cbf.batch import RESULTS, read_rows
+    from bullet_cbf.experiments import load_grid
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise PlotError(f"{folder}: no such folder")
+    out = Path(out) if out is not None else folder / "figures"
+    if (folder / "trajectory.csv").exists():
+        return plot_run(folder, out)
+    if (folder / RESULTS).exists():
+        manifest = json.loads((folder / "manifest.json").read_text())
+        ident = manifest["identity"]
+        method = (ident.get("controllers") or {}).get("ego") or "scenario controllers"
+        return plot_completion({(ident["scenario"], method): read_rows(folder)}, out)
+    grid = load_grid(folder)
+    if grid:
+        return plot_completion(grid, out)
+    raise PlotError(
+        f"{folder}: nothing to plot (expected trajectory.csv + summary.json from 'run', "
+        f"{RESULTS} from 'batch', or <scenario>/<method>/{RESULTS} from 'reproduce')"
+    )

@@ -1,0 +1,159 @@
+"""``bullet-cbf plot``: the figures exist, are real images with something drawn, and a GIF.
+
+A figure "with something drawn" here: a PNG that opens, is at least 150 dpi-sized,
+is not one flat colour, and has more ink (non-white pixels) than an empty frame.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from bullet_cbf import batch, cli, plots, scenario
+
+DURATION = 4.0
+"""Simulated time of the test run [s]."""
+
+
+def run_cli(capsys: pytest.CaptureFixture[str], *argv: object) -> tuple[int, str, str]:
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_figure(path: Path, min_ink: float = 0.01) -> None:
+    assert path.exists(), path
+    with Image.open(path) as im:
+        im.verify()
+    with Image.open(path) as im:
+        w, h = im.size
+        assert w >= 600 and h >= 300, (path, im.size)
+        a = np.asarray(im.convert("RGB"), dtype=float)
+    assert a.std() > 5, f"{path.name} is blank"
+    ink = np.mean(a.min(axis=2) < 200)
+    assert ink > min_ink, f"{path.name}: only {ink:.3%} of the pixels are drawn"
+    pdf = path.with_suffix(".pdf")
+    assert pdf.exists() and pdf.read_bytes()[:5] == b"%PDF-"
+
+
+@pytest.fixture(scope="module")
+def run_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("plots") / "run"
+    code = cli.main(
+        [
+            "run",
+            "ramp_merge",
+            "--seed",
+            "3",
+            "--duration",
+            str(DURATION),
+            "--no-progress",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    return out
+
+
+def test_plot_of_a_run_folder_draws_deviation_and_distance(
+    capsys: pytest.CaptureFixture[str], run_folder: Path
+) -> None:
+    code, out, err = run_cli(capsys, "plot", run_folder)
+    assert code == 0, err
+    figs = run_folder / "figures"
+    for name in ("control_deviation", "distance"):
+        assert_figure(figs / f"{name}.png")
+        assert f"{figs / name}.png" in out
+    assert not (figs / "cms.png").exists()  # no cms_* columns in this trajectory
+    if (run_folder / "causality.csv").exists():  # the ego's online CMS learner ran
+        assert_figure(figs / "causality.png")
+
+
+def test_the_distance_figure_has_the_dashed_safety_radius(run_folder: Path) -> None:
+    summary = json.loads((run_folder / "summary.json").read_text())
+    r_safe, source = plots.safety_radius(run_folder, summary, "ego")
+    sc = scenario.load("ramp_merge")
+    assert source != "assumed"
+    assert r_safe == sc.resolve(sc.vehicle("ego"), "safety_radius")
+
+
+def test_cms_columns_get_their_own_figure(tmp_path: Path, run_folder: Path) -> None:
+    folder = tmp_path / "run"
+    shutil.copytree(run_folder, folder, ignore=shutil.ignore_patterns("figures"))
+    with open(run_folder / "trajectory.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    fields = [*rows[0].keys(), "cms_s1"]
+    with open(folder / "trajectory.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fields, lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            t = float(r["t"])
+            w.writerow(r | {"cms_s1": f"{0.5 + 0.4 * math.sin(t):.4f}"})
+    written = plots.plot_folder(folder)
+    assert folder / "figures" / "cms.png" in written
+    assert_figure(folder / "figures" / "cms.png")
+
+
+def _fake_batch(folder: Path, scenario: str, method: str, times: list[float | None]) -> None:
+    folder.mkdir(parents=True)
+    ident = {"scenario": scenario, "controllers": {"ego": method}, "seed": 0, "duration": None}
+    (folder / batch.MANIFEST).write_text(json.dumps({"identity": ident, "trials": len(times)}))
+    with open(folder / batch.RESULTS, "w") as fh:
+        for i, t in enumerate(times):
+            fh.write(batch.encode_row({"index": i, "status": "ok", "task_time": t}) + "\n")
+
+
+def test_plot_of_a_reproduce_folder_draws_completion_time_distributions(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    rng = np.random.default_rng(1)
+    for sc, base in (("ramp_merge", 4.0), ("roundabout", 10.0)):
+        for m, gain in (("impact_aware", 0.8), ("cbf_qp", 1.0)):
+            times = [*np.round(base * gain + rng.normal(0, 1, 30), 2).tolist(), None]
+            _fake_batch(tmp_path / sc / m, sc, m, times)
+    code, _, err = run_cli(capsys, "plot", tmp_path)
+    assert code == 0, err
+    assert_figure(tmp_path / "figures" / "completion_times.png", min_ink=0.02)
+
+
+def test_plot_of_a_batch_folder(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    _fake_batch(tmp_path / "b", "ramp_merge", "impact_aware", [3.1, 3.5, 4.0, None, 3.3])
+    code, _, err = run_cli(capsys, "plot", tmp_path / "b")
+    assert code == 0, err
+    assert_figure(tmp_path / "b" / "figures" / "completion_times.png")
+
+
+def test_video_of_a_run_is_an_animated_gif_of_the_trial(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, run_folder: Path
+) -> None:
+    code, out, err = run_cli(capsys, "plot", run_folder, "--video", "--out", tmp_path)
+    assert code == 0, err
+    gif = tmp_path / "run.gif"
+    assert f"wrote {gif}" in out
+    with Image.open(gif) as im:
+        # one frame every 2 control ticks of 0.05 s
+        assert im.n_frames == round(DURATION / 0.05 / 2)
+        assert im.size == (320, 320)
+        im.seek(im.n_frames // 2)
+        a = np.asarray(im.convert("RGB"), dtype=float)
+    assert a.std() > 5
+    # the ego (blue) is in the frame
+    blue = (a[:, :, 2] > 150) & (a[:, :, 0] < 80) & (a[:, :, 1] < 120)
+    assert blue.sum() > 4
+
+
+def test_plot_of_an_empty_folder_exits_2_with_one_message(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    code, _, err = run_cli(capsys, "plot", tmp_path)
+    assert code == 2
+    msgs = [line for line in err.splitlines() if line.startswith("bullet-cbf: error:")]
+    assert len(msgs) == 1 and "nothing to plot" in msgs[0]
