@@ -7,11 +7,13 @@ naming the file and the field and exit with status 2; nothing half-written is le
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 USAGE_ERROR = 2
@@ -241,9 +243,9 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_batch(args: argparse.Namespace) -> None:
-    from bullet_cbf.batch import BatchError, run_batch
+    from bullet_cbf.batch import run_batch
 
-    try:
+    with _batch_errors():
         res = run_batch(
             args.scenario,
             args.trials,
@@ -257,6 +259,20 @@ def _cmd_batch(args: argparse.Namespace) -> None:
             retry_failed=args.retry_failed,
             progress=not args.no_progress,
         )
+    n = len(res.rows)
+    print(
+        f"{n} trial rows in {res.out} ({res.ran} run now, {res.failed} failed); "
+        f"wrote results.jsonl, results.csv, manifest.json"
+    )
+
+
+@contextlib.contextmanager
+def _batch_errors() -> Iterator[None]:
+    """Batch input errors exit 2; Ctrl-C keeps the finished rows and exits 130."""
+    from bullet_cbf.batch import BatchError
+
+    try:
+        yield
     except BatchError as exc:
         raise UserError(str(exc)) from None
     except KeyboardInterrupt:
@@ -265,18 +281,12 @@ def _cmd_batch(args: argparse.Namespace) -> None:
             file=sys.stderr,
         )
         raise SystemExit(130) from None
-    n = len(res.rows)
-    print(
-        f"{n} trial rows in {res.out} ({res.ran} run now, {res.failed} failed); "
-        f"wrote results.jsonl, results.csv, manifest.json"
-    )
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> None:
     from bullet_cbf import experiments
-    from bullet_cbf.batch import BatchError
 
-    try:
+    with _batch_errors():
         paths = experiments.reproduce(
             args.experiment,
             args.out,
@@ -289,14 +299,6 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
             retry_failed=args.retry_failed,
             progress=not args.no_progress,
         )
-    except BatchError as exc:
-        raise UserError(str(exc)) from None
-    except KeyboardInterrupt:
-        print(
-            "interrupted: finished trials are saved; rerun the same command to finish",
-            file=sys.stderr,
-        )
-        raise SystemExit(130) from None
     print(paths["md"].read_text(), end="")
     print("wrote " + ", ".join(str(p) for p in paths.values()))
 

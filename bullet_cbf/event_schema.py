@@ -67,7 +67,6 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails
 
-from bullet_cbf import control
 from bullet_cbf.sensing import NoiseParams
 
 if TYPE_CHECKING:
@@ -283,7 +282,7 @@ class EventSpec(_Model):
 # -- load-time checks ------------------------------------------------------------------------
 def check_events(sc: Scenario) -> None:
     """Cross-field checks of ``sc.spec.events``; raises ScenarioError naming the field."""
-    from bullet_cbf.scenario import ScenarioError, _fmt_loc
+    from bullet_cbf.scenario import ScenarioError, check_controller
 
     src, spec = sc.source, sc.spec
     ids = set(sc.vehicle_ids)
@@ -336,20 +335,7 @@ def check_events(sc: Scenario) -> None:
         if hasattr(ac, "vehicle"):
             need(ac.vehicle, "action.vehicle")
         if isinstance(ac, SetController):
-            try:
-                cls = control.resolve(ac.controller)
-            except control.ControllerError as exc:
-                raise ScenarioError(f"{where}.action.controller: {exc}") from None
-            model = getattr(cls, "Params", None)
-            if isinstance(model, type) and issubclass(model, BaseModel):
-                try:
-                    model.model_validate(ac.params)
-                except ValidationError as exc:
-                    err = exc.errors()[0]
-                    msg = "unknown parameter" if err["type"] == "extra_forbidden" else err["msg"]
-                    raise ScenarioError(
-                        f"{where}.action.params.{_fmt_loc(err['loc'])}: {msg}"
-                    ) from None
+            check_controller(ac.controller, ac.params, f"{where}.action")
         elif isinstance(ac, NoiseBurst):
             if not ac.changes():
                 raise ScenarioError(f"{where}.action: a noise action changes nothing")

@@ -263,9 +263,30 @@ def from_dict(data: dict, source: str = "<dict>", text: str | None = None) -> Sc
     return scenario
 
 
+def check_controller(spec: str, params: dict[str, Any], where: str) -> None:
+    """A controller spec that resolves and parameters its ``Params`` accept.
+
+    Errors name ``<where>.controller`` or ``<where>.params.<name>``.
+    """
+    from bullet_cbf import control
+
+    try:
+        cls = control.resolve(spec)
+    except control.ControllerError as exc:
+        raise ScenarioError(f"{where}.controller: {exc}") from None
+    model = getattr(cls, "Params", None)
+    if isinstance(model, type) and issubclass(model, BaseModel):
+        try:
+            model.model_validate(params)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            msg = "unknown parameter" if err["type"] == "extra_forbidden" else err["msg"]
+            raise ScenarioError(f"{where}.params.{_fmt_loc(err['loc'])}: {msg}") from None
+
+
 def _check_semantics(sc: Scenario, data: dict) -> None:
     """Cross-field checks: ids, routes, starts, controllers, noise, overlaps."""
-    from bullet_cbf import control, sensing
+    from bullet_cbf import sensing
 
     src, spec, track = sc.source, sc.spec, sc.track
     seen: dict[str, int] = {}
@@ -296,19 +317,7 @@ def _check_semantics(sc: Scenario, data: dict) -> None:
                 f"({route.length:.1f} m long; starts must leave "
                 f"{ROUTE_END_MARGIN + 5.0:.0f} m)"
             )
-        spec_name = sc.resolve(v, "controller")
-        try:
-            cls = control.resolve(spec_name)
-        except control.ControllerError as exc:
-            raise ScenarioError(f"{where}.controller: {exc}") from None
-        params_model = getattr(cls, "Params", None)
-        if isinstance(params_model, type) and issubclass(params_model, BaseModel):
-            try:
-                params_model.model_validate(v.params)
-            except ValidationError as exc:
-                err = exc.errors()[0]
-                msg = "unknown parameter" if err["type"] == "extra_forbidden" else err["msg"]
-                raise ScenarioError(f"{where}.params.{_fmt_loc(err['loc'])}: {msg}") from None
+        check_controller(sc.resolve(v, "controller"), v.params, where)
         alpha = sc.resolve(v, "alpha")
         if len(alpha) < 1:
             raise ScenarioError(f"{where}.alpha: needs at least one component")
