@@ -54,6 +54,7 @@ def _loop(controllers: str | None, seconds: float, learning: bool = True) -> dic
 def bench(quick: bool = False) -> dict[str, Any]:
     """Measure everything; ``quick`` shortens each measurement."""
     from bullet_cbf import bench_causality, bench_estimation, bench_qp
+    from bullet_cbf.batch import bench_batch
 
     seconds = 5.0 if quick else 20.0
     out: dict[str, Any] = {
@@ -68,4 +69,5 @@ def bench(quick: bool = False) -> dict[str, Any]:
         "estimation": bench_estimation.bench(),
     }
     out["causality"] = bench_causality.bench()
+    out["batch"] = bench_batch(trials=4 if quick else 8)
     return out
