@@ -336,10 +336,10 @@ class RampHighway(Track):
         downstream: float = 400.0,
         height: float = 3.0,
         grade: float = 0.03,
-        merge_angle: float = 20.0,
+        merge_angle: float = 25.0,
         approach: float = 70.0,
         deck: float = 40.0,
-        blend_radius: float = 80.0,
+        blend_radius: float = 50.0,
     ) -> None:
         super().__init__()
         self.lane_width = lane_width
@@ -349,9 +349,12 @@ class RampHighway(Track):
         th = math.radians(merge_angle)
         d = np.array([math.cos(th), math.sin(th)])
         # The taper: a circular arc of ``blend_radius`` tangent to the main lane at the
-        # merge point (x = 0).  A kinked 20° merge cannot be driven at 20 m/s; an arc
-        # of 80 m allows √(a_lat·80) ≈ 18 m/s and keeps the two cars ≥ 8 m apart when
-        # both are 38–46 m before the merge point (paper's start range).
+        # merge point (x = 0).  A kinked merge cannot be driven at 20 m/s; the 50 m arc
+        # allows √(a_lat·50) ≈ 14 m/s and keeps the two cars 11.7–15.7 m apart when
+        # both are 38–46 m before the merge point (the paper's start range).  With a
+        # 20° approach and an 80 m arc they started 8.4 m apart, converging: the
+        # CBF-QPs were infeasible at spawn in several seeds (both cars braked level,
+        # 1 collision in 20 seeds); 25°/50 m gave none in 20 seeds.
         rb = blend_radius
         q1 = np.array([-rb * math.sin(th), -rb * (1.0 - math.cos(th))])  # start of the arc
         q0 = q1 - approach * d  # start of the straight approach

@@ -210,20 +210,12 @@ def check_cbf_safety(name: str, seeds: tuple[int, ...]) -> None:
     assert not failures, f"{len(failures)}/{len(seeds)} seeds unsafe:\n" + "\n".join(failures)
 
 
-RAMP_FAST_REASON = (
-    "noise-free ramp, seeds 0-2, each has a collision: seed 0 spawns at h = -0.056 (both "
-    "cars at 20 m/s, converging), 52 infeasible ticks, min h = -0.724 (t=0.90 s, centre "
-    "distance 2.63 m), contact at t=1.93 s; seeds 1, 2 merge (min h > 0.5 until then) but "
-    "collide at t=10.57/10.48 s when both cars pull up at the route end (ROUTE_END_MARGIN) "
-    "one behind the other, min h -0.193/-0.208; near-boundary lag 19.5-20 m/s -> "
-    "eps = 4.2 >= 1 (vacuous)"
-)
 RAMP_SLOW_REASON = (
-    "noise-free ramp, 20 seeds: min h < 0 in 20/20 seeds (-0.19 to -0.78); collisions in "
-    "13/20 (14 contacts): at the merge in seeds 0 (t=1.93), 10 (2.07), 17 (1.07, 1.68), and "
-    "at the route-end pull-up in seeds 1, 2, 7, 8, 11, 12, 13, 15, 16, 18 (t=8.7-10.6 s); "
-    "spawn h < 0 in seeds 0, 4, 5, 6, 14; both cars infeasible (stopped side by side) for "
-    "~all 240 ticks in seeds 4, 5, 6, 14; near-boundary lag 19.5-22.1 m/s -> eps >= 4.17"
+    "noise-free ramp (25° approach, 50 m taper arc), 20 seeds: no collision in any seed, "
+    "but min h < 0 in 6/20 (seeds 4, 5, 6, 11, 14, 15: -0.01 to -0.36, all at t = "
+    "1.15-1.30 s at the merge); in each the CBF-QPs went infeasible (9-25 ticks), so the "
+    "emergency brake, not the CBF, governed the approach (near-boundary lag 15-19.5 m/s "
+    "-> eps >= 3.3, vacuous)"
 )
 
 
@@ -231,7 +223,7 @@ RAMP_SLOW_REASON = (
     "name",
     [
         "roundabout",
-        pytest.param("ramp_merge", marks=known_failure(RAMP_FAST_REASON)),
+        "ramp_merge",
     ],
 )
 def test_cbf_qp_everywhere_noise_free_is_safe(name):

@@ -269,13 +269,13 @@ def test_collision_terminates_with_the_penalty(aggressive):
         assert terminated and not truncated and info["completion_time"] == info["t"]
 
 
-def test_safety_filter_on_the_shipped_ramp_adds_no_collision_to_the_cbf_qp_ego():
-    """RampMerge-v0 itself, seeds 0–9: a filtered full-speed ego collides only where the
-    scenario's own CBF-QP ego (``cbf_qp``, no agent) collides too, and the filter removes
-    every collision of the unfiltered full-speed ego.
+def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
+    """RampMerge-v0 itself, seeds 0–9: a filtered full-speed ego never collides, while the
+    unfiltered full-speed ego does on some seeds (the filter is what makes it safe).
 
-    Measured: unfiltered 4/10 collide (seeds 1, 2, 7, 8); filtered 1/10 (seed 0, the
-    level start of :func:`ego_behind_ramp`, where the cbf_qp ego collides identically)."""
+    Measured: unfiltered 4/10 collide (seeds 1, 2, 7, 8); filtered 0/10; the scenario's own
+    ``cbf_qp`` ego 0/10.  (Before the ramp's 25°/50 m taper, seed 0 started the cars
+    level 8.4 m apart and both CBF-QPs went infeasible: see :func:`ego_behind_ramp`.)"""
     sc = scenario_mod.load("ramp_merge")
     filtered, unfiltered, reference = set(), set(), set()
     for seed in range(10):
@@ -295,8 +295,9 @@ def test_safety_filter_on_the_shipped_ramp_adds_no_collision_to_the_cbf_qp_ego()
     print(
         "filtered", sorted(filtered), "unfiltered", sorted(unfiltered), "cbf_qp", sorted(reference)
     )
-    assert filtered <= reference  # what remains is the CBF-QP's own (s1's emergency brake)
-    assert unfiltered - reference  # ... and the policy alone collides where it does not
+    assert not filtered, filtered
+    assert filtered <= reference
+    assert unfiltered - reference  # the policy alone collides where the CBF-QP does not
 
 
 def _observation(others: dict[str, tuple], speed: float = 20.0) -> Observation:

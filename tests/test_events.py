@@ -228,7 +228,7 @@ def test_barrier_and_cms_triggers_fire_on_the_first_tick_their_condition_holds()
     evs = [
         {
             "name": "close",
-            "trigger": {"type": "barrier", "vehicles": ["ego", "s1"], "below": 0.5},
+            "trigger": {"type": "barrier", "vehicles": ["ego", "s1"], "below": 1.5},
             "action": {"type": "set_speed", "vehicle": "s1", "speed": 20.0},
         },
         {
@@ -250,7 +250,7 @@ def test_barrier_and_cms_triggers_fire_on_the_first_tick_their_condition_holds()
         ticks = sim.run()
     ego, s1 = rows_of(ticks, "ego"), rows_of(ticks, "s1")
     h = {t: barrier((ego[t]["x"], ego[t]["y"]), (s1[t]["x"], s1[t]["y"]), radius) for t in ego}
-    first_h = min(t for t in h if h[t] <= 0.5)
+    first_h = min(t for t in h if h[t] <= 1.5)
     assert first_h > sim.dt, "h must start above the threshold (else the test shows nothing)"
     fired = {e["name"]: e["t"] for e in scripted(sim)}
     assert fired["close"] == pytest.approx(first_h)
