@@ -461,6 +461,7 @@ def figure_cms(
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=150)
+    fig.savefig(out.with_suffix(".pdf"))  # vector copy for papers
     plt.close(fig)
     return out
 

@@ -43,6 +43,8 @@ def run_trial(
     progress: bool,
 ) -> Path:
     """Run one scenario and write trajectory.csv, summary.json and snapshot.png into ``out``."""
+    from PIL import Image
+
     from bullet_cbf import control, output, render, scenario
     from bullet_cbf.sim import Simulation
 
@@ -65,6 +67,16 @@ def run_trial(
         sim = Simulation(sc, seed=seed, controllers=controllers, gui=gui, duration=duration)
     except (scenario.ScenarioError, control.ControllerError) as exc:
         raise UserError(str(exc)) from None
+    target = sim.online.target if sim.online is not None else None
+    picture: list = []
+
+    def take_snapshot(s: Simulation, tick: object) -> None:
+        # the moment of the interaction: when the ego reaches its merge point
+        ego = s.agents[s.observer]
+        if not picture and ego.route.merge_s is not None and ego.s >= ego.route.merge_s:
+            picture.append(render.snapshot_image(s.world, s.observer, target))
+
+    sim.hooks.append(take_snapshot)
     t0 = time.perf_counter()
     with sim:
         ticks = sim.run(progress=progress)
@@ -77,8 +89,10 @@ def run_trial(
             output.write_atomic(tmp / "summary.json", output.summary_json(summary))
             if sim.online is not None:
                 output.write_atomic(tmp / "causality.csv", output.causality_csv(sim.online.records))
-            target = "s5" if "s5" in sim.agents else None
-            render.snapshot(sim.world, tmp / "snapshot.png", sim.ids[0], target)
+            image = (
+                picture[0] if picture else render.snapshot_image(sim.world, sim.observer, target)
+            )
+            Image.fromarray(image).save(tmp / "snapshot.png")
             if out.exists():
                 shutil.rmtree(out)
             tmp.rename(out)
@@ -157,7 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # -- batch, reproduce, plot (bullet_cbf.batch, .experiments, .plots, .video) -------------------
-def _batch_options(p: argparse.ArgumentParser, trials_default: int | None) -> None:
+def _batch_options(
+    p: argparse.ArgumentParser, trials_default: int | None, trials_help: str | None = None
+) -> None:
     if trials_default is None:
         p.add_argument("--trials", type=int, required=True, help="number of trials N (>= 1)")
     else:
@@ -165,7 +181,7 @@ def _batch_options(p: argparse.ArgumentParser, trials_default: int | None) -> No
             "--trials",
             type=int,
             default=trials_default,
-            help=f"trials per batch (>= 1; default {trials_default})",
+            help=trials_help or f"trials per batch (>= 1; default {trials_default})",
         )
     p.add_argument(
         "--seed",
@@ -213,13 +229,15 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
 
     rep = sub.add_parser(
         "reproduce",
-        help="reproduce a paper experiment: efficiency",
+        help="reproduce a paper experiment: efficiency, alpha-table",
         description="Reproduce a paper experiment and write its report beside the paper's "
         "numbers (Markdown, CSV, JSON).",
     )
-    rep.add_argument("experiment", choices=["efficiency"], help="which experiment")
-    _batch_options(rep, 100)
-    rep.set_defaults(func=_cmd_reproduce)
+    rep.add_argument("experiment", choices=["efficiency", "alpha-table"], help="which experiment")
+    _batch_options(
+        rep, 100, "trials (>= 1; default as in the paper: efficiency 100, alpha-table 200)"
+    )
+    rep.set_defaults(func=_cmd_reproduce, trials=None)  # None: the experiment's own default
 
     plot = sub.add_parser(
         "plot",
@@ -287,10 +305,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
     from bullet_cbf import experiments
 
     with _batch_errors():
+        trials = {} if args.trials is None else {"trials": args.trials}
         paths = experiments.reproduce(
             args.experiment,
             args.out,
-            trials=args.trials,
+            **trials,
             seed=args.seed,
             workers=args.workers,
             backend=args.backend,

@@ -4,9 +4,9 @@
   ``control_deviation`` — commanded minus nominal speed over time per car [m/s]
   (paper Fig. 3c/4c, top); ``distance`` — ego-to-car distance over time [m] with
   the safety radius R_safe dashed and collisions marked (Fig. 3c/4c, bottom);
-  ``causality`` — the ego learner's CMS index per neighbour → target pair over
-  time with its causal flags against the ground truth, when the run wrote
-  ``causality.csv``; ``cms`` — the same from ``cms_*`` trajectory columns.
+  ``causality`` — the paper's Fig. 1 (right), the ego learner's CMS index per
+  neighbour of the target over time with the truly active intervals shaded, when
+  the run wrote ``causality.csv`` (:func:`bullet_cbf.causality_eval.figure_cms`).
 * A **batch** folder (``results.jsonl``) or a **reproduce** folder
   (``<scenario>/<method>/results.jsonl``): ``completion_times`` — the task
   completion time distribution per method (violin, box and every trial as a
@@ -190,71 +190,10 @@ def plot_run(folder: Path, out: Path) -> list[Path]:
         written += _save(fig, out, "distance")
 
         if (folder / "causality.csv").exists():
-            written += plot_causality(folder / "causality.csv", out, title)
-        cms = sorted({k for c in traj.values() for k in c if k.startswith("cms_")})
-        if cms:
-            fig, ax = plt.subplots(figsize=(6.4, 3.0))
-            pal = _others_colours(len(cms))
-            for k, col in enumerate(cms):
-                c = traj[ego]
-                ax.plot(c["t"], c[col], lw=1.2, color=pal[k], label=col.removeprefix("cms_"))
-            ax.set(
-                xlabel="time t [s]",
-                ylabel="CMS index [-]",
-                ylim=(-0.02, 1.02),
-                title=f"CMS causality — {title}",
-            )
-            _legend(ax, len(cms))
-            written += _save(fig, out, "cms")
+            from bullet_cbf.causality_eval import figure_cms
+
+            written.append(figure_cms(folder, out / "causality.png", title=f"CMS — {title}"))
     return written
-
-
-def plot_causality(path: Path, out: Path, title: str) -> list[Path]:
-    """CMS index of each neighbour → target pair over time (``causality.csv``), and below
-    it, per pair, the ticks flagged causal (CMS) against the ticks the target's QP truly
-    had that constraint active (ground truth)."""
-    per: dict[tuple[str, str], dict[str, list[float]]] = {}
-    with open(path, newline="") as fh:
-        for r in csv.DictReader(fh):
-            d = per.setdefault((r["target"], r["neighbour"]), {"t": [], "i": [], "c": [], "a": []})
-            d["t"].append(float(r["t"]))
-            d["i"].append(float(r["index"]) if r["index"] else math.nan)
-            d["c"].append(float(r["causal"] or 0))
-            d["a"].append(float(r["truth_active"] or 0))
-    pairs = [k for k, d in per.items() if np.nanmax(d["i"] + [0]) > 0 or max(d["a"] + [0]) > 0]
-    if not pairs:
-        return []
-    pal = _others_colours(len(pairs))
-    fig, (ax, raster) = plt.subplots(
-        2,
-        1,
-        figsize=(6.4, 3.6 + 0.18 * len(pairs)),
-        sharex=True,
-        gridspec_kw={"height_ratios": [3, 0.5 + 0.35 * len(pairs)]},
-    )
-    for k, pair in enumerate(pairs):
-        d = {key: np.array(v) for key, v in per[pair].items()}
-        ax.plot(d["t"], d["i"], color=pal[k], lw=1.1, label=f"{pair[1]} → {pair[0]}")
-        for flag, dy, style in (("c", 0.15, {"color": pal[k]}), ("a", -0.15, {"color": "k"})):
-            on = d[flag] > 0
-            raster.scatter(d["t"][on], np.full(on.sum(), k + dy), marker="|", s=30, lw=1.2, **style)
-    ax.set(ylabel="CMS index [-]", ylim=(-0.02, 1.02), title=f"CMS causality — {title}")
-    _legend(ax, len(pairs) + 6)
-    raster.set_yticks(range(len(pairs)), [f"{p[1]}→{p[0]}" for p in pairs])
-    raster.set_ylim(-0.6, len(pairs) - 0.4)
-    raster.set(xlabel="time t [s]")
-    raster.grid(axis="y", visible=False)
-    raster.text(
-        1.0,
-        1.02,
-        "upper ticks: flagged causal (CMS); lower, black: truly active",
-        transform=raster.transAxes,
-        ha="right",
-        va="bottom",
-        fontsize=7,
-    )
-    fig.tight_layout()
-    return _save(fig, out, "causality")
 
 
 def _legend(ax: plt.Axes, n: int) -> None:

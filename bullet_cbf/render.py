@@ -48,8 +48,8 @@ def top_down(
     return img
 
 
-def snapshot(world: World, path: Path, ego: str, target: str | None = None) -> None:
-    """Save a top-down PNG framing the whole track."""
+def snapshot_image(world: World, ego: str, target: str | None = None) -> np.ndarray:
+    """A top-down RGB image framing the roundabout, or every car on the highway."""
     states = [c.state() for c in world.cars.values()]
     xs = [s.x for s in states]
     ys = [s.y for s in states]
@@ -59,4 +59,9 @@ def snapshot(world: World, path: Path, ego: str, target: str | None = None) -> N
         cx, cy = (min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2
         half = max(60.0, (max(xs) - min(xs)) / 2 + 25, (max(ys) - min(ys)) / 2 + 25)
     colour_cars(world, ego, target)
-    Image.fromarray(top_down(world, (cx, cy), half)).save(path)
+    return top_down(world, (cx, cy), half)
+
+
+def snapshot(world: World, path: Path, ego: str, target: str | None = None) -> None:
+    """Save :func:`snapshot_image` as a PNG."""
+    Image.fromarray(snapshot_image(world, ego, target)).save(path)

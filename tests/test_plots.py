@@ -6,10 +6,7 @@ is not one flat colour, and has more ink (non-white pixels) than an empty frame.
 
 from __future__ import annotations
 
-import csv
 import json
-import math
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +69,6 @@ def test_plot_of_a_run_folder_draws_deviation_and_distance(
     for name in ("control_deviation", "distance"):
         assert_figure(figs / f"{name}.png")
         assert f"{figs / name}.png" in out
-    assert not (figs / "cms.png").exists()  # no cms_* columns in this trajectory
     if (run_folder / "causality.csv").exists():  # the ego's online CMS learner ran
         assert_figure(figs / "causality.png")
 
@@ -83,23 +79,6 @@ def test_the_distance_figure_has_the_dashed_safety_radius(run_folder: Path) -> N
     sc = scenario.load("ramp_merge")
     assert source != "assumed"
     assert r_safe == sc.resolve(sc.vehicle("ego"), "safety_radius")
-
-
-def test_cms_columns_get_their_own_figure(tmp_path: Path, run_folder: Path) -> None:
-    folder = tmp_path / "run"
-    shutil.copytree(run_folder, folder, ignore=shutil.ignore_patterns("figures"))
-    with open(run_folder / "trajectory.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    fields = [*rows[0].keys(), "cms_s1"]
-    with open(folder / "trajectory.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fields, lineterminator="\n")
-        w.writeheader()
-        for r in rows:
-            t = float(r["t"])
-            w.writerow(r | {"cms_s1": f"{0.5 + 0.4 * math.sin(t):.4f}"})
-    written = plots.plot_folder(folder)
-    assert folder / "figures" / "cms.png" in written
-    assert_figure(folder / "figures" / "cms.png")
 
 
 def _fake_batch(folder: Path, scenario: str, method: str, times: list[float | None]) -> None:
