@@ -526,8 +526,8 @@ def test_snapshot_is_a_multicoloured_800px_png(ramp_run: Path) -> None:
     grey = (abs(r - g) < 12) & (abs(g - b) < 12) & (r > 40) & (r < 200)
     green = (g > r + 25) & (g > b + 25)
     blue = b > r + 100  # the ego
-    red = r > g + 100  # the other car
-    for name, mask in (("road", grey), ("grass", green), ("ego", blue), ("s1", red)):
+    yellow = (r > 180) & (g > 130) & (b < 80)  # s1, the learner's target
+    for name, mask in (("road", grey), ("grass", green), ("ego", blue), ("s1", yellow)):
         assert mask.sum() > 50, name
 
 
