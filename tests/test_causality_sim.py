@@ -157,3 +157,39 @@ def test_twenty_seeds_auc_per_pair_type() -> None:
     assert "merging" in scored and "ring" in scored
     for ty in scored:
         assert rep["auc_by_type"][ty] >= 0.85, (ty, rep["auc_by_type"])
+
+
+def test_closed_form_equals_bruteforce_on_simulator_data() -> None:
+    """Issue claim: closed-form leave-one-out == retraining (1e-8 relative) on the
+    ego's own estimates of a roundabout run: u = |v̂_s5| and h_s5,k from the trackers."""
+    from bullet_cbf.causality import cms_index, cms_index_bruteforce
+    from bullet_cbf.cbf import barrier
+    from bullet_cbf.sim import Simulation
+
+    sc = scenario.load("roundabout")
+    rows: list[dict[str, float]] = []
+
+    def hook(sim: Simulation, tick: object) -> None:
+        est = sim.estimates[sim.observer]
+        if "s5" in est:
+            row = {"u": est["s5"].speed}
+            for k, e in est.items():
+                if k != "s5":
+                    row[k] = float(barrier(est["s5"].position, e.position, 6.0))
+            rows.append(row)
+
+    with Simulation(sc, seed=1, duration=8.0) as sim:
+        sim.hooks.append(hook)
+        sim.run()
+    u = np.array([r["u"] for r in rows])
+    checked = 0
+    for k in ("s3", "s4", "s7"):
+        h = np.array([r.get(k, math.nan) for r in rows])
+        for start in range(0, len(u) - 30, 15):
+            w = slice(start, start + 30)
+            if not np.isfinite(h[w]).all():
+                continue
+            fast, slow = cms_index(h[w], u[w]), cms_index_bruteforce(h[w], u[w])
+            assert fast == pytest.approx(slow, rel=1e-8, abs=1e-12)
+            checked += 1
+    assert checked >= 10
