@@ -392,6 +392,16 @@ EXPERIMENTS = {"efficiency": reproduce_efficiency}
 """``bullet-cbf reproduce NAME`` → the function that runs it and writes its report."""
 
 
+def _reproduce_alpha_table(out: Path, **options: Any) -> dict[str, Path]:
+    """Paper Table I (α-estimation accuracy): see :mod:`bullet_cbf.alpha_table`."""
+    from bullet_cbf.alpha_table import reproduce_alpha_table
+
+    return reproduce_alpha_table(out, **options)
+
+
+EXPERIMENTS["alpha-table"] = _reproduce_alpha_table
+
+
 def reproduce(name: str, out: Path, **options: Any) -> dict[str, Path]:
     """Run the named paper experiment (see :data:`EXPERIMENTS`)."""
     if name not in EXPERIMENTS:

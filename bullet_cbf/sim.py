@@ -215,6 +215,9 @@ class Simulation:
         if self.world is not None:
             self.world.close()
             self.world = None
+            # give the trial's objects back to the collector (reset froze them): a hook
+            # that forms a cycle with the simulation would otherwise leak it per trial
+            gc.unfreeze()
 
     def __enter__(self) -> Simulation:
         return self
