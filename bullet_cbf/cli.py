@@ -89,6 +89,7 @@ def run_trial(
             output.write_atomic(tmp / "summary.json", output.summary_json(summary))
             if sim.online is not None:
                 output.write_atomic(tmp / "causality.csv", output.causality_csv(sim.online.records))
+                output.write_atomic(tmp / "learning.csv", output.learning_csv(sim.online.alpha_log))
             image = (
                 picture[0] if picture else render.snapshot_image(sim.world, sim.observer, target)
             )

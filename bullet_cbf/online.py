@@ -150,6 +150,8 @@ class OnlineLearning:
         self._prev: tuple[dict[str, float | None], dict[str, bool]] | None = None
         """(h, causal) by neighbour of the last labelled tick (for the learner's ḣ)."""
         self._records: list[dict[str, Any]] = []
+        self.alpha_log: list[dict[str, Any]] = []
+        """Per tick: the ᾱ of the target published to the ego's controller (``learning.csv``)."""
 
     @property
     def records(self) -> list[dict[str, Any]]:
@@ -218,7 +220,18 @@ class OnlineLearning:
         if len(self._pending) > self.lag:
             self._label(*self._pending.popleft(), index)
         published = {(self.target, k): self._score(h_now.get(k), index[k]) for k in self.neighbours}
-        return self.published(), published
+        learned = self.published()
+        alpha = learned[self.target]
+        self.alpha_log.append(
+            {
+                "t": t,
+                "target": self.target,
+                **{f"alpha_{i + 1}": float(a) for i, a in enumerate(alpha.alpha)},
+                "samples": alpha.samples,
+                "source": "learned" if alpha.samples > 0 else "prior",
+            }
+        )
+        return learned, published
 
     def _label(self, t, h, raw, truth, index) -> None:
         """Label tick t with ``index`` (the window ending ``lag`` ticks later); learn."""

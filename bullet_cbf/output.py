@@ -63,6 +63,20 @@ def causality_csv(records: list[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
+def learning_csv(rows: list[dict[str, Any]]) -> str:
+    """``learning.csv``: per tick, the target's ᾱ [1/s] the ego's controller receives next
+    tick, the number of accepted Algorithm 2 estimates behind it, and learned/prior."""
+    if not rows:
+        return ""
+    cols = list(rows[0])
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for r in rows:
+        w.writerow([_fmt(r.get(c)) for c in cols])
+    return buf.getvalue()
+
+
 def _round(obj: Any) -> Any:
     if isinstance(obj, float):
         return round(obj, 6) if math.isfinite(obj) else None

@@ -52,7 +52,7 @@ CONTROL_RATE = 20.0
 """control_rate of both shipped scenarios [Hz]."""
 
 
-RUN_FILES = ["causality.csv", "snapshot.png", "summary.json", "trajectory.csv"]
+RUN_FILES = ["causality.csv", "learning.csv", "snapshot.png", "summary.json", "trajectory.csv"]
 """What ``run`` writes for a scenario with a ``[learning]`` target (both shipped ones)."""
 
 
