@@ -17,6 +17,7 @@ import importlib
 import importlib.metadata
 import importlib.util
 import sys
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -61,7 +62,7 @@ class Decision:
     """Extra per-tick log fields (active constraints, solve time, ...)."""
 
 
-class Controller:
+class Controller(ABC):
     """Base class for controllers; subclass and override :meth:`act`.
 
     ``Params`` lists the parameters a scenario may set; unknown ones are an error
@@ -85,9 +86,9 @@ class Controller:
         self.vehicle = vehicle
         self.seed = seed
 
-    def act(self, obs: Observation) -> float | Decision:  # pragma: no cover - interface
+    @abstractmethod
+    def act(self, obs: Observation) -> float | Decision:
         """Desired speed along the route [m/s] (or a :class:`Decision`)."""
-        raise NotImplementedError
 
 
 _LOADED: dict[Path, Any] = {}

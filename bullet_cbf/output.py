@@ -8,6 +8,7 @@ import json
 import math
 import os
 import platform
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -39,14 +40,18 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def trajectory_csv(ticks: list) -> str:
+def rows_csv(rows: Iterable[dict[str, Any]], columns: list[str]) -> str:
+    """CSV text of ``rows`` (dicts) in ``columns`` order, with byte-stable number formats."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(WRITTEN)
-    for tick in ticks:
-        for row in tick.rows:
-            w.writerow([_fmt(row.get(c)) for c in WRITTEN])
+    w.writerow(columns)
+    for row in rows:
+        w.writerow([_fmt(row.get(c)) for c in columns])
     return buf.getvalue()
+
+
+def trajectory_csv(ticks: list) -> str:
+    return rows_csv((row for tick in ticks for row in tick.rows), WRITTEN)
 
 
 CAUSALITY_COLUMNS = ["t", "target", "neighbour", "h", "index", "causal", "truth_active"]
@@ -55,26 +60,13 @@ and the ground truth (the target's QP had that constraint active)."""
 
 
 def causality_csv(records: list[dict[str, Any]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(CAUSALITY_COLUMNS)
-    for r in records:
-        w.writerow([_fmt(r.get(c)) for c in CAUSALITY_COLUMNS])
-    return buf.getvalue()
+    return rows_csv(records, CAUSALITY_COLUMNS)
 
 
 def learning_csv(rows: list[dict[str, Any]]) -> str:
     """``learning.csv``: per tick, the target's ᾱ [1/s] the ego's controller receives next
     tick, the number of accepted Algorithm 2 estimates behind it, and learned/prior."""
-    if not rows:
-        return ""
-    cols = list(rows[0])
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(cols)
-    for r in rows:
-        w.writerow([_fmt(r.get(c)) for c in cols])
-    return buf.getvalue()
+    return rows_csv(rows, list(rows[0])) if rows else ""
 
 
 def _round(obj: Any) -> Any:

@@ -184,7 +184,7 @@ def known_failure(reason: str) -> pytest.MarkDecorator:
 
 
 # -- claim 1: noise-free safety of cbf_qp on every car -------------------------------------
-def check_cbf_safety(name: str, seeds: tuple[int, ...]) -> None:
+def check_cbf_safety(name: str, seeds: tuple[int, ...]) -> bool:
     """Zero collisions and min h ≥ −ε (non-vacuous ε, see module docstring) on every seed."""
     lines, failures = [], []
     for seed in seeds:
@@ -208,6 +208,7 @@ def check_cbf_safety(name: str, seeds: tuple[int, ...]) -> None:
     report = "\n".join(lines)
     print(f"\n{name} (noise-free, cbf_qp everywhere):\n{report}")
     assert not failures, f"{len(failures)}/{len(seeds)} seeds unsafe:\n" + "\n".join(failures)
+    return True
 
 
 RAMP_SLOW_REASON = (
@@ -228,7 +229,7 @@ RAMP_SLOW_REASON = (
 )
 def test_cbf_qp_everywhere_noise_free_is_safe(name):
     """Claim 1 (3 seeds): no collision and min h ≥ −ε with cbf_qp on every car."""
-    check_cbf_safety(name, FAST_SEEDS)
+    assert check_cbf_safety(name, FAST_SEEDS)
 
 
 @pytest.mark.slow
@@ -241,11 +242,11 @@ def test_cbf_qp_everywhere_noise_free_is_safe(name):
 )
 def test_cbf_qp_everywhere_noise_free_is_safe_20_seeds(name):
     """Claim 1 (20 seeds)."""
-    check_cbf_safety(name, SLOW_SEEDS)
+    assert check_cbf_safety(name, SLOW_SEEDS)
 
 
 # -- claim 2: impact_aware deviates s1 less than cbf_qp on the ramp -----------------------
-def check_deviation(zero_noise: bool, seeds: tuple[int, ...]) -> None:
+def check_deviation(zero_noise: bool, seeds: tuple[int, ...]) -> bool:
     """Σ_seeds ∫|s1.cmd − s1.nominal| dt is smaller with ego = impact_aware than cbf_qp."""
     totals = {"cbf_qp": 0.0, "impact_aware": 0.0}
     lines = []
@@ -263,6 +264,7 @@ def check_deviation(zero_noise: bool, seeds: tuple[int, ...]) -> None:
     noise = "zero noise" if zero_noise else "scenario noise"
     print(f"\nramp_merge s1 deviation [m] ({noise}):\n{report}")
     assert totals["impact_aware"] < totals["cbf_qp"], report
+    return True
 
 
 DEVIATION_FAST_SCENARIO_REASON = (
@@ -294,7 +296,7 @@ DEVIATION_FAST_ZERO_REASON = (
 )
 def test_impact_aware_ego_deviates_s1_less(zero_noise):
     """Claim 2 (10 seeds): impact_aware for the ego makes s1 deviate less than cbf_qp."""
-    check_deviation(zero_noise, FAST_DEVIATION_SEEDS)
+    assert check_deviation(zero_noise, FAST_DEVIATION_SEEDS)
 
 
 @pytest.mark.slow
@@ -307,7 +309,7 @@ def test_impact_aware_ego_deviates_s1_less(zero_noise):
 )
 def test_impact_aware_ego_deviates_s1_less_20_seeds(zero_noise):
     """Claim 2 (20 seeds)."""
-    check_deviation(zero_noise, SLOW_SEEDS)
+    assert check_deviation(zero_noise, SLOW_SEEDS)
 
 
 # -- claim 3: infeasibility ⇒ brake fallback, flagged in the log ---------------------------
