@@ -269,20 +269,27 @@ def _cmd_batch(args: argparse.Namespace) -> None:
             args.scenario,
             args.trials,
             args.out,
-            seed=args.seed,
             controllers=_controller_overrides(args.controller),
-            duration=args.duration,
-            workers=args.workers,
-            backend=args.backend,
-            ray_address=args.ray_address,
-            retry_failed=args.retry_failed,
-            progress=not args.no_progress,
+            **_batch_run_options(args),
         )
     n = len(res.rows)
     print(
         f"{n} trial rows in {res.out} ({res.ran} run now, {res.failed} failed); "
         f"wrote results.jsonl, results.csv, manifest.json"
     )
+
+
+def _batch_run_options(args: argparse.Namespace) -> dict[str, object]:
+    """The options every batch-running command passes on (see :func:`_batch_options`)."""
+    return {
+        "seed": args.seed,
+        "duration": args.duration,
+        "workers": args.workers,
+        "backend": args.backend,
+        "ray_address": args.ray_address,
+        "retry_failed": args.retry_failed,
+        "progress": not args.no_progress,
+    }
 
 
 @contextlib.contextmanager
@@ -311,13 +318,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
             args.experiment,
             args.out,
             **trials,
-            seed=args.seed,
-            workers=args.workers,
-            backend=args.backend,
-            ray_address=args.ray_address,
-            duration=args.duration,
-            retry_failed=args.retry_failed,
-            progress=not args.no_progress,
+            **_batch_run_options(args),
         )
     print(paths["md"].read_text(), end="")
     print("wrote " + ", ".join(str(p) for p in paths.values()))

@@ -145,10 +145,6 @@ def resolve(spec: str) -> type[Controller]:
     return cls
 
 
-def known_names() -> list[str]:
-    return sorted(set(BUILTIN) | set(_entry_points()))
-
-
 def create(spec: str, params: dict[str, Any] | None = None) -> Controller:
     """Instantiate a controller from a spec and its parameters."""
     cls = resolve(spec)

@@ -137,7 +137,7 @@ class Override:
             v = self.speed
             if not self.respect_curves:
                 return min(v, sim.scenario.spec.defaults.speed_max), False
-        v = min(v, a.low.speed_limit(a.s), sim.scenario.spec.defaults.speed_max)
+        v = min(v, a.limit, sim.scenario.spec.defaults.speed_max)
         return v, False
 
 

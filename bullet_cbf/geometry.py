@@ -60,12 +60,6 @@ def join(*pieces: NDArray) -> NDArray:
     return np.vstack(out)
 
 
-def smoothstep(x: ArrayLike) -> NDArray:
-    """C¹ ramp from 0 (x ≤ 0) to 1 (x ≥ 1)."""
-    x = np.clip(np.asarray(x, dtype=float), 0.0, 1.0)
-    return x * x * (3 - 2 * x)
-
-
 @dataclass(frozen=True)
 class PathSample:
     """A point of a path: position [m], heading [rad], curvature [1/m], grade [-]."""
@@ -124,12 +118,6 @@ class Path:
         i, f = self._index(s)
         x, y, z = (c[i] + f * (c[i + 1] - c[i]) for c in self._cols[:3])
         return x, y, z
-
-    def max_curvature(self, s0: float, s1: float) -> float:
-        """max |κ| over [s0, s1] [1/m]."""
-        i0, _ = self._index(s0)
-        i1, _ = self._index(s1)
-        return float(np.max(np.abs(self.curvature[i0 : i1 + 2])))
 
     def locate(self, xy: ArrayLike, s_hint: float, window: float = 6.0) -> tuple[float, float]:
         """Arc length and signed lateral offset (left positive) [m] of the nearest point.

@@ -29,6 +29,7 @@ import numpy as np
 from bullet_cbf import control
 from bullet_cbf.estimation import TrackerBank
 from bullet_cbf.events import EventEngine, Override
+from bullet_cbf.geometry import PathSample
 from bullet_cbf.lowlevel import LowLevel, LowLevelParams
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
 from bullet_cbf.online import OnlineLearning, alpha_mse
@@ -66,6 +67,10 @@ class Agent:
     completed: float | None = None
     off_road: bool = False
     info: dict[str, Any] = field(default_factory=dict)
+    sample: PathSample | None = None
+    """The route at ``s`` (heading, grade, ...), read once per tick."""
+    limit: float = 0.0
+    """The curvature speed limit at ``s`` [m/s], read once per tick."""
     override: Override | None = None
     """A scripted command (bullet_cbf.events) that replaces the controller's output."""
     hard_brake: bool = False
@@ -227,9 +232,16 @@ class Simulation:
 
     # -- one tick ----------------------------------------------------------------------
     def _read_states(self) -> None:
+        """True states, route progress and the pair distances: once per tick."""
         for a in self.agents.values():
             a.state = a.car.state()
             a.s, a.lateral = a.route.path.locate((a.state.x, a.state.y), a.s)
+            a.sample = a.route.path.sample(a.s)
+            a.limit = a.low.speed_limit(a.s)
+        xy = np.array([(a.state.x, a.state.y) for a in self.agents.values()])
+        i, j = self._pair_index
+        self._pair_distances = np.hypot(*(xy[i] - xy[j]).T)
+        """Centre distance of every car pair, in the order of ``self._pairs`` [m]."""
 
     def _truth_array(self) -> np.ndarray:
         rows = []
@@ -240,8 +252,7 @@ class Simulation:
 
     def _observation(self, a: Agent) -> Observation:
         st = a.state
-        q = a.route.path.sample(a.s)
-        limit = a.low.speed_limit(a.s)
+        q, limit = a.sample, a.limit
         merge = math.inf if a.route.merge_s is None else a.route.merge_s - a.s
         me = SelfState(
             position=np.array([st.x, st.y]),
@@ -334,12 +345,13 @@ class Simulation:
                 cmd = a.cmd = 0.0  # end of the route: pull up and stay (never drive off it)
             a.steer = a.low.steering(st, a.s)
             left, right = a.low.ackermann(a.steer)
-            grade = a.route.path.sample(a.s).grade
-            omega, torque, braking = a.low.wheel_command(st, cmd, grade, a.hard_brake)
+            omega, torque, braking = a.low.wheel_command(st, cmd, a.sample.grade, a.hard_brake)
             a.car.command(left, right, omega, torque, braking)
-        near = self._near_pairs()
+        close = np.flatnonzero(self._pair_distances < NEAR_DISTANCE * 1.42)
+        near = [self._pairs[k] for k in close]
+        positions = {a.id: (a.state.x, a.state.y) for a in self.agents.values()}
         t3 = clock()
-        contacts = self.world.step(near)
+        contacts = self.world.step(near, positions)
         t4 = clock()
         self.t = round((self.ticks + 1) * self.dt, 9)
         self.ticks += 1
@@ -367,16 +379,6 @@ class Simulation:
         if self.stop_reason is None:
             self.stop_reason = reason
 
-    def _distances(self) -> np.ndarray:
-        """Centre distances of every car pair (upper triangle order of ``self._pairs``) [m]."""
-        xy = np.array([(a.state.x, a.state.y) for a in self.agents.values()])
-        i, j = self._pair_index
-        return np.hypot(*(xy[i] - xy[j]).T)
-
-    def _near_pairs(self) -> list[tuple[str, str]]:
-        d = self._distances()
-        return [self._pairs[k] for k in np.flatnonzero(d < NEAR_DISTANCE * 1.42)]
-
     def _record_contacts(self, contacts: list) -> list[dict[str, Any]]:
         touching = {(c.a, c.b) for c in contacts}
         new = []
@@ -390,7 +392,7 @@ class Simulation:
 
     def _update_metrics(self) -> None:
         if self._pairs:
-            d = self._distances()
+            d = self._pair_distances
             k = int(np.argmin(d))
             if d[k] < self.min_distance:
                 self.min_distance, self.min_distance_pair = float(d[k]), self._pairs[k]
@@ -422,7 +424,7 @@ class Simulation:
             "steer": a.steer,
             "route_s": a.s,
             "lateral": a.lateral,
-            "nominal_speed": a.info.get("nominal_speed", min(a.nominal, a.low.speed_limit(a.s))),
+            "nominal_speed": a.info.get("nominal_speed", min(a.nominal, a.limit)),
             "infeasible": int(a.emergency),
             "off_road": int(a.off_road),
         }

@@ -23,6 +23,7 @@ compass direction (x east, y north).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -116,15 +117,9 @@ class Track:
     def route(self, name: str) -> Route:
         return self.routes[name]
 
-    def extent(self) -> tuple[float, float, float, float]:
-        """Bounding box (xmin, xmax, ymin, ymax) of the paved surface [m]."""
-        pts = np.vstack([s.path.xy for s in self.strips])
-        return (
-            float(pts[:, 0].min()),
-            float(pts[:, 0].max()),
-            float(pts[:, 1].min()),
-            float(pts[:, 1].max()),
-        )
+    @functools.cached_property
+    def _narrowest_half_width(self) -> float:
+        return min(st.width for st in self.strips) / 2
 
     def off_road(self, x: float, y: float, lateral: float) -> bool:
         """True when (x, y) is outside every paved strip.
@@ -132,7 +127,7 @@ class Track:
         ``lateral`` is the offset from the car's own route [m]; within half the
         narrowest lane the answer is known without searching the other strips.
         """
-        if abs(lateral) <= min(st.width for st in self.strips) / 2:
+        if abs(lateral) <= self._narrowest_half_width:
             return False
         pt = np.array([[x, y]])
         return all(st.path.lateral_offsets(pt)[0] > st.width / 2 for st in self.strips)

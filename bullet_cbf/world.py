@@ -78,49 +78,52 @@ class World:
     def register(self, name: str) -> None:
         self._names[self.cars[name].body] = name
 
-    def step(self, near_pairs: list[tuple[str, str]]) -> list[Contact]:
+    def step(
+        self,
+        near_pairs: list[tuple[str, str]],
+        positions: dict[str, tuple[float, float]] | None = None,
+    ) -> list[Contact]:
         """Advance one control step (``substeps`` physics steps); return new contacts.
 
-        ``near_pairs`` are the car pairs close enough to touch; they (and every car
-        against the island) are checked after each substep, so brief impacts are not
-        missed.  The impulse of a contact event is the sum over its substeps.
+        ``near_pairs`` are the car pairs close enough to touch; they (and every car near
+        the island) are checked after each substep, so brief impacts are not missed.
+        ``positions`` (x, y of every car, if the caller has read them already) decide
+        which cars are near the island.  The impulse of a contact event is the sum over
+        its substeps.
         """
         c = self.client
+        # (event key, body a, body b, extra getContactPoints arguments)
+        probes = [((a, b), self.cars[a].body, self.cars[b].body, ()) for a, b in near_pairs]
+        island = self.bodies.island
+        if island is not None:
+            probes += [
+                ((name, "island"), self.cars[name].body, island, (-1, -1))  # chassis only
+                for name in self._near_island(positions)
+            ]
         impulses: dict[tuple[str, str], float] = {}
         first: dict[tuple[str, str], float] = {}
-        island = self.bodies.island
-        near_island = self._near_island() if island is not None else []
         dt = self.physics_dt  # pybullet reports normal *forces* [N]; impulse = Σ F·dt
         for k in range(self.substeps):
             p.stepSimulation(physicsClientId=c)
             t = self.time + (k + 1) * self.physics_dt
-            for a, b in near_pairs:
-                pts = p.getContactPoints(self.cars[a].body, self.cars[b].body, physicsClientId=c)
+            for key, body_a, body_b, links in probes:
+                pts = p.getContactPoints(body_a, body_b, *links, physicsClientId=c)
                 if pts:
-                    key = (a, b)
                     impulses[key] = impulses.get(key, 0.0) + sum(pt[9] for pt in pts) * dt
                     first.setdefault(key, t)
-            if island is not None:
-                for name in near_island:
-                    car = self.cars[name]
-                    pts = p.getContactPoints(car.body, island, -1, -1, physicsClientId=c)
-                    if pts:
-                        key = (name, "island")
-                        impulses[key] = impulses.get(key, 0.0) + sum(pt[9] for pt in pts) * dt
-                        first.setdefault(key, t)
         self.time += self.substeps * self.physics_dt
         return [Contact(first[k], k[0], k[1], impulses[k]) for k in sorted(impulses)]
 
-    def _near_island(self) -> list[str]:
+    def _near_island(self, positions: dict[str, tuple[float, float]] | None) -> list[str]:
         """Cars whose centre is within reach of the island's curb (checked each substep)."""
+        if positions is None:
+            positions = {
+                name: p.getBasePositionAndOrientation(car.body, physicsClientId=self.client)[0][:2]
+                for name, car in self.cars.items()
+            }
         r = (self.track.island_radius or 0.0) + NEAR_DISTANCE
         cx, cy = self.track.centre
-        out = []
-        for name, car in self.cars.items():
-            pos, _ = p.getBasePositionAndOrientation(car.body, physicsClientId=self.client)
-            if (pos[0] - cx) ** 2 + (pos[1] - cy) ** 2 < r * r:
-                out.append(name)
-        return out
+        return [n for n, (x, y) in positions.items() if (x - cx) ** 2 + (y - cy) ** 2 < r * r]
 
     def pairs(self) -> list[tuple[str, str]]:
         return list(itertools.combinations(sorted(self.cars), 2))

@@ -297,11 +297,7 @@ class ScenarioEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         s_before, was_off, was_done = ego.s, ego.off_road, ego.completed is not None
         # Nominal speeds as the controllers see them this tick (their arc length is
         # the one of the tick's observation: states are read at the end of a tick).
-        nominal = {
-            k: min(a.nominal, a.low.speed_limit(a.s))
-            for k, a in sim.agents.items()
-            if k != self.ego
-        }
+        nominal = {k: min(a.nominal, a.limit) for k, a in sim.agents.items() if k != self.ego}
         errors = ego.errors
         self._pending, self._in_control = u, False
         try:
