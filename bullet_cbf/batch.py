@@ -446,7 +446,7 @@ def _drive(
 
 
 # -- benchmark ------------------------------------------------------------------------------
-def bench_batch(trials: int = 8, scenario: str = "ramp_merge") -> dict[str, Any]:
+def bench_batch(trials: int = 16, scenario: str = "roundabout") -> dict[str, Any]:
     """Batch scaling on this machine: trials per minute with 1 and 2 local workers.
 
     Each measurement is a fresh batch of ``trials`` trials in a temporary folder,

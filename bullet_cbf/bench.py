@@ -69,5 +69,8 @@ def bench(quick: bool = False) -> dict[str, Any]:
         "estimation": bench_estimation.bench(),
     }
     out["causality"] = bench_causality.bench()
-    out["batch"] = bench_batch(trials=4 if quick else 8)
+    # Roundabout trials (8 cars, 20 s) as users run them; 16 of them make the pool's
+    # start-up (≈ 2 s: a spawned interpreter imports pybullet and CasADi) a small part
+    # of the wall time, as it is in a batch of hundreds.
+    out["batch"] = bench_batch(trials=4 if quick else 16, scenario="roundabout")
     return out

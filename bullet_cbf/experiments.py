@@ -34,7 +34,7 @@ from bullet_cbf.backends import make_backend
 from bullet_cbf.batch import BatchError, read_rows, run_batch
 from bullet_cbf.output import write_atomic
 
-EFFICIENCY_SCENARIOS = ("ramp_merge", "roundabout")
+EFFICIENCY_SCENARIOS = ("ramp_merge", "roundabout", "roundabout_entry")
 EFFICIENCY_METHODS: dict[str, dict[str, str]] = {
     "impact_aware": {"ego": "impact_aware"},
     "cbf_qp": {"ego": "cbf_qp"},
@@ -45,6 +45,7 @@ PAPER_EFFICIENCY: dict[str, dict[str, Any]] = {
     "ramp_merge": {"impact_aware": (3.42, 1.34), "cbf_qp": (4.24, 1.54), "improvement": 19.34},
     "roundabout": {"impact_aware": (9.77, 3.60), "cbf_qp": (10.26, 3.83), "improvement": 4.87},
 }
+"""(``roundabout_entry`` has no paper figures: it is our variant with an entry conflict.)"""
 """The paper's task completion times, mean ± std [s], 100 trials, and its improvement [%]."""
 
 
@@ -338,8 +339,9 @@ EFFICIENCY_COLUMNS = [
 
 EFFICIENCY_NOTES = [
     "completion time: the task completion time (ramp: both cars 20 m past the merge "
-    "point; roundabout: the ego 20 m past its merge point), mean ± sample std over the "
-    "trials that completed within the scenario's duration; 'not completed' counts the rest.",
+    "point; roundabout, roundabout_entry: the ego 20 m past its merge point), mean ± "
+    "sample std over the trials that completed within the scenario's duration; "
+    "'not completed' counts the rest.",
     "improvement: (T_cbf_qp − T_method) / T_cbf_qp × 100 on the means; 'paired gain' is "
     "T_cbf_qp − T_impact_aware per seed (both completed), 'faster/slower in' counts the "
     "seeds where impact_aware finished first / last (the rest are ties); Wilcoxon p is "

@@ -21,9 +21,17 @@ Choices the paper leaves open (documented defaults):
   with its own term (the paper's roundabout has 7 agents; a car that will not be
   disturbed contributes m_j = 0, so extra targets cost nothing).  A list of ids
   restricts the terms to those cars (when in range).  Targets include the cars
-  behind the ego — those are the ones its merge forces to react — while the ego's
-  own constraints, like every CBF-QP driver's, cover the cars ahead of and beside
-  it (responsibility rule, :func:`bullet_cbf.qp.behind`).
+  behind the ego — those are the ones its merge forces to react.
+* **The ego's own constraints cover every neighbour** (the paper's "for every
+  neighbour k"), the cars behind it included (``constrain_behind``, default
+  True), unlike the CBF-QP drivers' responsibility rule
+  (:func:`bullet_cbf.qp.behind`).  Measured on the ramp, 100 seeds of
+  ``reproduce efficiency``: with the responsibility rule the ego, once it was
+  ahead, ignored the main-lane car closing beside-behind it, and that car's
+  CBF-QP, commanding 8 m/s while its speed lagged at 15 m/s under full braking,
+  could not keep clear: 1 collision in 100 trials.  With the row kept (a lower
+  bound on the ego's speed: it keeps moving away) there were none, at no
+  measurable cost in completion time (4.508 ± 0.419 s vs 4.463 ± 0.300 s).
 * **ᾱ_j.**  ``obs.learned[j].alpha`` when the learner has accepted estimates
   (``samples > 0``), otherwise ``prior_alpha``.
 * **Whose velocity the target controls.**  h_ij and ḣ_ij are symmetric in (i, j),
@@ -108,6 +116,11 @@ class ImpactAwareParams(Params):
     )
     active_tol: float = Field(
         1e-6, gt=0.0, description="Row active when margin ≤ active_tol·(1 + |c_k|) [1/s]"
+    )
+    constrain_behind: bool = Field(
+        True,
+        description="Keep the ego's own CBF rows against the cars behind it too (paper: "
+        "'every neighbour'); False applies the drivers' responsibility rule",
     )
 
     @field_validator("prior_alpha")
@@ -207,7 +220,8 @@ class ImpactAware(Controller):
         lo, hi = obs.speed_range
         nominal = float(obs.nominal_speed)
         alpha_i = padded_alpha(obs.alpha, par.q)
-        ids, a, c = observation_rows(obs, alpha_i)  # the ego's own constraints
+        # the ego's own constraints
+        ids, a, c = observation_rows(obs, alpha_i, responsible=not par.constrain_behind)
         # every neighbour, behind ones included, can be a target: a_ij of each
         every, a_all, _ = observation_rows(obs, alpha_i, responsible=False)
         row = {k: n for n, k in enumerate(every)}

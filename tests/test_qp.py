@@ -208,14 +208,25 @@ def test_impact_aware_acts_on_predicted_target_infeasibility():
     # at t_f the target is close behind the ego's flank with h < 0 and even
     # stopping cannot restore its constraint against the ego -> its CBF-QP is
     # predicted infeasible.  The only remedy is on the ego's side: clear the way.
+    # Without its own row against the car behind (constrain_behind False) only the
+    # lookahead can move the ego.
     obs = make_obs(speed=1.0, nominal=1.0, others={"tgt": ((-6.0, -1.5), (6.0, 0.0))})
-    aware = control.create("impact_aware").act(obs)
+    aware = control.create("impact_aware", {"constrain_behind": False}).act(obs)
     assert (
         aware.info["predicted_infeasible"] and "tgt" in aware.info["predicted_infeasible_targets"]
     )
-    plain = control.create("impact_aware", {"c2": 0.0}).act(obs)
+    plain = control.create("impact_aware", {"c2": 0.0, "constrain_behind": False}).act(obs)
     assert plain.speed == pytest.approx(1.0)  # the target is behind: no own constraint
     assert aware.speed > plain.speed  # pulls ahead to give the target room
+
+
+def test_impact_aware_keeps_its_row_against_a_car_behind():
+    # Default: the ego's own CBF covers every neighbour (paper), so the car closing
+    # from behind is a lower bound on the ego's speed even without the lookahead.
+    obs = make_obs(speed=1.0, nominal=1.0, others={"tgt": ((-6.0, -1.5), (6.0, 0.0))})
+    d = control.create("impact_aware", {"c2": 0.0}).act(obs)
+    assert d.info["n_constraints"] == 1 and not d.info["infeasible"]
+    assert d.info["active"] == "tgt" and d.speed > 1.0
 
 
 @pytest.mark.parametrize(
