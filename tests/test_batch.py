@@ -484,9 +484,12 @@ def test_reproduce_efficiency_end_to_end(
         ("ramp_merge", "cbf_qp"),
         ("roundabout", "impact_aware"),
         ("roundabout", "cbf_qp"),
+        ("roundabout_entry", "impact_aware"),
+        ("roundabout_entry", "cbf_qp"),
     ]
     assert doc["rows"][0]["task_time_paper"] == {"mean": 3.42, "std": 1.34}
     assert doc["rows"][2]["improvement_paper"] == 4.87
+    assert doc["rows"][4]["task_time_paper"] is None  # our variant: no paper figure
     md = (out / "efficiency.md").read_text()
     assert "completion time (paper)" in md and "3.42 ± 1.34" in md and md in stdout
-    assert (out / "efficiency.csv").read_text().count("\n") == 5
+    assert (out / "efficiency.csv").read_text().count("\n") == 7

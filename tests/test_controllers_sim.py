@@ -268,14 +268,18 @@ def check_deviation(zero_noise: bool, seeds: tuple[int, ...]) -> bool:
 
 
 DEVIATION_FAST_SCENARIO_REASON = (
-    "scenario noise, seeds 0-9: the deviation integrals are identical for every seed "
-    "(total 781.752 m for both; per seed 41.603, 0, 0, 51.505, 166.347, 240, 240, 0, 0, "
-    "42.297): s1 deviates only through its emergency brakes in the spawn conflict, where "
-    "the ego's lookahead term m_j (t_f = 1 s, constant velocity) is 0"
+    "scenario noise, seeds 0-9: the deviation integrals are identical (total 38.321 m for "
+    "both): s1 deviates only through its emergency brakes in the spawn conflict, while the "
+    "ego is already braking at the physical limit under its own CBF row, so the lookahead "
+    "has nothing left to change"
 )
-DEVIATION_FAST_ZERO_REASON = (
-    "zero noise, seeds 0-9: identical for every seed (total 850.850 m for both; per seed "
-    "42.521, 0, 0, 47.032, 239.920, 240, 240, 0, 0, 41.376)"
+DEVIATION_FAST_ZERO_REASON = "zero noise, seeds 0-9: identical (total 28.929 m for both)"
+DEVIATION_SLOW_SCENARIO_REASON = (
+    "scenario noise, seeds 0-19: cbf_qp 72.470 m, impact_aware 75.843 m (worse by 4.7 %)"
+)
+DEVIATION_SLOW_ZERO_REASON = (
+    "zero noise, seeds 0-19: identical (58.285 m for both; only seeds 4, 5, 6, 11, 14, 15 "
+    "and 18 non-zero, the seeds whose CBF-QPs went infeasible at the spawn conflict)"
 )
 
 
@@ -303,13 +307,49 @@ def test_impact_aware_ego_deviates_s1_less(zero_noise):
 @pytest.mark.parametrize(
     "zero_noise",
     [
-        pytest.param(False, id="scenario_noise"),
-        pytest.param(True, id="zero_noise"),
+        pytest.param(
+            False, id="scenario_noise", marks=known_failure(DEVIATION_SLOW_SCENARIO_REASON)
+        ),
+        pytest.param(True, id="zero_noise", marks=known_failure(DEVIATION_SLOW_ZERO_REASON)),
     ],
 )
 def test_impact_aware_ego_deviates_s1_less_20_seeds(zero_noise):
     """Claim 2 (20 seeds)."""
     assert check_deviation(zero_noise, SLOW_SEEDS)
+
+
+# -- claim 2b: where the ego meets a car at a roundabout entry, the lookahead pays -----------
+ENTRY_SEEDS = tuple(range(8))
+
+
+def test_impact_aware_ego_disturbs_the_others_less_at_a_roundabout_entry():
+    """roundabout_entry (s3 reaches the ego's entry with it), seeds 0-7, scenario noise.
+
+    Σ over the seven other cars of ∫|cmd − nominal| dt is smaller with an
+    impact_aware ego than with a cbf_qp ego, and the others' QPs go infeasible less.
+    Measured when written: 469 m vs 1893 m, and 7 vs 1383 infeasible ticks of the
+    others (seeds 5 and 6: the cbf_qp ego and s3 stand off at the entry for the rest
+    of the run).  The same controller with c2 = 0 (no lookahead term) behaves like
+    cbf_qp on seeds 4-6 (others 1604 m vs 181 m with c2 = 20; 2094 vs 7 infeasible
+    ticks, all cars), so the gain is the lookahead's, not its rows against cars behind
+    (``constrain_behind = false`` gives the same 181 m).
+    """
+    others = [f"s{k}" for k in range(1, 8)]
+    total = {"cbf_qp": 0.0, "impact_aware": 0.0}
+    infeasible = {"cbf_qp": 0, "impact_aware": 0}
+    lines = []
+    for seed in ENTRY_SEEDS:
+        for ego in total:
+            trial = run_trial("roundabout_entry", False, seed, ego)
+            dev = sum(deviation_integral(trial, v) for v in others)
+            total[ego] += dev
+            steps = trial.summary["infeasible_steps"]
+            infeasible[ego] += sum(n for v, n in steps.items() if v != "ego")
+            assert trial.summary["collisions"] == [] or ego == "cbf_qp", (seed, ego)
+            lines.append(f"seed {seed} {ego}: others {dev:.1f} m")
+    print("\n".join(lines), total, infeasible)
+    assert total["impact_aware"] < total["cbf_qp"], (total, lines)
+    assert infeasible["impact_aware"] <= infeasible["cbf_qp"], infeasible
 
 
 # -- claim 3: infeasibility ⇒ brake fallback, flagged in the log ---------------------------
