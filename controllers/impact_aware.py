@@ -220,10 +220,13 @@ class ImpactAware(Controller):
         lo, hi = obs.speed_range
         nominal = float(obs.nominal_speed)
         alpha_i = padded_alpha(obs.alpha, par.q)
-        # the ego's own constraints
-        ids, a, c = observation_rows(obs, alpha_i, responsible=not par.constrain_behind)
         # every neighbour, behind ones included, can be a target: a_ij of each
-        every, a_all, _ = observation_rows(obs, alpha_i, responsible=False)
+        every, a_all, c_all = observation_rows(obs, alpha_i, responsible=False)
+        # the ego's own constraints: the same rows, or those of the cars not behind it
+        if par.constrain_behind:
+            ids, a, c = every, a_all, c_all
+        else:
+            ids, a, c = observation_rows(obs, alpha_i)
         row = {k: n for n, k in enumerate(every)}
         v_i = self._ego_speed_prediction(obs) * np.asarray(obs.me.tangent, dtype=float)
 

@@ -33,11 +33,11 @@ import pybullet as p
 import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.utils.passive_env_checker import env_render_passive_checker
+from observations import make_obs
 
 import bullet_cbf  # noqa: F401  (registers the ids)
 from bullet_cbf import scenario as scenario_mod
 from bullet_cbf.envs import ENV_IDS, CbfSafetyFilter, ScenarioEnv
-from bullet_cbf.observation import Estimate, Observation, SelfState
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.qp import observation_rows, padded_alpha, solve_closed_form
 from bullet_cbf.scenario import ScenarioError
@@ -300,43 +300,14 @@ def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
     assert unfiltered - reference  # the policy alone collides where the CBF-QP does not
 
 
-def _observation(others: dict[str, tuple], speed: float = 20.0) -> Observation:
-    me = SelfState(
-        position=np.zeros(2),
-        velocity=np.array([speed, 0.0]),
-        speed=speed,
-        heading=0.0,
-        route_s=100.0,
-        route_length=500.0,
-        tangent=np.array([1.0, 0.0]),
-        distance_to_merge=30.0,
-        speed_limit=25.0,
-    )
-    est = {
-        k: Estimate(k, np.array(pos, float), np.array(vel, float), np.eye(4) * 0.1)
-        for k, (pos, vel) in others.items()
-    }
-    return Observation(
-        t=0.0,
-        dt=0.05,
-        vehicle="ego",
-        me=me,
-        others=est,
-        nominal_speed=20.0,
-        alpha=np.array([1.0, 0.05]),
-        safety_radius=R_SAFE,
-        speed_range=(0.0, 25.0),
-    )
-
-
 def test_filter_is_the_cbf_qp_on_the_observation_alone():
     """certify_action needs nothing but an Observation: no simulation is running here."""
     flt = CbfSafetyFilter(gym.make("bullet_cbf/RampMerge-v0"))
     # nobody around: the action passes untouched, exactly
-    speed, rep = flt.certify_action(_observation({}), 23.0)
+    speed, rep = flt.certify_action(make_obs(others={}, radius=R_SAFE), 23.0)
     assert speed == 23.0 and rep == {**rep, "modified": False, "delta": 0.0, "infeasible": False}
     # a slower car 8 m ahead: the speed is capped at the QP's answer
-    obs = _observation({"lead": ((8.0, 0.0), (10.0, 0.0))})
+    obs = make_obs(others={"lead": ((8.0, 0.0), (10.0, 0.0))}, radius=R_SAFE)
     speed, rep = flt.certify_action(obs, 25.0)
     _, a, c = observation_rows(obs, padded_alpha(obs.alpha))
     exact = solve_closed_form(2.0, -50.0, a, c, 0.0, 25.0)
@@ -345,7 +316,10 @@ def test_filter_is_the_cbf_qp_on_the_observation_alone():
     assert rep["delta"] == pytest.approx(speed - 25.0)
     # squeezed between a stopped car ahead and a fast one behind, both inside R_safe:
     # no speed is safe → emergency brake
-    obs = _observation({"front": ((3.0, 0.0), (0.0, 0.0)), "back": ((-3.0, 0.0), (30.0, 0.0))})
+    obs = make_obs(
+        others={"front": ((3.0, 0.0), (0.0, 0.0)), "back": ((-3.0, 0.0), (30.0, 0.0))},
+        radius=R_SAFE,
+    )
     speed, rep = flt.certify_action(obs, 20.0)
     assert rep["infeasible"] and rep["modified"] and speed == 0.0 and rep["delta"] == -20.0
     flt.close()

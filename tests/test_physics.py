@@ -277,6 +277,24 @@ def gravity_share(highway) -> float:
     return PRM.mass / (PRM.mass + spin / PRM.wheel_radius**2)
 
 
+def _graded_flat_and_twin(highway, route, s0: float, s1: float, v0: float = 12.0):
+    """Constant-torque runs over [s0, s1] of ``route``, the flat main lane and the route's
+    flat twin (same headings and curves, z = 0), each in its own world.
+
+    Returns the graded run and the three speeds after s1 − s0 m [m/s].
+    """
+    dist = s1 - s0
+    runs = []
+    for path, a, b in (
+        (route.path, s0, s1),
+        (highway.route("main").path, 10.0, 10.0 + dist),
+        (flat_twin(route), s0, s1),
+    ):
+        with World(highway) as w:
+            runs.append(_constant_torque_run(w, path, a, b, v0))
+    return runs[0], tuple(_speed_after(r, dist) for r in runs)
+
+
 def test_climb_loses_speed_and_follows_the_ramp(highway, gravity_share):
     """Constant torque up ``ramp_reverse`` (0 → 3 m): slower than on the flat main lane.
 
@@ -287,15 +305,7 @@ def test_climb_loses_speed_and_follows_the_ramp(highway, gravity_share):
     route = highway.route("ramp_reverse")
     foot, top = _slope_span(route)
     s0, s1 = foot - 10.0, top - 4.0  # the front wheels stop short of the crest lip
-    dist = s1 - s0
-    v0 = 12.0
-    with World(highway) as w:
-        climb = _constant_torque_run(w, route.path, s0, s1, v0)
-    with World(highway) as w:
-        flat = _constant_torque_run(w, highway.route("main").path, 10.0, 10.0 + dist, v0)
-    with World(highway) as w:
-        twin = _constant_torque_run(w, flat_twin(route), s0, s1, v0)
-    v_climb, v_flat, v_twin = (_speed_after(d, dist) for d in (climb, flat, twin))
+    climb, (v_climb, v_flat, v_twin) = _graded_flat_and_twin(highway, route, s0, s1)
     assert v_climb < v_flat, (v_climb, v_flat)
 
     a = climb.log.arrays()
@@ -322,15 +332,7 @@ def test_descent_gains_speed(highway, gravity_share):
     route = highway.route("ramp")
     crest, foot = _slope_span(route)
     s0, s1 = crest + 5.0, foot + 5.0
-    dist = s1 - s0
-    v0 = 12.0
-    with World(highway) as w:
-        down = _constant_torque_run(w, route.path, s0, s1, v0)
-    with World(highway) as w:
-        flat = _constant_torque_run(w, highway.route("main").path, 10.0, 10.0 + dist, v0)
-    with World(highway) as w:
-        twin = _constant_torque_run(w, flat_twin(route), s0, s1, v0)
-    v_down, v_flat, v_twin = (_speed_after(d, dist) for d in (down, flat, twin))
+    _, (v_down, v_flat, v_twin) = _graded_flat_and_twin(highway, route, s0, s1)
     assert v_down > v_flat, (v_down, v_flat)
     dz = route.path.sample(s0).z - route.path.sample(s1).z
     gain = 0.5 * (v_down**2 - v_twin**2)

@@ -4,55 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from observations import ALPHA, R, make_obs
 
 from bullet_cbf import control
 from bullet_cbf.cbf import barrier, barrier_rate, kappa, speed_constraint_rows
-from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
+from bullet_cbf.observation import LearnedAlpha, Observation
 from bullet_cbf.qp import SpeedQp, feasible_interval, solve_closed_form
-
-R = 5.0
-ALPHA = np.array([1.0, 0.05])
-
-
-def make_obs(
-    position=(0.0, 0.0),
-    tangent=(1.0, 0.0),
-    speed=20.0,
-    others=None,
-    alpha=ALPHA,
-    nominal=20.0,
-    speed_range=(0.0, 25.0),
-    learned=None,
-) -> Observation:
-    """An Observation built by hand; ``others`` maps id → (position, velocity)."""
-    t = np.asarray(tangent, dtype=float) / np.hypot(*tangent)
-    me = SelfState(
-        position=np.asarray(position, dtype=float),
-        velocity=speed * t,
-        speed=speed,
-        heading=float(np.arctan2(t[1], t[0])),
-        route_s=0.0,
-        route_length=200.0,
-        tangent=t,
-        distance_to_merge=np.inf,
-        speed_limit=30.0,
-    )
-    est = {
-        k: Estimate(k, np.asarray(p, dtype=float), np.asarray(v, dtype=float), np.eye(4))
-        for k, (p, v) in (others or {}).items()
-    }
-    return Observation(
-        t=0.0,
-        dt=0.05,
-        vehicle="ego",
-        me=me,
-        others=est,
-        nominal_speed=nominal,
-        alpha=np.asarray(alpha, dtype=float),
-        safety_radius=R,
-        speed_range=speed_range,
-        learned=learned or {},
-    )
 
 
 def ramp(distance: float, speed: float = 20.0, angle_deg: float = 20.0):
