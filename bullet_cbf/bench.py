@@ -53,8 +53,7 @@ def _loop(controllers: str | None, seconds: float, learning: bool = True) -> dic
 
 def bench(quick: bool = False) -> dict[str, Any]:
     """Measure everything; ``quick`` shortens each measurement."""
-    from bullet_cbf import bench_causality, bench_estimation, bench_qp
-    from bullet_cbf.batch import bench_batch
+    from bullet_cbf import bench_batch, bench_causality, bench_estimation, bench_qp
 
     seconds = 5.0 if quick else 20.0
     out: dict[str, Any] = {
@@ -72,5 +71,5 @@ def bench(quick: bool = False) -> dict[str, Any]:
     # Roundabout trials (8 cars, 20 s) as users run them; 16 of them make the pool's
     # start-up (≈ 2 s: a spawned interpreter imports pybullet and CasADi) a small part
     # of the wall time, as it is in a batch of hundreds.
-    out["batch"] = bench_batch(trials=4 if quick else 16, scenario="roundabout")
+    out["batch"] = bench_batch.bench(trials=4 if quick else 16, scenario="roundabout")
     return out

@@ -45,8 +45,10 @@ PAPER_EFFICIENCY: dict[str, dict[str, Any]] = {
     "ramp_merge": {"impact_aware": (3.42, 1.34), "cbf_qp": (4.24, 1.54), "improvement": 19.34},
     "roundabout": {"impact_aware": (9.77, 3.60), "cbf_qp": (10.26, 3.83), "improvement": 4.87},
 }
-"""(``roundabout_entry`` has no paper figures: it is our variant with an entry conflict.)"""
-"""The paper's task completion times, mean ± std [s], 100 trials, and its improvement [%]."""
+"""The paper's task completion times, mean ± std [s], 100 trials, and its improvement [%].
+
+``roundabout_entry`` has none: it is our variant of the roundabout with an entry conflict.
+"""
 
 
 # -- the generic report writer --------------------------------------------------------------

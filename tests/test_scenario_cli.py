@@ -823,3 +823,15 @@ def test_console_exit_status_in_a_subprocess(tmp_path: Path) -> None:
         "good_out",
         "ramp_merge.toml",
     ]
+
+
+def test_roundabout_entry_differs_from_the_roundabout_only_in_s3s_start():
+    """The shipped variant is a copy of roundabout.toml: it must not drift from it."""
+    base = scenario.load("roundabout").spec.model_dump()
+    entry = scenario.load("roundabout_entry").spec.model_dump()
+    for doc in (base, entry):
+        del doc["name"], doc["description"]
+        s3 = next(v for v in doc["vehicles"] if v["id"] == "s3")
+        s3["start"] = dict(s3["start"], s=None)
+    assert entry == base
+    assert scenario.load("roundabout_entry").vehicle("s3").start.s == 132.0
