@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bullet_cbf import metrics
 from bullet_cbf.backends import Backend, make_backend
 from bullet_cbf.scenario import Scenario
 from bullet_cbf.store import (  # noqa: F401 (re-exported: the batch folder's names)
@@ -67,11 +68,6 @@ from bullet_cbf.store import (  # noqa: F401 (re-exported: the batch folder's na
     read_rows,
     rows_csv,
 )
-
-DEADLOCK_TIME = 3.0
-"""A trial is deadlocked when no car that has not completed has moved faster than
-``sim.DEADLOCK_SPEED`` (0.5 m/s) for this long [s] (about two car lengths of
-travel at walking pace: no merge or yield in these scenarios takes that long)."""
 
 DIGITS = 4
 """Decimal places of every number in a row (times are multiples of the 0.05 s tick)."""
@@ -106,11 +102,18 @@ def trial(
     ``seed`` the trial's own seed (``bullet-cbf run SCENARIO --seed <seed>`` replays
     it).  The row holds:
 
-    * ``task_time`` [s] (None if the task did not complete), ``completion_time.<v>`` [s];
+    * ``task_time`` [s] (None if the task did not complete), ``task_time_censored``
+      (the run's duration when it did not), ``completion_time.<v>`` [s];
     * ``collisions`` (count of new contacts between cars), ``first_collision_t`` [s];
     * ``min_distance`` [m] between any two car centres, ``min_distance_pair``;
-    * ``infeasible_steps`` / ``emergency_brakes``: totals and ``.<v>`` per vehicle;
-    * ``deadlock`` (see :data:`DEADLOCK_TIME`) and ``deadlock_t`` [s], when it began;
+      ``min_h`` [-], ``min_h_pair``, ``min_h_t`` [s] (:mod:`bullet_cbf.metrics`);
+    * ``infeasible_steps`` / ``emergency_brakes`` (infeasibility onsets) /
+      ``unreachable_commands`` (:func:`bullet_cbf.cbf.unreachable`): totals and
+      ``.<v>`` per vehicle;
+    * ``deadlock`` and ``deadlock_t`` [s], when it began (on commanded speeds, see
+      :mod:`bullet_cbf.metrics`);
+    * ``ttc_min`` / ``pet_min`` [s]: SUMO's surrogate safety measures, the smallest
+      over all pairs, and the pair (``ttc_min_pair``, ``pet_min_pair``);
     * ``cmd_deviation.<v>`` [m/s]: mean |commanded − nominal speed| over the task
       window, with ``cmd_deviation_ego`` and ``cmd_deviation_others`` (mean over the
       others); ``speed_deviation_integral.<v>`` [m]: ∫|speed − nominal| dt over the
@@ -138,8 +141,6 @@ def trial(
 def _run_trial(
     scenario: Any, seed: int, controllers: dict[str, str] | None, duration: float | None
 ) -> dict[str, Any]:
-    import numpy as np
-
     from bullet_cbf import scenario as scenario_mod
     from bullet_cbf.sim import Simulation
 
@@ -154,53 +155,51 @@ def _run_trial(
     else:
         sc = scenario_mod.load(scenario)
     with Simulation(sc, seed=seed, controllers=controllers or None, duration=duration) as sim:
-        ids = sim.ids
-        t, cmd_dev, speed_dev = [], [], []
-        deadlock_t = None
-        # the same loop as Simulation.run, without keeping every tick (flat memory)
-        for _ in range(round(sim.duration / sim.dt)):
-            tick = sim.step()
-            rows = {r["vehicle"]: r for r in tick.rows}
-            t.append(tick.t)
-            cmd_dev.append([abs(rows[v]["cmd_speed"] - rows[v]["nominal_speed"]) for v in ids])
-            speed_dev.append([abs(rows[v]["speed"] - rows[v]["nominal_speed"]) for v in ids])
-            stopped = sim.stopped_since
-            if deadlock_t is None and stopped is not None and sim.t - stopped >= DEADLOCK_TIME:
-                deadlock_t = stopped
-            if tick.done:
-                break
+        while not sim.step().done:  # Simulation.run without keeping the ticks (flat memory)
+            pass
         summary = sim.summary()
-    t_arr, cmd_arr, spd_arr = np.array(t), np.array(cmd_dev), np.array(speed_dev)
+    ids = list(summary["completion_time"])[:-1]  # every vehicle, then "task"
     task_time = summary["completion_time"]["task"]
-    window = t_arr <= task_time + 1e-9 if task_time is not None else np.ones(len(t), bool)
-    dt = sim.dt
-    cmd_mean = cmd_arr[window].mean(axis=0) if window.any() else np.zeros(len(ids))
-    spd_int = spd_arr[window].sum(axis=0) * dt
     ego, others = ids[0], ids[1:]
+    cmd, spd = summary["cmd_deviation"], summary["speed_deviation_integral"]
+    ttc = {k: v for k, v in summary["ttc_min"].items() if v is not None}
+    pet = {k: v for k, v in summary["pet_min"].items() if v is not None}
     row: dict[str, Any] = {
         "task_time": _r(task_time),
+        "task_time_censored": _r(summary["duration"] if task_time is None else task_time),
         "collisions": len(summary["collisions"]),
         "first_collision_t": _r(summary["collisions"][0]["t"]) if summary["collisions"] else None,
         "min_distance": _r(summary["min_distance"]),
         "min_distance_pair": "-".join(summary["min_distance_pair"] or []) or None,
+        "min_h": _r(summary["min_h"]),
+        "min_h_pair": "-".join(summary["min_h_pair"] or []) or None,
+        "min_h_t": _r(summary["min_h_t"]),
         "infeasible_steps": sum(summary["infeasible_steps"].values()),
         "emergency_brakes": sum(summary["emergency_brakes"].values()),
-        "deadlock": deadlock_t is not None,
-        "deadlock_t": _r(deadlock_t),
+        "unreachable_commands": sum(summary["unreachable_commands"].values()),
+        "deadlock": summary["deadlock"],
+        "deadlock_t": _r(summary["deadlock_t"]),
+        "ttc_min": _r(min(ttc.values())) if ttc else None,
+        "ttc_min_pair": min(ttc, key=ttc.get) if ttc else None,
+        "pet_min": _r(min(pet.values())) if pet else None,
+        "pet_min_pair": min(pet, key=pet.get) if pet else None,
         "off_road": len(summary["off_road"]),
         "controller_errors": len(summary["controller_errors"]),
         "sim_time": _r(summary["duration"]),
-        "cmd_deviation_ego": _r(cmd_mean[0]),
-        "cmd_deviation_others": _r(float(np.mean(cmd_mean[1:]))) if others else None,
-        "speed_deviation_integral_ego": _r(spd_int[0]),
-        "speed_deviation_integral_others": _r(float(np.mean(spd_int[1:]))) if others else None,
+        "cmd_deviation_ego": _r(cmd[ego]),
+        "cmd_deviation_others": _r(sum(cmd[v] for v in others) / len(others)) if others else None,
+        "speed_deviation_integral_ego": _r(spd[ego]),
+        "speed_deviation_integral_others": (
+            _r(sum(spd[v] for v in others) / len(others)) if others else None
+        ),
     }
-    for k, v in enumerate(ids):
+    for v in ids:
         row[f"completion_time.{v}"] = _r(summary["completion_time"][v])
         row[f"infeasible_steps.{v}"] = summary["infeasible_steps"][v]
         row[f"emergency_brakes.{v}"] = summary["emergency_brakes"][v]
-        row[f"cmd_deviation.{v}"] = _r(cmd_mean[k])
-        row[f"speed_deviation_integral.{v}"] = _r(spd_int[k])
+        row[f"unreachable_commands.{v}"] = summary["unreachable_commands"][v]
+        row[f"cmd_deviation.{v}"] = _r(cmd[v])
+        row[f"speed_deviation_integral.{v}"] = _r(spd[v])
     row["ego"] = ego
     return row
 
@@ -358,7 +357,7 @@ def run_batch(
             "scenario_path": None if path is None else str(path.resolve()),
             "trials": max(trials, (old or {}).get("trials", 0)),
             "trial_seed": "numpy.random.SeedSequence([seed, index]).generate_state(1)[0]",
-            "deadlock_time_s": DEADLOCK_TIME,
+            "deadlock_time_s": metrics.DEADLOCK_TIME,
             "runs": [*runs, run],
         }
 

@@ -57,7 +57,9 @@ class Decision:
     speed: float
     """Desired speed along the route [m/s]."""
     infeasible: bool = False
-    """True when the safety QP had no solution (the car then brakes)."""
+    """True when the safety QP had no solution (counted and flagged)."""
+    emergency_brake: bool | None = None
+    """Full-torque brake this tick; None: brake exactly when ``infeasible``."""
     info: dict[str, Any] = field(default_factory=dict)
     """Extra per-tick log fields (active constraints, solve time, ...)."""
 

@@ -182,13 +182,15 @@ class TrackerBank:
     def _estimates(self) -> dict[str, dict[str, Estimate]]:
         out: dict[str, dict[str, Estimate]] = {o: {} for o in self.observers}
         idx = np.flatnonzero(self.live)
-        pos, vel, cov = self.model.report(self.core.x[idx], self.core.p[idx])
-        for a in (pos, vel, cov):
+        x = self.core.x[idx]
+        pos, vel, cov = self.model.report(x, self.core.p[idx])
+        acc = self.model.acceleration(x)
+        for a in (pos, vel, cov, acc):
             a.flags.writeable = False  # estimates are shared views: keep them immutable
         names = self._names
-        for pair, pk, vk, ck in zip(idx.tolist(), pos, vel, cov, strict=True):
+        for pair, pk, vk, ck, ak in zip(idx.tolist(), pos, vel, cov, acc, strict=True):
             observer, target = names[pair]
-            out[observer][target] = Estimate(target, pk, vk, ck)
+            out[observer][target] = Estimate(target, pk, vk, ck, ak)
         return out
 
     def smoothed(self, observer: str, target: str) -> SmoothedTrack | None:

@@ -184,6 +184,11 @@ class _Ctrv:
         vel = np.stack([v * c, v * s], axis=1)
         return x[:, :2].copy(), vel, jac @ p @ jac.transpose(0, 2, 1)
 
+    def acceleration(self, x: NDArray) -> NDArray:
+        """The model's acceleration (m, 2) [m/s²]: the turn ω × v (CTRV keeps |v| constant)."""
+        turn, yaw = x[:, 4] * x[:, 2], x[:, 3]  # ω v [m/s²], heading [rad]
+        return np.stack([-turn * np.sin(yaw), turn * np.cos(yaw)], axis=1)
+
 
 class _Cv:
     """The same for the constant-velocity model on [x, y, vx, vy]."""
@@ -214,6 +219,10 @@ class _Cv:
 
     def report(self, x: NDArray, p: NDArray) -> tuple[NDArray, NDArray, NDArray]:
         return x[:, :2].copy(), x[:, 2:].copy(), p.copy()
+
+    def acceleration(self, x: NDArray) -> NDArray:
+        """Zero (m, 2) [m/s²]: the constant-velocity model has no acceleration."""
+        return np.zeros((len(x), 2))
 
     def matrices(self, dt: float) -> tuple[NDArray, NDArray]:
         """F and Q over dt [s] (filterpy's discrete white-noise acceleration), cached."""

@@ -13,6 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+_ZERO2 = np.zeros(2)
+_ZERO2.flags.writeable = False
+
 
 @dataclass(frozen=True)
 class SelfState:
@@ -36,6 +39,8 @@ class SelfState:
     """Route distance to the route's merge point [m] (negative once past, inf if none)."""
     speed_limit: float
     """Curvature speed limit min over the preview horizon, √(a_lat,max/κ) [m/s]."""
+    curvature: float = 0.0
+    """Signed curvature of the route at ``route_s`` [1/m] (positive: turning left)."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,9 @@ class Estimate:
     """(vx, vy) [m/s]."""
     covariance: NDArray
     """4×4 covariance of (x, y, vx, vy) [m², m²/s, m²/s²]."""
+    acceleration: NDArray = field(default_factory=lambda: _ZERO2)
+    """(ax, ay) [m/s²]: the tracker's model acceleration (CTRV: the turn ω × v; the
+    constant-velocity filter: zero).  Speed changes are not estimated."""
 
     @property
     def speed(self) -> float:
@@ -89,6 +97,8 @@ class Observation:
     """R_safe [m]."""
     speed_range: tuple[float, float]
     """Admissible speeds (min, max) along the route [m/s]."""
+    barrier: str = "hocbf"
+    """How this car enforces its CBF rows: ``"hocbf"`` or ``"paper"`` (:mod:`bullet_cbf.cbf`)."""
     learned: dict[str, LearnedAlpha] = field(default_factory=dict)
     """Learned α of other cars (ego only)."""
     causality: dict[tuple[str, str], float] = field(default_factory=dict)

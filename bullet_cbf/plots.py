@@ -206,7 +206,7 @@ def _legend(ax: plt.Axes, n: int) -> None:
 # -- batch / reproduce folders --------------------------------------------------------------
 def plot_completion(grid: dict[tuple[str, str], list[dict[str, Any]]], out: Path) -> list[Path]:
     """Completion-time distributions: one panel per scenario, one violin per method."""
-    from bullet_cbf.experiments import PAPER_EFFICIENCY
+    from bullet_cbf.experiments import censored_time, paper_efficiency
 
     scenarios = list(dict.fromkeys(sc for sc, _ in grid))
     rng = np.random.default_rng(0)  # jitter only
@@ -218,12 +218,13 @@ def plot_completion(grid: dict[tuple[str, str], list[dict[str, Any]]], out: Path
         )
         for ax, sc in zip(axes[0], scenarios, strict=True):
             methods = sorted((m for s, m in grid if s == sc), key=rank.__getitem__)
-            paper = PAPER_EFFICIENCY.get(sc, {})
+            paper = paper_efficiency(sc)
             labels = []
             for k, m in enumerate(methods):
                 rows = grid[sc, m]
-                t = np.array([r["task_time"] for r in rows if r.get("task_time") is not None])
-                missing = len(rows) - t.size
+                # censored: an unfinished task counts as the trial's duration (drawn hollow)
+                t = np.array([censored_time(r) for r in rows if censored_time(r) is not None])
+                missing = sum(r.get("task_time") is None for r in rows)
                 colour = METHOD_COLOURS.get(m, OTHER_COLOURS[k % len(OTHER_COLOURS)])
                 if t.size > 1:
                     v = ax.violinplot([t], positions=[k], widths=0.7, showextrema=False)
@@ -265,7 +266,8 @@ def plot_completion(grid: dict[tuple[str, str], list[dict[str, Any]]], out: Path
                 labels.append(f"{m}\n(n={t.size}" + (f", {missing} not done)" if missing else ")"))
             ax.set_xticks(range(len(methods)), labels)
             ax.set_xlim(-0.7, len(methods) - 0.3)
-            ax.set(ylabel="task completion time [s]", title=sc)
+            form, _, name = sc.rpartition("/")
+            ax.set(ylabel="task completion time [s]", title=f"{name} ({form})" if form else name)
             ax.grid(axis="x", visible=False)
         from matplotlib.lines import Line2D
 
@@ -299,7 +301,13 @@ def plot_folder(folder: Path, out: Path | None = None) -> list[Path]:
         return plot_completion({(ident["scenario"], method): read_rows(folder)}, out)
     grid = load_grid(folder)
     if grid:
-        return plot_completion(grid, out)
+        written = plot_completion(grid, out)
+        seed_csv = folder / "figures" / "representative_seed.csv"
+        if seed_csv.exists():  # the efficiency experiment's Fig. 3, from its data only
+            from bullet_cbf.efficiency_figure import draw
+
+            written += draw(seed_csv, out, "representative paired seed")
+        return written
     raise PlotError(
         f"{folder}: nothing to plot (expected trajectory.csv + summary.json from 'run', "
         f"{RESULTS} from 'batch', or <scenario>/<method>/{RESULTS} from 'reproduce')"

@@ -41,7 +41,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from bullet_cbf.cbf import DEFAULT_Q, speed_constraint_rows
+from bullet_cbf.cbf import DEFAULT_Q, hocbf_rows, speed_box, speed_constraint_rows
 from bullet_cbf.control import ControllerError
 from bullet_cbf.observation import Observation
 
@@ -137,6 +137,43 @@ def feasible_interval(a: ArrayLike, c: ArrayLike, lbx: float, ubx: float) -> tup
     """The feasible interval (lo, hi) of one problem; see :func:`feasible_intervals`."""
     lo, hi = feasible_intervals(a, c, lbx, ubx)
     return float(lo), float(hi)
+
+
+def least_violation(a: ArrayLike, c: ArrayLike, lbx: float, ubx: float) -> float:
+    """The s ∈ [lbx, ubx] that minimises the largest violation of a_k s ≥ c_k, in m/s.
+
+    Each row with a_k ≠ 0 is a bound on s (lower for a_k > 0, upper for a_k < 0);
+    when the largest lower bound L exceeds the smallest upper bound U the best
+    compromise is their midpoint, and a bound beyond the box pins s to the box's
+    end on that side.  Rows with a_k ≈ 0 cannot be helped by s and are ignored.
+    The fallback of an infeasible CBF-QP (:func:`fallback`).
+    """
+    a = np.asarray(a, dtype=float)
+    c = np.asarray(c, dtype=float)
+    live = np.abs(a) > 1e-12
+    bound = np.divide(c, a, out=np.zeros_like(c), where=live)
+    low = np.max(bound[live & (a > 0)], initial=-np.inf)
+    high = np.min(bound[live & (a < 0)], initial=np.inf)
+    if np.isinf(low) and np.isinf(high):
+        return float(lbx)
+    s = high if np.isinf(low) else low if np.isinf(high) else 0.5 * (low + high)
+    return float(min(max(s, lbx), ubx))
+
+
+def fallback(a: ArrayLike, c: ArrayLike, lbx: float, ubx: float) -> tuple[float, bool]:
+    """What a car does when its CBF-QP is infeasible: (command [m/s], emergency brake?).
+
+    The paper's fallback is the emergency brake.  It is right when the conflict is
+    with cars ahead (their rows bound s from above): then the least violation
+    (:func:`least_violation`) is the bottom of the box, and the car brakes with
+    full torque.  When braking would make it worse — the rows that cannot be met
+    bound s from below, e.g. against a car closing from behind — the car takes
+    the least-violating command instead (still flagged infeasible).
+    """
+    s = least_violation(a, c, lbx, ubx)
+    if s <= lbx + 1e-9:
+        return 0.0, True
+    return s, False
 
 
 def solve_closed_form(
@@ -259,15 +296,23 @@ def padded_alpha(alpha: ArrayLike, q: int = DEFAULT_Q) -> NDArray:
 
 
 def observation_rows(
-    obs: Observation, alpha: ArrayLike, ids: list[str] | None = None, responsible: bool = True
+    obs: Observation,
+    alpha: ArrayLike,
+    ids: list[str] | None = None,
+    responsible: bool = True,
+    barrier: str | None = None,
 ) -> tuple[list[str], NDArray, NDArray]:
-    """CBF rows of the observing car against its neighbours: (ids, a [1/m], c [1/s]).
+    """CBF rows of the observing car against its neighbours: (ids, a, c), a_k s ≥ c_k.
 
-    Row k is ḣ_ik(s) + α·H(h_ik) ≥ 0 ⇔ a_k s ≥ c_k for v_i = s·t_i (paper Def. 2),
-    with neighbour k's estimated position and velocity.  ``ids`` defaults to every
-    car in ``obs.others`` (already limited to sensing range), in sorted order so
-    that equal observations give equal problems.  With ``responsible`` (default) the
-    cars behind are dropped (:func:`behind`).
+    ``barrier`` (default: the car's own, ``obs.barrier``) says which form
+    (:mod:`bullet_cbf.cbf`): ``"paper"`` — row k is ḣ_ik(s) + α·H(h_ik) ≥ 0 for
+    v_i = s·t_i (paper Def. 2), a [1/m] and c [1/s]; ``"hocbf"`` — row k is
+    ψ̇_ik(s) + βψ_ik + γψ_ik³ ≥ 0 through the speed-loop model (:func:`~bullet_cbf.cbf.hocbf_rows`),
+    a [1/(m s)] and c [1/s²].  Neighbour k enters with its estimated position,
+    velocity (and, for ``hocbf``, acceleration).  ``ids`` defaults to every car in
+    ``obs.others`` (already limited to sensing range), in sorted order so that equal
+    observations give equal problems.  With ``responsible`` (default) the cars behind
+    are dropped (:func:`behind`).
     """
     ids = sorted(obs.others) if ids is None else ids
     if not ids:
@@ -279,8 +324,22 @@ def observation_rows(
     if not ids:
         return [], np.zeros(0), np.zeros(0)
     v = np.array([obs.others[k].velocity for k in ids], dtype=float)
-    a, c = speed_constraint_rows(obs.me.position, obs.me.tangent, p, v, alpha, obs.safety_radius)
+    me, form = obs.me, obs.barrier if barrier is None else barrier
+    if form == "paper":
+        a, c = speed_constraint_rows(me.position, me.tangent, p, v, alpha, obs.safety_radius)
+    else:
+        acc = np.array([obs.others[k].acceleration for k in ids], dtype=float)
+        a, c, _ = hocbf_rows(
+            me.position, me.tangent, me.speed, me.curvature, p, v, acc, alpha, obs.safety_radius
+        )
     return ids, a, c
+
+
+def command_bounds(obs: Observation, barrier: str | None = None) -> tuple[float, float]:
+    """Bounds of the car's command [m/s]: its speed range, and for ``hocbf`` the box of
+    commands the speed-loop model can follow (:func:`bullet_cbf.cbf.speed_box`)."""
+    lo, hi = speed_box(obs.barrier if barrier is None else barrier, obs.me.speed, *obs.speed_range)
+    return float(lo), float(hi)
 
 
 BEHIND_ANGLE = np.radians(110.0)

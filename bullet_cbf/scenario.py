@@ -18,6 +18,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from bullet_cbf.cbf import DEFAULT_BARRIER
 from bullet_cbf.events import EventSpec, check_events
 from bullet_cbf.online import LearningSpec
 from bullet_cbf.paths import SCENARIOS_DIR
@@ -33,6 +34,7 @@ class _Model(BaseModel):
 
 
 PosFloat = Annotated[float, Field(gt=0)]
+Barrier = Literal["hocbf", "paper"]
 
 
 class TrackSpec(_Model):
@@ -116,6 +118,8 @@ class VehicleSpec(_Model):
     """Safety behaviour vector α [1/s] (h scaled by R², see bullet_cbf.cbf)."""
     safety_radius: PosFloat | None = None
     """R_safe [m]."""
+    barrier: Barrier | None = None
+    """How the car enforces its CBF rows (default from [defaults]; see bullet_cbf.cbf)."""
     task: bool = False
     """Counts towards the task completion time."""
     goal_after_merge: Annotated[float, Field(ge=0)] = 20.0
@@ -127,6 +131,9 @@ class Defaults(_Model):
     nominal_speed: Annotated[float, Field(ge=0, le=40)] = 20.0
     alpha: tuple[Annotated[float, Field(ge=0)], ...] = (1.0, 0.05)
     safety_radius: PosFloat = 6.0
+    barrier: Barrier = DEFAULT_BARRIER
+    """``"hocbf"`` (acceleration level, default) or ``"paper"`` (the paper's speed-level
+    form): how CBF controllers enforce ḣ + α·H ≥ 0 (see bullet_cbf.cbf)."""
     speed_max: Annotated[float, Field(gt=0, le=40)] = 25.0
     """Upper end of every car's admissible speed range [m/s]."""
 
@@ -197,6 +204,19 @@ class Scenario:
         spec = self.spec.model_copy(update={"vehicles": vehicles})
         extra = "".join(f"\n# --controller {k}={s}" for k, s in sorted(overrides.items()))
         return Scenario(spec, self.source, self.text + extra)
+
+
+def with_barrier(sc: Scenario, form: str) -> Scenario:
+    """The scenario with every car in barrier form ``form`` (``hocbf`` or ``paper``).
+
+    Built with :func:`from_dict`, so its text is the JSON of the edited spec (what a
+    batch folder stores and its workers re-read).
+    """
+    data = sc.spec.model_dump(mode="json")
+    data["defaults"]["barrier"] = form
+    for v in data["vehicles"]:
+        v["barrier"] = None
+    return from_dict(data, f"{sc.source} (barrier {form})")
 
 
 def _fmt_loc(loc: tuple) -> str:

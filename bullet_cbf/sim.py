@@ -27,10 +27,12 @@ from typing import Any
 import numpy as np
 
 from bullet_cbf import control
+from bullet_cbf.cbf import unreachable
 from bullet_cbf.estimation import TrackerBank
 from bullet_cbf.events import EventEngine, Override
 from bullet_cbf.geometry import PathSample
 from bullet_cbf.lowlevel import LowLevel, LowLevelParams
+from bullet_cbf.metrics import TrialMetrics
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
 from bullet_cbf.online import OnlineLearning, alpha_mse
 from bullet_cbf.scenario import Scenario, ScenarioError, VehicleSpec
@@ -39,8 +41,8 @@ from bullet_cbf.track import ROUTE_END_MARGIN, Route
 from bullet_cbf.vehicle import Car, CarState
 from bullet_cbf.world import NEAR_DISTANCE, World
 
-DEADLOCK_SPEED = 0.5
-"""Below this speed [m/s] a car counts as stopped (for deadlock detection)."""
+ONSETS_KEPT = 200
+"""Infeasibility onsets listed in ``summary()`` (all are counted) [-]."""
 
 
 @dataclass
@@ -54,6 +56,8 @@ class Agent:
     controller: control.Controller
     alpha: np.ndarray
     radius: float
+    barrier: str
+    """``hocbf`` or ``paper``: how the car's CBF controller enforces its rows."""
     nominal: float
     s: float
     state: CarState | None = None
@@ -62,6 +66,8 @@ class Agent:
     steer: float = 0.0
     emergency: bool = False
     infeasible_steps: int = 0
+    unreachable: bool = False
+    """This tick's command is one the car cannot follow (:func:`bullet_cbf.cbf.unreachable`)."""
     emergency_brakes: int = 0
     errors: int = 0
     completed: float | None = None
@@ -162,6 +168,7 @@ class Simulation:
                 controller=ctrl,
                 alpha=np.asarray(sc.resolve(v, "alpha"), dtype=float),
                 radius=float(sc.resolve(v, "safety_radius")),
+                barrier=sc.resolve(v, "barrier"),
                 nominal=float(sc.resolve(v, "nominal_speed")),
                 s=starts[v.id],
             )
@@ -188,8 +195,6 @@ class Simulation:
         self.min_distance_pair: tuple[str, str] | None = None
         self.controller_errors: list[dict[str, Any]] = []
         self.events: list[dict[str, Any]] = []
-        self.stopped_since: float | None = None
-        self.deadlock = False
         self.learned: dict[str, LearnedAlpha] = {}
         self.causality: dict[tuple[str, str], float] = {}
         ls = spec.learning
@@ -210,6 +215,17 @@ class Simulation:
         self.stop_reason: str | None = None
         """Why the trial ended early (an ``end_trial`` event or :meth:`stop`), else None."""
         self.scripts = EventEngine(spec.events)
+        first = next(iter(self.agents.values())).car.params
+        self.metrics = TrialMetrics(
+            self.ids,
+            [a.spec.task for a in self.agents.values()],
+            [a.radius for a in self.agents.values()],
+            self.dt,
+            first.length,
+            first.width,
+        )
+        """min h, deadlock, deviations, TTC and PET of this trial (:mod:`bullet_cbf.metrics`)."""
+        self.infeasible_onsets: list[dict[str, Any]] = []
         self._read_states()
         # Everything built so far lives for the whole trial: keep it out of the
         # garbage collector's scans (they cost ~60 µs per tick in the trackers).
@@ -264,6 +280,7 @@ class Simulation:
             tangent=np.array([math.cos(q.heading), math.sin(q.heading)]),
             distance_to_merge=merge,
             speed_limit=limit,
+            curvature=q.curvature,
         )
         return Observation(
             t=self.t,
@@ -275,6 +292,7 @@ class Simulation:
             alpha=a.alpha,
             safety_radius=a.radius,
             speed_range=(0.0, self.scenario.spec.defaults.speed_max),
+            barrier=a.barrier,
             learned=self.learned if a.id == self.observer else {},
             causality=self.causality if a.id == self.observer else {},
         )
@@ -284,8 +302,10 @@ class Simulation:
         a.info = {}
         try:
             out = a.controller.act(obs)
+            brake = None
             if isinstance(out, control.Decision):
                 speed, infeasible, a.info = float(out.speed), out.infeasible, dict(out.info)
+                brake = out.emergency_brake
             else:
                 speed, infeasible = float(out), False
             if not math.isfinite(speed):
@@ -301,15 +321,20 @@ class Simulation:
                         "traceback": traceback.format_exc(limit=3),
                     }
                 )
-            speed, infeasible = 0.0, True
+            speed, infeasible, brake = 0.0, True, True
             a.info = {"error": type(exc).__name__}
         if infeasible:
             a.infeasible_steps += 1
             if not a.emergency:
                 a.emergency_brakes += 1
+                if len(self.infeasible_onsets) < ONSETS_KEPT:
+                    self.infeasible_onsets.append({"t": round(self.t, 4), "vehicle": a.id})
         a.emergency = infeasible
         a.cmd = min(max(speed, 0.0), obs.speed_range[1])
-        a.hard_brake = a.emergency
+        a.unreachable = not infeasible and unreachable(
+            a.barrier, obs.me.speed, a.cmd, self.dt, self.lowlevel_params.decel_max
+        )
+        a.hard_brake = infeasible if brake is None else bool(brake)
         if a.override is not None:  # a scripted event drives this car (bullet_cbf.events)
             a.cmd, a.hard_brake = a.override.command(self, a)
 
@@ -359,6 +384,7 @@ class Simulation:
         new = self._record_contacts(contacts)
         self._update_metrics()
         rows = [self._row(a) for a in self.agents.values()]
+        self._record_metrics(rows)
         done = self.t >= self.duration - 1e-9
         tick = Tick(self.t, rows, new, done)
         timing = self.timing
@@ -396,19 +422,24 @@ class Simulation:
             k = int(np.argmin(d))
             if d[k] < self.min_distance:
                 self.min_distance, self.min_distance_pair = float(d[k]), self._pairs[k]
-        moving = False
         for a in self.agents.values():
             if a.completed is None and a.s >= a.goal_s():
                 a.completed = self.t
-            if a.completed is None and a.state.speed > DEADLOCK_SPEED:
-                moving = True
             if not a.off_road and self.scenario.track.off_road(a.state.x, a.state.y, a.lateral):
                 a.off_road = True
                 self.events.append({"t": self.t, "event": "off_road", "vehicle": a.id})
-        if moving or all(a.completed is not None for a in self.agents.values()):
-            self.stopped_since = None
-        elif self.stopped_since is None:
-            self.stopped_since = self.t
+
+    def _record_metrics(self, rows: list[dict[str, Any]]) -> None:
+        state = np.array(
+            [
+                (r["x"], r["y"], r["yaw"], a.state.vx, a.state.vy, r["speed"], r["cmd_speed"],
+                 r["nominal_speed"], r["infeasible"])
+                for a, r in zip(self.agents.values(), rows, strict=True)
+            ]
+        )  # fmt: skip
+        done = np.array([a.completed is not None for a in self.agents.values()])
+        reach = np.array([a.unreachable for a in self.agents.values()], dtype=int)
+        self.metrics.record(self.t, state, done, reach)
 
     def _row(self, a: Agent) -> dict[str, Any]:
         st = a.state
@@ -491,6 +522,9 @@ class Simulation:
             "completion_time": completion,
             "infeasible_steps": {a.id: a.infeasible_steps for a in self.agents.values()},
             "emergency_brakes": {a.id: a.emergency_brakes for a in self.agents.values()},
+            "infeasible_onsets": self.infeasible_onsets,
+            "barrier": {a.id: a.barrier for a in self.agents.values()},
+            **self.metrics.summary(task_time),
             "off_road": [e for e in self.events if e["event"] == "off_road"],
             "events": self.events,
             "stop_reason": self.stop_reason,

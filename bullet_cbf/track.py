@@ -24,6 +24,7 @@ compass direction (x east, y north).
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -77,17 +78,86 @@ class Strip:
 
 @dataclass(frozen=True)
 class Slope:
-    """A straight change of height: one box whose top runs from ``start`` to ``end``.
+    """A straight piece of raised road: one box whose top face runs from ``start`` to ``end``.
 
-    ``start``/``end`` are (x, y, z) of the centreline [m]; ``width`` [m].  The box is
-    extended ``sink`` m past any end at ground level so that it meets the ground
-    plane in a line (a seamless sag).
+    ``start``/``end`` are (x, y, z) of the top face's centreline ends [m] (already
+    extended past the kinks, see :func:`slope_pieces`); ``width`` [m]; the box
+    reaches ``depth`` m below its lower end (into the ground).
     """
 
     start: tuple[float, float, float]
     end: tuple[float, float, float]
     width: float
-    sink: float = 4.0
+    depth: float = 4.0
+
+
+def descent_profile(
+    height: float, grade: float, max_step: float = 0.025, step_length: float = 6.0
+) -> list[tuple[float, float]]:
+    """Kinks (distance along the descent [m], z [m]) of a descent from ``height`` to 0.
+
+    The grade changes in steps of at most ``max_step`` [-] every ``step_length`` m
+    at both ends (a vertical curve made of straight pieces), so that no kink is
+    sharper than ``max_step``: a rigid car leaving a crest kink of θ at v flies
+    (vθ)²/2g, 1.3 cm for 2.5 % at 20 m/s, against 11 cm for a sharp 7.5 % crest.
+    """
+    n = max(1, math.ceil(grade / max_step - 1e-9))
+    ramp = [grade * i / n for i in range(1, n)]  # the transition grades
+    drop = 2.0 * step_length * sum(ramp)
+    main = (height - drop) / grade
+    if main <= 0.0:
+        raise ValueError(f"height {height} m is too low for a {grade:.1%} descent")
+    pts = [(0.0, height)]
+    for g, length in [*((g, step_length) for g in ramp), (grade, main)] + [
+        (g, step_length) for g in reversed(ramp)
+    ]:
+        x, z = pts[-1]
+        pts.append((x + length, z - g * length))
+    pts[-1] = (pts[-1][0], 0.0)
+    return pts
+
+
+CREST_LIP = 0.6
+"""How far past a crest kink the next, steeper piece starts [m] (see :func:`slope_pieces`)."""
+SAG_OVERLAP = 1.0
+"""How far past a sag kink the steeper piece continues under the next one [m]."""
+
+
+def slope_pieces(
+    origin: np.ndarray, direction: np.ndarray, kinks: list[tuple[float, float]], width: float
+) -> list[Slope]:
+    """The boxes of a straight road with a piecewise-linear profile (no seam a wheel hits).
+
+    ``kinks`` are (distance from ``origin`` along ``direction`` [m], z [m]), going
+    downhill.  A wheel must never run into a box edge:
+
+    * **sag** (the grade eases): both pieces continue :data:`SAG_OVERLAP` m past the
+      kink, each under the other's top face (a steeper plane is below a shallower one
+      past their line), so the road is the upper envelope with a seamless kink line;
+      the last piece continues under the ground plane by its depth.
+    * **crest** (the grade steepens): a box edge lying ahead of a wheel at road level
+      is an obstacle to Bullet's speculative contacts (deck and descent edge to edge
+      threw the car 0.27 m at 20 m/s).  So the steeper piece starts :data:`CREST_LIP`
+      m past the kink, its start edge hidden under the previous piece, which reaches
+      ``CREST_LIP + 0.1`` m past the kink: a wheel rolls off a convex edge (moving away
+      from it) and lands ≤ 2 cm lower, as a rigid car over that crest flies anyway.
+    """
+    kinks = list(kinks)
+    grades = [(z0 - z1) / (x1 - x0) for (x0, z0), (x1, z1) in itertools.pairwise(kinks)]
+    out = []
+    for i, g in enumerate(grades):
+        (x0, z0), (x1, _) = kinks[i], kinks[i + 1]
+        lo, hi = x0, x1
+        if i > 0:
+            lo = x0 + CREST_LIP if g > grades[i - 1] else x0 - SAG_OVERLAP
+        if i + 1 < len(grades):
+            hi = x1 + (CREST_LIP + 0.1 if grades[i + 1] > g else SAG_OVERLAP)
+        else:
+            hi = x1 + 4.0  # under the ground plane
+        za, zb = z0 - g * (lo - x0), z0 - g * (hi - x0)
+        a, b = origin + lo * direction, origin + hi * direction
+        out.append(Slope((*a, za), (*b, zb), width, depth=max(z0, 0.0) + 2.0))
+    return out
 
 
 @dataclass
@@ -176,16 +246,11 @@ class Track:
 def _slope_body(client: int, sl: Slope) -> int:
     """One pitched box whose top face is the sloped road (see :class:`Slope`)."""
     a, b = np.array(sl.start, dtype=float), np.array(sl.end, dtype=float)
-    u = (b - a) / np.linalg.norm(b - a)
-    if a[2] < 1e-9:
-        a = a - u * sl.sink
-    if b[2] < 1e-9:
-        b = b + u * sl.sink
     chord = b - a
     length = float(np.linalg.norm(chord))
     yaw = math.atan2(chord[1], chord[0])
     pitch = -math.atan2(chord[2], math.hypot(chord[0], chord[1]))
-    thickness = max(a[2], b[2]) + sl.sink
+    thickness = abs(a[2] - b[2]) + sl.depth
     quat = p.getQuaternionFromEuler([0.0, pitch, yaw])
     rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
     centre = (a + b) / 2 - rot[:, 2] * thickness / 2
@@ -313,13 +378,23 @@ class Roundabout(Track):
 
 
 class RampHighway(Track):
-    """A straight main lane and an on-ramp that comes down from an overpass, curves, and merges.
+    """A straight main lane and an on-ramp that comes down from an overpass and merges.
 
     Routes: ``main`` (the main lane, from x = −upstream; merge point where the ramp's
-    centreline meets it) and ``ramp``: a flat deck ``height`` m up, a straight
-    descent at ``grade``, a curve on the ground, a straight approach at
-    ``merge_angle`` and a blend (the taper) into the main lane, then along it.
+    centreline meets it) and ``ramp``: a straight at ``merge_angle`` to the main lane
+    that starts on a flat deck ``height`` m up, comes down at ``grade`` (with
+    vertical curves at both ends, :func:`descent_profile`), reaches the ground
+    ``approach`` m before the taper, and blends into the main lane on a circular arc
+    of ``blend_radius`` tangent to it at the merge point, then runs along it.
     ``ramp_reverse`` is the ramp driven backwards (it climbs), for tests of gravity.
+
+    Why the descent lies on the last straight before the taper.  Cars start a few
+    tens of metres before the merge point; a descent further up the ramp would be
+    behind them, and gravity would play no part in any result.  With the defaults
+    (3.5 m at 7.5 %, the ground reached at the start of the taper) a car 58 m
+    before the merge point is 2.27 m up and one 38 m before it 0.77 m up.  The
+    descent cannot come closer to the merge: along the taper the ramp lane already
+    overlaps the main lane's strip, where a raised box would block the main lane.
     """
 
     kind = "ramp_merge"
@@ -329,46 +404,44 @@ class RampHighway(Track):
         lane_width: float = 4.0,
         upstream: float = 260.0,
         downstream: float = 400.0,
-        height: float = 3.0,
-        grade: float = 0.03,
+        height: float = 3.5,
+        grade: float = 0.075,
         merge_angle: float = 25.0,
-        approach: float = 70.0,
-        deck: float = 40.0,
+        approach: float = 0.0,
+        deck: float = 30.0,
         blend_radius: float = 50.0,
     ) -> None:
         super().__init__()
         self.lane_width = lane_width
         self.height = height
         """Height of the overpass deck above the main lane [m]."""
+        self.grade = grade
+        """Grade of the descent's straight part [-]."""
         main = Path(line((-upstream, 0.0), 0.0, upstream + downstream))
         th = math.radians(merge_angle)
         d = np.array([math.cos(th), math.sin(th)])
         # The taper: a circular arc of ``blend_radius`` tangent to the main lane at the
         # merge point (x = 0).  A kinked merge cannot be driven at 20 m/s; the 50 m arc
-        # allows √(a_lat·50) ≈ 14 m/s and keeps the two cars 11.7–15.7 m apart when
-        # both are 38–46 m before the merge point (the paper's start range).  With a
-        # 20° approach and an 80 m arc they started 8.4 m apart, converging: the
-        # CBF-QPs were infeasible at spawn in several seeds (both cars braked level,
-        # 1 collision in 20 seeds); 25°/50 m gave none in 20 seeds.
+        # allows √(a_lat·50) ≈ 14 m/s, and with a 25° approach the two lanes only meet
+        # on the arc (a 20° approach and an 80 m arc had the cars start converging
+        # side by side: infeasible CBF-QPs at spawn).
         rb = blend_radius
         q1 = np.array([-rb * math.sin(th), -rb * (1.0 - math.cos(th))])  # start of the arc
-        q0 = q1 - approach * d  # start of the straight approach
-        h_desc = math.radians(50.0)
-        e = np.array([math.cos(h_desc), math.sin(h_desc)])
-        bottom = q0 + np.array([-95.0, -60.0])  # foot of the descent
-        descent = height / grade
-        top = bottom - descent * e
-        deck_start = top - deck * e
+        profile = descent_profile(height, grade)
+        descent = profile[-1][0]
+        q0 = q1 - approach * d  # where the descent reaches the ground
+        top = q0 - descent * d  # the crest's first kink
+        deck_start = top - deck * d
+        straight = deck + descent + approach
         pieces = [
-            line(deck_start, h_desc, deck),
-            line(top, h_desc, descent),
-            hermite(bottom, h_desc, q0, th, 1.0),
-            line(q0, th, approach),
+            line(deck_start, th, straight),
             arc((0.0, -rb), rb, math.pi / 2 + th, math.pi / 2),
             line((0.0, 0.0), 0.0, downstream),
         ]
         plan = Path(join(*pieces))
-        z = np.interp(plan.s, [0.0, deck, deck + descent], [height, height, 0.0])
+        kinks = [(0.0, height)] + [(deck + x, z) for x, z in profile]
+        s0 = 0.0  # the straight starts the route
+        z = np.interp(plan.s, [x for x, _ in kinks], [z for _, z in kinks])
         ramp = plan.with_elevation(z)
         merge_s, _ = ramp.locate((0.0, 0.0), float(ramp.length - downstream))
         self.routes["main"] = Route("main", main, merge_s=upstream)
@@ -377,19 +450,10 @@ class RampHighway(Track):
         self.routes["ramp_reverse"] = Route("ramp_reverse", back)
         self.strips.append(Strip(main, lane_width + 1.0))
         self.strips.append(Strip(plan, lane_width + 1.0))
-        w = lane_width + 1.0
-        # The crest.  A box edge lying ahead of a wheel at road level is an obstacle to
-        # Bullet's speculative contacts (within ~2·v·dt of it the wheel is pushed up and
-        # back): deck and descent edge to edge threw the car 0.27 m at 20 m/s.  So the
-        # descent box starts ``lip`` m past the crest, its start edge hidden 18 mm under
-        # the deck, which reaches ``lip + 0.1`` m past the crest: a wheel rolls off the
-        # deck's convex edge (moving away from it) and lands 2 cm lower on the descent's
-        # face, as a rigid car leaving a 3 % crest at 20 m/s would fly anyway.
-        lip = 0.6
-        self.slopes.append(
-            Slope((*deck_start, height), (*(top + (lip + 0.1) * e), height), w, sink=height)
-        )
-        self.slopes.append(Slope((*(top + lip * e), height - lip * grade), (*bottom, 0.0), w))
+        self.slopes = slope_pieces(deck_start, d, kinks, lane_width + 1.0)
+        self.descent_kinks = [(s0 + x, z) for x, z in kinks]
+        """(arc length along ``ramp`` [m], z [m]) of every kink of the descent's profile:
+        the deck's start, the crest's vertical curve, the straight grade, the sag's."""
 
 
 TRACKS = {"roundabout": Roundabout, "ramp_merge": RampHighway}

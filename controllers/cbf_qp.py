@@ -1,14 +1,19 @@
 """CBF-QP driver: follow the nominal speed unless a parametric CBF says otherwise.
 
 The surrounding drivers of the paper (Sec. II-A, Def. 2; Sec. IV-B) decide, each
-control tick, their speed s [m/s] along their route tangent t_i (v_i = s·t_i):
+control tick, their commanded speed s [m/s] along their route tangent t_i:
 
     min_s  (s − s̄)²
-    s.t.   ḣ_ik(s) + α·H(h_ik) ≥ 0     for every car k in sensing range
-           s_min ≤ s ≤ s_max           (``obs.speed_range``)
+    s.t.   row_k(s) ≥ 0                for every car k in sensing range (not behind)
+           s in the command bounds     (``obs.speed_range``; ``hocbf``: and the box
+                                        the speed loop can follow)
 
 with the car's own safety behaviour vector α [1/s] (``obs.alpha``) and h scaled by
-R² (:mod:`bullet_cbf.cbf`).  Neighbours are the *estimates* in ``obs.others``.
+R² (:mod:`bullet_cbf.cbf`).  The row is the car's barrier form (``obs.barrier``):
+``paper`` — ḣ_ik(s) + α·H(h_ik) ≥ 0 with v_i = s·t_i; ``hocbf`` (default) — the
+same ψ_ik = ḣ_ik + α·H(h_ik) enforced at acceleration level,
+ψ̇_ik(s) + βψ_ik + γψ_ik³ ≥ 0 (:func:`bullet_cbf.cbf.hocbf_rows`).  Neighbours are the
+*estimates* in ``obs.others``.
 
 Where the acceleration limits live: NOT in this QP.  Per-tick bounds
 s ∈ s_prev ± a_max·dt made the QP infeasible on most ticks near a merge in the
@@ -31,7 +36,14 @@ from pydantic import Field
 from bullet_cbf.cbf import DEFAULT_Q
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.observation import Observation
-from bullet_cbf.qp import SpeedQp, active_ids, observation_rows, padded_alpha
+from bullet_cbf.qp import (
+    SpeedQp,
+    active_ids,
+    command_bounds,
+    fallback,
+    observation_rows,
+    padded_alpha,
+)
 
 
 class CbfQpParams(Params):
@@ -64,7 +76,7 @@ class CbfQp(Controller):
         self.qp = SpeedQp(solver=self.params.solver)
 
     def act(self, obs: Observation) -> Decision:
-        lo, hi = obs.speed_range
+        lo, hi = command_bounds(obs)
         nominal = float(obs.nominal_speed)
         # Own α padded to q terms (α = [γ] is the linear κ = γh).
         ids, a, c = observation_rows(obs, padded_alpha(obs.alpha, self.params.q))
@@ -78,8 +90,9 @@ class CbfQp(Controller):
             "infeasible": not res.feasible,
         }
         if not res.feasible:
-            info.update(speed=0.0, n_active=0, active="")
-            return Decision(speed=0.0, infeasible=True, info=info)
+            speed, brake = fallback(a, c, lo, hi)
+            info.update(speed=speed, n_active=0, active="", emergency_brake=brake)
+            return Decision(speed=speed, infeasible=True, emergency_brake=brake, info=info)
         info["n_active"], info["active"] = active_ids(ids, res.active(self.params.active_tol))
         info["speed"] = res.x
         return Decision(speed=res.x, infeasible=False, info=info)

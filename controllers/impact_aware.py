@@ -71,13 +71,23 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, field_validator
 
-from bullet_cbf.cbf import DEFAULT_Q, barrier, barrier_rate, basis, rate_affine_in_speed
+from bullet_cbf.cbf import (
+    DEFAULT_Q,
+    barrier,
+    barrier_rate,
+    basis,
+    hocbf_rows,
+    rate_affine_in_speed,
+    speed_box,
+)
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.observation import Observation
 from bullet_cbf.qp import (
     SpeedQp,
     active_ids,
     behind,
+    command_bounds,
+    fallback,
     feasible_intervals,
     observation_rows,
     padded_alpha,
@@ -116,6 +126,11 @@ class ImpactAwareParams(Params):
     )
     active_tol: float = Field(
         1e-6, gt=0.0, description="Row active when margin ≤ active_tol·(1 + |c_k|) [1/s]"
+    )
+    target_barrier: Literal["same", "hocbf", "paper"] = Field(
+        "same",
+        description="The barrier form the ego assumes for its targets' QPs in the "
+        "lookahead's feasibility check: 'same' = the ego's own (obs.barrier)",
     )
     constrain_behind: bool = Field(
         True,
@@ -192,32 +207,59 @@ class ImpactAware(Controller):
 
         # The target's own predicted CBF-QP in ITS decision s_j along its heading:
         # rows of target j against every node k ≠ j (row 0: the ego, whose
-        # predicted velocity is a fixed term there), s_j ∈ [0, s_max].
+        # predicted velocity is a fixed term there), s_j in its command bounds.
         speed_j = np.hypot(v_j[:, 0], v_j[:, 1])
         known = speed_j >= max(par.min_target_speed, 1e-9)
         t_j = v_j / np.where(known, speed_j, 1.0)[:, None]
-        a, b = rate_affine_in_speed(p_j[:, None], t_j[:, None], pos[None], vel[None], r)
-        h = barrier(p_j[:, None], pos[None], r)
-        c = -b - np.einsum("jkq,jq->jk", basis(h, par.q), alphas)
+        s_max = par.target_max_speed or obs.speed_range[1]
+        form = self.target_barrier(obs)
+        if form == "paper":
+            a, b = rate_affine_in_speed(p_j[:, None], t_j[:, None], pos[None], vel[None], r)
+            h = barrier(p_j[:, None], pos[None], r)
+            c = -b - np.einsum("jkq,jq->jk", basis(h, par.q), alphas)
+        else:
+            # the target's turn from its estimated acceleration, κ = (v × a)/|v|³; the
+            # other nodes keep their estimated accelerations (the ego's: none, it is
+            # predicted at constant speed)
+            acc = np.array([np.zeros(2)] + [obs.others[k].acceleration for k in ids], dtype=float)
+            a_j = acc[col]
+            cross = v_j[:, 0] * a_j[:, 1] - v_j[:, 1] * a_j[:, 0]
+            curv = np.where(known, cross / np.maximum(speed_j, 1e-9) ** 3, 0.0)
+            a, c, _ = hocbf_rows(
+                p_j[:, None],
+                t_j[:, None],
+                speed_j[:, None],
+                curv[:, None],
+                pos[None],
+                vel[None],
+                acc[None],
+                alphas[:, None, :],
+                r,
+            )
+        lbx, ubx = speed_box(form, speed_j, 0.0, s_max)
         rows = np.arange(len(targets))
         a[rows, col], c[rows, col] = 0.0, -np.inf  # a car has no row against itself
         # the target, like every CBF-QP driver, ignores the cars behind it
         back = behind(p_j[:, None], t_j[:, None], pos[None])
         a[back], c[back] = 0.0, -np.inf
-        s_max = par.target_max_speed or obs.speed_range[1]
-        lo, hi = feasible_intervals(a, c, 0.0, s_max)
+        lo, hi = feasible_intervals(a, c, lbx, ubx)
         infeasible = known & (lo > hi)
         # Without the ego's row: if feasible, the ego alone can restore feasibility,
         # and d_j is its row's shortfall at the target's best remaining speed.
-        lo_r, hi_r = feasible_intervals(a[:, 1:], c[:, 1:], 0.0, s_max)
-        best = np.clip(np.where(a[:, 0] > 0.0, hi_r, lo_r), 0.0, s_max)
+        lo_r, hi_r = feasible_intervals(a[:, 1:], c[:, 1:], lbx, ubx)
+        best = np.clip(np.where(a[:, 0] > 0.0, hi_r, lo_r), lbx, ubx)
         fixable = infeasible & (lo_r <= hi_r)
         deficit = np.where(fixable, np.maximum(c[:, 0] - a[:, 0] * best, 0.0), 0.0)
         return m, infeasible, deficit
 
+    def target_barrier(self, obs: Observation) -> str:
+        """The barrier form the ego assumes for its targets (``target_barrier``)."""
+        form = self.params.target_barrier
+        return obs.barrier if form == "same" else form
+
     def act(self, obs: Observation) -> Decision:
         par = self.params
-        lo, hi = obs.speed_range
+        lo, hi = command_bounds(obs)
         nominal = float(obs.nominal_speed)
         alpha_i = padded_alpha(obs.alpha, par.q)
         # every neighbour, behind ones included, can be a target: a_ij of each
@@ -255,9 +297,10 @@ class ImpactAware(Controller):
             "infeasible": not res.feasible,
         }
         if not res.feasible:
-            self._previous = 0.0
-            info.update(speed=0.0, n_active=0, active="")
-            return Decision(speed=0.0, infeasible=True, info=info)
+            speed, brake = fallback(a, c, lo, hi)
+            self._previous = speed
+            info.update(speed=speed, n_active=0, active="", emergency_brake=brake)
+            return Decision(speed=speed, infeasible=True, emergency_brake=brake, info=info)
         info["n_active"], info["active"] = active_ids(ids, res.active(par.active_tol))
         info["speed"] = self._previous = res.x
         return Decision(speed=res.x, infeasible=False, info=info)

@@ -25,10 +25,15 @@ def make_obs(
     speed_range=(0.0, 25.0),
     learned=None,
     radius=R,
+    barrier="paper",
+    curvature=0.0,
 ) -> Observation:
-    """An Observation built by hand; ``others`` maps id → (position, velocity) [m, m/s].
+    """An Observation built by hand; ``others`` maps id → (position, velocity) [m, m/s]
+    or (position, velocity, acceleration) [m, m/s, m/s²].
 
-    ``radius``: the safety radius R [m]; ``alpha`` [1/s].
+    ``radius``: the safety radius R [m]; ``alpha`` [1/s]; ``barrier`` the car's form
+    (``paper`` by default: most hand-built cases state the paper's row);
+    ``curvature`` of its route [1/m].
     """
     t = np.asarray(tangent, dtype=float) / np.hypot(*tangent)
     me = SelfState(
@@ -41,11 +46,12 @@ def make_obs(
         tangent=t,
         distance_to_merge=np.inf,
         speed_limit=30.0,
+        curvature=curvature,
     )
-    est = {
-        k: Estimate(k, np.asarray(p, dtype=float), np.asarray(v, dtype=float), np.eye(4))
-        for k, (p, v) in (others or {}).items()
-    }
+    est = {}
+    for k, (p, v, *acc) in (others or {}).items():
+        a = np.asarray(acc[0] if acc else (0.0, 0.0), dtype=float)
+        est[k] = Estimate(k, np.asarray(p, dtype=float), np.asarray(v, dtype=float), np.eye(4), a)
     return Observation(
         t=0.0,
         dt=0.05,
@@ -56,5 +62,6 @@ def make_obs(
         alpha=np.asarray(alpha, dtype=float),
         safety_radius=radius,
         speed_range=speed_range,
+        barrier=barrier,
         learned=learned or {},
     )

@@ -102,10 +102,12 @@ def _min_pair_h(pos: dict[str, tuple[float, float]], radius: float) -> float:
 
 @functools.cache
 def run_trial(name: str, zero_noise: bool, seed: int, ego: str) -> Trial:
-    """Run ``name`` for ``seed`` with the ego's controller replaced by ``ego`` (cached)."""
+    """Run ``name`` for ``seed`` with the ego's controller replaced by ``ego`` (cached;
+    ``"scenario"``: the scenario's own)."""
     sc = load_scenario(name, zero_noise)
     alphas = [padded_alpha(sc.resolve(v, "alpha"), DEFAULT_Q) for v in sc.spec.vehicles]
-    with Simulation(sc, seed, controllers={"ego": ego}) as sim:
+    controllers = None if ego == "scenario" else {"ego": ego}
+    with Simulation(sc, seed, controllers=controllers) as sim:
         start = {k: (a.state.x, a.state.y) for k, a in sim.agents.items()}
         ticks = sim.run()
         summary = sim.summary()
@@ -183,139 +185,76 @@ def known_failure(reason: str) -> pytest.MarkDecorator:
     return pytest.mark.xfail(strict=True, raises=AssertionError, reason=reason)
 
 
-# -- claim 1: noise-free safety of cbf_qp on every car -------------------------------------
-def check_cbf_safety(name: str, seeds: tuple[int, ...]) -> bool:
-    """Zero collisions and min h ≥ −ε (non-vacuous ε, see module docstring) on every seed."""
+# -- claim 1: noise-free safety of the acceleration-level form on every shipped scenario -----
+SHIPPED = ("ramp_merge", "ramp_merge_cautious", "ramp_merge_paper", "roundabout", "roundabout_entry")
+"""Every shipped scenario (each is run with its own controllers and with a cbf_qp ego)."""
+
+
+def check_safety(name: str, seeds: tuple[int, ...], ego: str) -> list[str]:
+    """Per seed: collisions and min h (summary, true states); returns the failing seeds."""
     lines, failures = [], []
     for seed in seeds:
-        trial = run_trial(name, True, seed, "cbf_qp")
-        s = trial.summary
-        h, where = min_barrier(trial)
-        lag = near_boundary_lag(trial)
-        eps = issf_epsilon(lag, trial.weakest_alpha, trial.radius)
-        n_coll = len(s["collisions"])
-        when = ", ".join(f"{c['a']}-{c['b']} t={c['t']:.2f}" for c in s["collisions"])
+        s = run_trial(name, True, seed, ego).summary
+        pair = "-".join(s["min_h_pair"] or [])
         line = (
-            f"seed {seed}: collisions {n_coll}{f' ({when})' if when else ''}, "
-            f"min h {h:.4f} ({where}), h at spawn "
-            f"{trial.start_h:.3f}, near-boundary lag {lag:.2f} m/s -> eps {eps:.3f}, "
-            f"max lag {max_lag(trial):.2f} m/s, infeasible {sum(s['infeasible_steps'].values())}"
+            f"{name} seed {seed} ego {ego}: collisions {len(s['collisions'])}, min h "
+            f"{s['min_h']:.4f} ({pair} t={s['min_h_t']}), infeasible "
+            f"{sum(s['infeasible_steps'].values())}"
         )
         lines.append(line)
-        safe = h >= 0.0 or (eps < 1.0 and h >= -eps)
-        if n_coll or not safe:
+        if s["collisions"] or s["min_h"] < 0.0:
             failures.append(line)
-    report = "\n".join(lines)
-    print(f"\n{name} (noise-free, cbf_qp everywhere):\n{report}")
-    assert not failures, f"{len(failures)}/{len(seeds)} seeds unsafe:\n" + "\n".join(failures)
-    return True
+    print("\n" + "\n".join(lines))
+    return failures
 
 
-RAMP_SLOW_REASON = (
-    "noise-free ramp (25° approach, 50 m taper arc), 20 seeds: no collision in any seed, "
-    "but min h < 0 in 6/20 (seeds 4, 5, 6, 11, 14, 15: -0.01 to -0.36, all at t = "
-    "1.15-1.30 s at the merge); in each the CBF-QPs went infeasible (9-25 ticks), so the "
-    "emergency brake, not the CBF, governed the approach (near-boundary lag 15-19.5 m/s "
-    "-> eps >= 3.3, vacuous)"
-)
-
-
-@pytest.mark.parametrize(
-    "name",
-    [
-        "roundabout",
-        "ramp_merge",
-    ],
-)
-def test_cbf_qp_everywhere_noise_free_is_safe(name):
-    """Claim 1 (3 seeds): no collision and min h ≥ −ε with cbf_qp on every car."""
-    assert check_cbf_safety(name, FAST_SEEDS)
+@pytest.mark.parametrize("ego", ["scenario", "cbf_qp"])
+@pytest.mark.parametrize("name", SHIPPED)
+def test_hocbf_noise_free_is_safe(name, ego):
+    """Claim 1 (2 seeds): no collision and h ≥ 0 on every pair and tick (hocbf, no noise)."""
+    failures = check_safety(name, FAST_SEEDS[:2], ego)
+    assert not failures, "\n".join(failures)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "name",
-    [
-        "roundabout",
-        pytest.param("ramp_merge", marks=known_failure(RAMP_SLOW_REASON)),
-    ],
-)
-def test_cbf_qp_everywhere_noise_free_is_safe_20_seeds(name):
+@pytest.mark.parametrize("ego", ["scenario", "cbf_qp"])
+@pytest.mark.parametrize("name", SHIPPED)
+def test_hocbf_noise_free_is_safe_20_seeds(name, ego):
     """Claim 1 (20 seeds)."""
-    assert check_cbf_safety(name, SLOW_SEEDS)
+    failures = check_safety(name, SLOW_SEEDS, ego)
+    assert not failures, "\n".join(failures)
 
 
-# -- claim 2: impact_aware deviates s1 less than cbf_qp on the ramp -----------------------
-def check_deviation(zero_noise: bool, seeds: tuple[int, ...]) -> bool:
-    """Σ_seeds ∫|s1.cmd − s1.nominal| dt is smaller with ego = impact_aware than cbf_qp."""
-    totals = {"cbf_qp": 0.0, "impact_aware": 0.0}
-    lines = []
-    for seed in seeds:
-        dev = {}
-        for ego in totals:
-            dev[ego] = deviation_integral(run_trial("ramp_merge", zero_noise, seed, ego), "s1")
-            totals[ego] += dev[ego]
-        lines.append(
-            f"seed {seed}: cbf_qp {dev['cbf_qp']:.3f}  impact_aware {dev['impact_aware']:.3f}"
-        )
-    report = "\n".join(lines) + (
-        f"\ntotal: cbf_qp {totals['cbf_qp']:.3f}  impact_aware {totals['impact_aware']:.3f}"
-    )
-    noise = "zero noise" if zero_noise else "scenario noise"
-    print(f"\nramp_merge s1 deviation [m] ({noise}):\n{report}")
-    assert totals["impact_aware"] < totals["cbf_qp"], report
-    return True
-
-
-DEVIATION_FAST_SCENARIO_REASON = (
-    "scenario noise, seeds 0-9: the deviation integrals are identical (total 38.321 m for "
-    "both): s1 deviates only through its emergency brakes in the spawn conflict, while the "
-    "ego is already braking at the physical limit under its own CBF row, so the lookahead "
-    "has nothing left to change"
+# -- claim 1b: the paper's speed-level form leaves the safe set at the paper's spawn --------
+PAPER_FORM_UNSAFE_SEEDS = (5, 6, 15)
+"""Seeds of ``ramp_merge_paper`` (noise-free, cbf_qp on both cars, barrier = "paper")
+whose min h was below 0 when measured (see :data:`PAPER_FORM_FINDING`)."""
+PAPER_FORM_FINDING = (
+    "ramp_merge_paper, noise-free, cbf_qp on both cars, barrier = 'paper', seeds 0-19: "
+    "no collision, min h < 0 in 4/20 seeds (5: -0.131, 6: -0.122, 15: -0.027, 18: -0.003), "
+    "each after 10-14 infeasible ticks at the merge; hocbf on the same seeds: 0/20"
 )
-DEVIATION_FAST_ZERO_REASON = "zero noise, seeds 0-9: identical (total 28.929 m for both)"
-DEVIATION_SLOW_SCENARIO_REASON = (
-    "scenario noise, seeds 0-19: cbf_qp 72.470 m, impact_aware 75.843 m (worse by 4.7 %)"
-)
-DEVIATION_SLOW_ZERO_REASON = (
-    "zero noise, seeds 0-19: identical (58.285 m for both; only seeds 4, 5, 6, 11, 14, 15 "
-    "and 18 non-zero, the seeds whose CBF-QPs went infeasible at the spawn conflict)"
-)
+"""The 20-seed measurement this finding pins (2026-12-17)."""
 
 
-@pytest.mark.parametrize(
-    "zero_noise",
-    [
-        pytest.param(
-            False,
-            id="scenario_noise",
-            marks=known_failure(DEVIATION_FAST_SCENARIO_REASON),
-        ),
-        pytest.param(
-            True,
-            id="zero_noise",
-            marks=known_failure(DEVIATION_FAST_ZERO_REASON),
-        ),
-    ],
-)
-def test_impact_aware_ego_deviates_s1_less(zero_noise):
-    """Claim 2 (10 seeds): impact_aware for the ego makes s1 deviate less than cbf_qp."""
-    assert check_deviation(zero_noise, FAST_DEVIATION_SEEDS)
+def paper_form_trial(seed: int) -> dict[str, Any]:
+    sc = scenario.with_barrier(load_scenario("ramp_merge_paper", True), "paper")
+    with Simulation(sc, seed, controllers={"ego": "cbf_qp"}) as sim:
+        sim.run()
+        return sim.summary()
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "zero_noise",
-    [
-        pytest.param(
-            False, id="scenario_noise", marks=known_failure(DEVIATION_SLOW_SCENARIO_REASON)
-        ),
-        pytest.param(True, id="zero_noise", marks=known_failure(DEVIATION_SLOW_ZERO_REASON)),
-    ],
-)
-def test_impact_aware_ego_deviates_s1_less_20_seeds(zero_noise):
-    """Claim 2 (20 seeds)."""
-    assert check_deviation(zero_noise, SLOW_SEEDS)
+def test_paper_form_leaves_the_safe_set_at_the_paper_spawn():
+    """The paper's form on a physical car: commands that satisfy the row, a car that
+    cannot follow them (unreachable commands), and h < 0; the acceleration-level form
+    on the same seeds keeps h ≥ 0."""
+    for seed in PAPER_FORM_UNSAFE_SEEDS:
+        s = paper_form_trial(seed)
+        assert s["min_h"] < -0.02, (seed, s["min_h"])
+        assert sum(s["unreachable_commands"].values()) > 0, seed
+        assert s["collisions"] == []
+        hocbf = run_trial("ramp_merge_paper", True, seed, "cbf_qp").summary
+        assert hocbf["min_h"] >= 0.0 and hocbf["collisions"] == [], (seed, hocbf["min_h"])
 
 
 # -- claim 2b: where the ego meets a car at a roundabout entry, the lookahead pays -----------

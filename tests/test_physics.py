@@ -9,6 +9,7 @@ the requirements', not what the code happens to produce.
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 from dataclasses import dataclass, field
@@ -296,25 +297,33 @@ def _graded_flat_and_twin(highway, route, s0: float, s1: float, v0: float = 12.0
 
 
 def test_climb_loses_speed_and_follows_the_ramp(highway, gravity_share):
-    """Constant torque up ``ramp_reverse`` (0 → 3 m): slower than on the flat main lane.
+    """Constant torque up ``ramp_reverse``: slower than on the flat main lane.
 
     Also: chassis z = route z + chassis height within 5 cm along the climb, and the
     loss against a flat copy of the same route (same headings and curves) is the
     potential energy g·Δz within 10 %.
     """
     route = highway.route("ramp_reverse")
-    foot, top = _slope_span(route)
-    s0, s1 = foot - 10.0, top - 4.0  # the front wheels stop short of the crest lip
+    foot, _ = _slope_span(route)
+    # up to 4 m short of the crest's vertical curve: driven backwards, each crest lip
+    # (a piece overhangs the steeper one by 0.1 m, ≤ 2 cm above it; see
+    # track.slope_pieces) is a step up
+    length = route.path.length
+    kinks = highway.descent_kinks
+    curve_start, z_curve = next(  # top of the straight grade
+        a
+        for a, b in itertools.pairwise(kinks)
+        if (a[1] - b[1]) / (b[0] - a[0]) == pytest.approx(highway.grade)
+    )
+    s0, s1 = foot - 10.0, length - curve_start - 4.0
     climb, (v_climb, v_flat, v_twin) = _graded_flat_and_twin(highway, route, s0, s1)
     assert v_climb < v_flat, (v_climb, v_flat)
 
     a = climb.log.arrays()
-    # short of the deck: driven backwards, the crest's lip (the deck overhangs
-    # the descent by 0.1 m, 2 cm above it; see RampHighway) is a 2 cm step up
     on = (a["s"] >= foot) & (a["s"] <= s1)
     assert on.sum() > 50
     road_z = np.array([route.path.sample(s).z for s in a["s"][on]])
-    assert road_z.max() > highway.height - 0.15  # the samples do span the climb
+    assert road_z.max() > z_curve - 0.5  # the samples do span the climb
     z_err = np.abs(a["z"][on] - road_z - PRM.chassis_height)
     assert z_err.max() <= 0.05, z_err.max()
 
@@ -324,7 +333,7 @@ def test_climb_loses_speed_and_follows_the_ramp(highway, gravity_share):
 
 
 def test_descent_gains_speed(highway, gravity_share):
-    """Constant torque down ``ramp`` (3 → 0 m): faster than on the flat main lane.
+    """Constant torque down ``ramp`` (3.5 → 0 m): faster than on the flat main lane.
 
     Against a flat copy of the same route, the gain is g·Δz within 10 %.  The car
     starts on the slope, past the crest (the crest is tested on its own below).
@@ -340,9 +349,10 @@ def test_descent_gains_speed(highway, gravity_share):
 
 
 def test_crest_does_not_throw_the_car(highway):
-    """Over the 3 % crest at 8–20 m/s the chassis stays within 5 cm of road z + chassis height.
+    """Over the crest at 8–20 m/s the chassis stays within 5 cm of road z + chassis height.
 
-    A rigid car leaving a sharp 3 % crest at 20 m/s flies at most (vθ)²/2g ≈ 2 cm.
+    The crest is a vertical curve of 2.5 % kinks (the grade is 7.5 %): a rigid car
+    leaving a sharp 2.5 % kink at 20 m/s flies at most (vθ)²/2g ≈ 1.3 cm.
     """
     route = highway.route("ramp")
     crest, _ = _slope_span(route)

@@ -9,7 +9,14 @@ from observations import ALPHA, R, make_obs
 from bullet_cbf import control
 from bullet_cbf.cbf import barrier, barrier_rate, kappa, speed_constraint_rows
 from bullet_cbf.observation import LearnedAlpha, Observation
-from bullet_cbf.qp import SpeedQp, feasible_interval, solve_closed_form
+from bullet_cbf.qp import (
+    SpeedQp,
+    command_bounds,
+    fallback,
+    feasible_interval,
+    observation_rows,
+    solve_closed_form,
+)
 
 
 def ramp(distance: float, speed: float = 20.0, angle_deg: float = 20.0):
@@ -101,6 +108,44 @@ def test_cbf_qp_merge_respects_the_barrier():
     assert constraint_at(obs, d.speed, "car1") >= -1e-6
     assert d.speed < 20.0 and d.info["active"] == "car1" and d.info["n_active"] == 1
     assert d.info["nominal_speed"] == 20.0 and d.info["solve_time_us"] > 0
+
+
+def hocbf_margin(obs: Observation, s: float, k: str) -> float:
+    """ψ̇_ik(s) + βψ_ik + γψ_ik³ [1/s²] of neighbour k (the row's identity is in test_cbf)."""
+    ids, a, c = observation_rows(obs, obs.alpha, ids=[k], responsible=False, barrier="hocbf")
+    return float(a[0] * s - c[0])
+
+
+def test_hocbf_cbf_qp_merge_brakes_within_the_box():
+    # The merging car of the paper-form test: the acceleration-level driver asks for a
+    # deceleration its speed loop can give, and its condition holds at the command.
+    obs = make_obs(position=(-15.0, 0.0), others={"car1": ramp(14.0)}, barrier="hocbf")
+    assert hocbf_margin(obs, 20.0, "car1") < 0  # holding the speed would violate it
+    d = control.create("cbf_qp").act(obs)
+    lo, hi = command_bounds(obs)
+    assert not d.infeasible and lo <= d.speed < 20.0 and (lo, hi) == (16.5, 21.5)
+    assert hocbf_margin(obs, d.speed, "car1") >= -1e-6
+    assert d.info["active"] == "car1"
+
+
+def test_infeasible_fallback_brakes_only_when_braking_helps():
+    # rows that bound s from above (cars ahead): the emergency brake, as the paper
+    a, c = np.array([-1.0, -2.0]), np.array([-5.0, 30.0])  # s ≤ 5 and s ≤ −15
+    assert fallback(a, c, 10.0, 15.0) == (0.0, True)
+    # a row that bounds s from below (a car closing from behind): full throttle
+    assert fallback(np.array([1.0]), np.array([40.0]), 10.0, 15.0) == (15.0, False)
+    # conflicting bounds inside the box: their midpoint
+    s, brake = fallback(np.array([1.0, -1.0]), np.array([14.0, -12.0]), 10.0, 15.0)
+    assert (s, brake) == (13.0, False)
+
+
+def test_impact_aware_outruns_a_car_behind_it_cannot_escape():
+    # Infeasible against a fast car closing from behind (its own row is a lower bound
+    # on its speed beyond the box): the ego accelerates instead of braking in its way.
+    obs = make_obs(speed=10.0, others={"tgt": ((-7.0, -1.0), (25.0, 0.0))}, barrier="hocbf")
+    d = control.create("impact_aware", {"c2": 0.0}).act(obs)
+    assert d.infeasible and d.emergency_brake is False
+    assert d.speed == pytest.approx(command_bounds(obs)[1])
 
 
 def test_cbf_qp_head_on_respects_the_barrier():

@@ -1,0 +1,236 @@
+"""Trial metrics from the true states: barrier margins, deadlocks, deviations, SSM.
+
+A :class:`TrialMetrics` is fed once per control tick by the simulation (true poses,
+velocities, commands) and computes the trial's metrics on demand
+(:meth:`TrialMetrics.summary`).  Definitions (also in the README):
+
+* **min h** — the smallest h_jk = (d² − R²)/R² over every pair and tick (centre
+  distance d [m], R the smaller of the two cars' safety radii), with its pair and
+  time; h < 0 means a car was inside another's safety disc.
+* **deadlock** — while the task is unfinished, every unfinished task car has had a
+  *commanded* speed ≤ :data:`DEADLOCK_SPEED` or an infeasible QP for
+  :data:`DEADLOCK_TIME` in a row.  On commanded speeds, so that the paper's motion
+  noise (added to the command afterwards) cannot hide a standoff.
+* **command deviation** |u − ū| [m/s]: mean over the task window of |commanded −
+  nominal speed| per car; **speed deviation** ∫|v − ū| dt [m] over the same window.
+  The task window is [0, task completion time], or the whole run if the task did
+  not complete.
+* **TTC** (time-to-collision, as SUMO's SSM device defines it: the time until two
+  vehicles collide if they keep their current velocities): per pair and tick, the
+  earliest t ∈ [0, :data:`TTC_HORIZON`] at which the two cars' footprints
+  (rectangles, translated at constant velocity without turning) overlap; reported
+  as its minimum over the trial per pair (None: never on a collision course within
+  the horizon).  Pairs on curved paths can read a conflict that the road never
+  brings: TTC is a surrogate, as in SUMO.
+* **PET** (post-encroachment time, SUMO's SSM): the time between one car's
+  footprint leaving a spot of the road and the other's reaching it.  Footprints
+  are rasterised on a :data:`PET_CELL` grid each tick; per pair, the smallest time
+  between the two cars' occupancies of one cell (0 when they share it at the same
+  tick).  Resolution: one tick and one cell.  Reported for every pair (a car
+  following another gets its time gap).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+DEADLOCK_SPEED = 0.5
+"""A commanded speed at or below this counts as stopping [m/s]."""
+DEADLOCK_TIME = 3.0
+"""A standoff this long is a deadlock [s] (no merge or yield here takes that long)."""
+TTC_HORIZON = 10.0
+"""Longest time-to-collision looked for [s]."""
+PET_CELL = 0.5
+"""Grid cell of the PET rasterisation [m]."""
+
+
+def footprint_corners(x: NDArray, y: NDArray, yaw: NDArray, length: float, width: float) -> NDArray:
+    """Corners (..., 4, 2) of car rectangles centred at (x, y) with heading ``yaw``."""
+    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
+    lx = np.array([1.0, 1.0, -1.0, -1.0]) * length / 2
+    ly = np.array([1.0, -1.0, -1.0, 1.0]) * width / 2
+    px = np.asarray(x)[..., None] + c * lx - s * ly
+    py = np.asarray(y)[..., None] + s * lx + c * ly
+    return np.stack([px, py], axis=-1)
+
+
+def time_to_collision(
+    corners_a: NDArray, corners_b: NDArray, v_a: NDArray, v_b: NDArray, horizon: float
+) -> NDArray:
+    """Earliest t ∈ [0, horizon] at which translating rectangles a, b overlap (inf: never).
+
+    Separating-axis test on the relative motion: on each of the four edge normals
+    the projections overlap during an interval of t; the rectangles overlap where
+    all four intervals do.  Shapes: corners (..., 4, 2), velocities (..., 2).
+    """
+    axes = []
+    for poly in (corners_a, corners_b):
+        e1 = poly[..., 1, :] - poly[..., 0, :]
+        e2 = poly[..., 3, :] - poly[..., 0, :]
+        axes += [e1, e2]
+    w_rel = np.asarray(v_b) - np.asarray(v_a)
+    t0 = np.zeros(corners_a.shape[:-2])
+    t1 = np.full(corners_a.shape[:-2], horizon)
+    for n in axes:
+        pa = np.einsum("...kd,...d->...k", corners_a, n)
+        pb = np.einsum("...kd,...d->...k", corners_b, n)
+        a_lo, a_hi = pa.min(-1), pa.max(-1)
+        b_lo, b_hi = pb.min(-1), pb.max(-1)
+        w = np.einsum("...d,...d->...", w_rel, n)
+        moving = np.abs(w) > 1e-12
+        ws = np.where(moving, w, 1.0)
+        # overlap while b_lo + t w ≤ a_hi and b_hi + t w ≥ a_lo
+        enter = np.where(w > 0, (a_lo - b_hi) / ws, (a_hi - b_lo) / ws)
+        leave = np.where(w > 0, (a_hi - b_lo) / ws, (a_lo - b_hi) / ws)
+        static_overlap = (b_lo <= a_hi) & (b_hi >= a_lo)
+        enter = np.where(moving, enter, np.where(static_overlap, -np.inf, np.inf))
+        leave = np.where(moving, leave, np.where(static_overlap, np.inf, -np.inf))
+        t0, t1 = np.maximum(t0, enter), np.minimum(t1, leave)
+    return np.where(t0 <= t1, t0, np.inf)
+
+
+def _cell_ticks(corners: NDArray, length: float, width: float, cell: float) -> NDArray:
+    """Distinct (cell x, cell y, tick) rows (int) covered by one car's rectangles.
+
+    ``corners`` (ticks, 4, 2); each rectangle is sampled at ≤ cell/2 spacing.
+    """
+    nu = max(2, math.ceil(2 * length / cell) + 1)
+    nv = max(2, math.ceil(2 * width / cell) + 1)
+    u = np.linspace(0.0, 1.0, nu)[None, :, None, None]
+    v = np.linspace(0.0, 1.0, nv)[None, None, :, None]
+    o = corners[:, None, None, 0]
+    eu = (corners[:, 1] - corners[:, 0])[:, None, None]
+    ev = (corners[:, 3] - corners[:, 0])[:, None, None]
+    pts = (o + u * eu + v * ev).reshape(len(corners), -1, 2)
+    cells = np.floor(pts / cell).astype(np.int64)
+    ticks = np.broadcast_to(np.arange(len(corners))[:, None, None], (*cells.shape[:2], 1))
+    return np.unique(np.concatenate([cells, ticks], axis=2).reshape(-1, 3), axis=0)
+
+
+def post_encroachment_times(
+    corners: NDArray, dt: float, length: float, width: float, cell: float = PET_CELL
+) -> NDArray:
+    """PET [s] of every pair of cars (n_cars, n_cars), inf where they share no cell.
+
+    ``corners`` (ticks, cars, 4, 2).  Per car, the (cell, tick) pairs its footprint
+    covers; merged for two cars and sorted by (cell, tick), the closest occupancies
+    of one cell by different cars are neighbours in that order.
+    """
+    n_c = corners.shape[1]
+    keys = [_cell_ticks(corners[:, c], length, width, cell) for c in range(n_c)]
+    out = np.full((n_c, n_c), np.inf)
+    for i in range(n_c):
+        for j in range(i + 1, n_c):
+            both = np.concatenate([keys[i], keys[j]])
+            owner = np.repeat([0, 1], [len(keys[i]), len(keys[j])])
+            order = np.lexsort((both[:, 2], both[:, 1], both[:, 0]))
+            b, o = both[order], owner[order]
+            same = (b[1:, 0] == b[:-1, 0]) & (b[1:, 1] == b[:-1, 1]) & (o[1:] != o[:-1])
+            if same.any():
+                out[i, j] = out[j, i] = float(np.min(np.abs(b[1:, 2] - b[:-1, 2])[same])) * dt
+    return out
+
+
+class TrialMetrics:
+    """Per-tick accumulation of a trial's true states and commands; metrics at the end."""
+
+    def __init__(
+        self,
+        ids: list[str],
+        task: list[bool],
+        radii: list[float],
+        dt: float,
+        length: float,
+        width: float,
+    ) -> None:
+        self.ids = ids
+        self.task = np.asarray(task, dtype=bool)
+        self.dt = dt
+        self.length, self.width = length, width
+        n = len(ids)
+        iu = np.triu_indices(n, 1)
+        self.pairs = iu
+        r = np.asarray(radii, dtype=float)
+        self.pair_r2 = np.minimum(r[iu[0]], r[iu[1]]) ** 2
+        self._rows: list[NDArray] = []
+        """Per tick: (cars, 9) x, y, yaw, vx, vy, speed, cmd, nominal, infeasible."""
+        self._t: list[float] = []
+        self.min_h = math.inf
+        self.min_h_pair: tuple[str, str] | None = None
+        self.min_h_t: float | None = None
+        self.stalled_since: float | None = None
+        self.deadlock_t: float | None = None
+        self.unreachable = np.zeros(n, dtype=int)
+
+    def record(
+        self, t: float, state: NDArray, completed: NDArray, unreachable: NDArray | None = None
+    ) -> None:
+        """One tick: ``state`` (cars, 9) as in ``_rows``; ``completed`` per car (bool)."""
+        self._rows.append(state)
+        self._t.append(t)
+        i, j = self.pairs
+        if len(i):
+            d2 = (state[i, 0] - state[j, 0]) ** 2 + (state[i, 1] - state[j, 1]) ** 2
+            h = (d2 - self.pair_r2) / self.pair_r2
+            k = int(np.argmin(h))
+            if h[k] < self.min_h:
+                self.min_h = float(h[k])
+                self.min_h_pair = (self.ids[i[k]], self.ids[j[k]])
+                self.min_h_t = t
+        if unreachable is not None:
+            self.unreachable += unreachable
+        waiting = self.task & ~completed
+        stalled = waiting.any() and bool(
+            np.all((state[waiting, 6] <= DEADLOCK_SPEED) | (state[waiting, 8] > 0))
+        )
+        if not stalled:
+            self.stalled_since = None
+        elif self.stalled_since is None:
+            self.stalled_since = t
+        if (
+            self.deadlock_t is None
+            and self.stalled_since is not None
+            and t - self.stalled_since >= DEADLOCK_TIME - 1e-9
+        ):
+            self.deadlock_t = self.stalled_since
+
+    def summary(self, task_time: float | None) -> dict[str, Any]:
+        """The metrics of the ticks recorded so far (see the module docstring)."""
+        out: dict[str, Any] = {
+            "min_h": None if math.isinf(self.min_h) else self.min_h,
+            "min_h_pair": self.min_h_pair,
+            "min_h_t": self.min_h_t,
+            "deadlock": self.deadlock_t is not None,
+            "deadlock_t": self.deadlock_t,
+            "unreachable_commands": dict(zip(self.ids, self.unreachable.tolist(), strict=True)),
+        }
+        if not self._rows:
+            empty = ("cmd_deviation", "speed_deviation_integral", "ttc_min", "pet_min")
+            return out | {k: {} for k in empty}
+        s = np.stack(self._rows)  # (ticks, cars, 9)
+        t = np.asarray(self._t)
+        window = t <= task_time + 1e-9 if task_time is not None else np.ones(len(t), bool)
+        if not window.any():
+            window[:] = True
+        cmd_dev = np.abs(s[window, :, 6] - s[window, :, 7]).mean(axis=0)
+        spd_dev = np.abs(s[window, :, 5] - s[window, :, 7]).sum(axis=0) * self.dt
+        out["cmd_deviation"] = dict(zip(self.ids, cmd_dev.tolist(), strict=True))
+        out["speed_deviation_integral"] = dict(zip(self.ids, spd_dev.tolist(), strict=True))
+        corners = footprint_corners(s[..., 0], s[..., 1], s[..., 2], self.length, self.width)
+        i, j = self.pairs
+        ttc = time_to_collision(
+            corners[:, i], corners[:, j], s[:, i, 3:5], s[:, j, 3:5], TTC_HORIZON
+        ).min(axis=0)
+        pet = post_encroachment_times(corners, self.dt, self.length, self.width)
+        names = [f"{self.ids[a]}-{self.ids[b]}" for a, b in zip(i, j, strict=True)]
+        out["ttc_min"] = dict(zip(names, map(_finite, ttc), strict=True))
+        out["pet_min"] = {k: _finite(pet[a, b]) for k, a, b in zip(names, i, j, strict=True)}
+        return out
+
+
+def _finite(x: float) -> float | None:
+    return None if math.isinf(x) else float(x)
