@@ -1,6 +1,8 @@
-"""Fig. 2a/2b of one alpha-table trial (re-run from its seed): the learned constraint
-hyperplane with the CMS-selected samples, and the ego's ᾱ over time; with the per-tick
-log of what reached the ego's controller.  The trial: :mod:`bullet_cbf.alpha_trial`."""
+"""Figures of the alpha table: Fig. 2a/2b of one trial (re-run from its seed) — the
+learned constraint hyperplane with the CMS-selected samples, and the ego's ᾱ over time,
+with the per-tick log of what reached the ego's controller — and, from the rows alone
+(no re-run), the distribution of every method's squared error (:func:`plot_errors`).
+The trial: :mod:`bullet_cbf.alpha_trial`."""
 
 from __future__ import annotations
 
@@ -136,11 +138,13 @@ def plot_plane(res: TrialResult, path: Path, title: str = "") -> Path:
     H = basis(h, len(res.alpha_true))
     alpha = res.estimates.get("ours_cms")
     truth = res.alpha_true
-    zlo = min(float(np.percentile(hd, 1)), -1.0) if hd.size else -3.0
-    zhi = max(float(np.percentile(hd, 99)), 1.0) if hd.size else 3.0
+    # every sample inside the axes (none clipped), with a margin
+    span = float(hd.max() - hd.min()) if hd.size else 0.0
+    zlo = min(float(hd.min()) - 0.05 * span, -1.0) if hd.size else -3.0
+    zhi = max(float(hd.max()) + 0.05 * span, 1.0) if hd.size else 3.0
     with plt.rc_context(_style()):
-        fig = plt.figure(figsize=(11.0, 4.6))
-        ax = fig.add_axes((0.0, 0.02, 0.48, 0.86), projection="3d")
+        fig = plt.figure(figsize=(11.0, 5.0))
+        ax = fig.add_axes((0.0, 0.12, 0.48, 0.76), projection="3d")
         ax.scatter(
             H[~sel, 0],
             H[~sel, 1],
@@ -171,30 +175,24 @@ def plot_plane(res: TrialResult, path: Path, title: str = "") -> Path:
 
         if alpha is not None:
             ax.plot_surface(G1, G2, plane(alpha), color="#1f4fd8", alpha=0.25, lw=0)
-            ax.plot(
-                [],
-                [],
-                color="#1f4fd8",
-                lw=5,
-                alpha=0.4,
-                label=r"learned: $\dot h = -\bar\alpha\cdot H$",
-            )
         ax.set_zlim(zlo, zhi)
         ax.set_xlabel(r"$H_1 = h$ [-]")
         ax.set_ylabel(r"$H_2 = h^3$ [-]")
         ax.set_zlabel(r"$\dot h$ [1/s]")
         ax.view_init(elev=16, azim=-62)
-        ax.legend(loc="upper left", fontsize=7)
         a_txt = "none" if alpha is None else f"[{alpha[0]:.3f}, {alpha[1]:.3f}]"
         ax.set_title(rf"$\bar\alpha$ = {a_txt}, $\alpha$ = [{truth[0]:.3f}, {truth[1]:.3f}] 1/s")
 
-        ax2 = fig.add_axes((0.57, 0.12, 0.42, 0.74))
+        ax2 = fig.add_axes((0.57, 0.24, 0.42, 0.62))
         ref = alpha if alpha is not None else truth
         x = -(H @ ref)
-        ax2.scatter(x[~sel], hd[~sel], s=3, c="0.55", alpha=0.25, label="not selected")
-        ax2.scatter(x[sel], hd[sel], s=7, c="#d8401f", alpha=0.85, label="CMS-selected")
-        lo = min(float(x.min()) if x.size else -1.0, zlo)
-        ax2.plot([lo, zhi], [lo, zhi], color="#1f4fd8", lw=1.5, label="the learned plane, edge-on")
+        ax2.scatter(x[~sel], hd[~sel], s=3, c="0.55", alpha=0.25)
+        ax2.scatter(x[sel], hd[sel], s=7, c="#d8401f", alpha=0.85)
+        xspan = float(x.max() - x.min()) if x.size else 0.0
+        lo = min(float(x.min()) - 0.05 * xspan if x.size else -1.0, zlo)
+        hi = max(float(x.max()) + 0.05 * xspan if x.size else 1.0, zhi)
+        ax2.plot([lo, hi], [lo, hi], color="#1f4fd8", lw=1.5)
+        ax2.set_xlim(lo, hi)
         ax2.set_xlabel(
             (
                 r"$-\bar\alpha\cdot H$"
@@ -208,7 +206,38 @@ def plot_plane(res: TrialResult, path: Path, title: str = "") -> Path:
         ax2.set_title(
             r"edge-on: above the line the constraint is slack ($\dot h > -\bar\alpha\cdot H$)"
         )
-        ax2.legend(loc="upper left")
+        from matplotlib.lines import Line2D
+        from matplotlib.patches import Patch
+
+        handles = [
+            Line2D([], [], color="0.55", marker=".", ls="", ms=5, label="not selected"),
+            Line2D([], [], color="#d8401f", marker=".", ls="", ms=7, label="CMS-selected"),
+        ]
+        if alpha is not None:
+            handles += [
+                Patch(
+                    color="#1f4fd8", alpha=0.4, label=r"learned plane $\dot h = -\bar\alpha\cdot H$"
+                ),
+                Line2D([], [], color="#1f4fd8", lw=1.5, label="the learned plane, edge-on"),
+            ]
+        else:
+            handles.append(
+                Line2D(
+                    [],
+                    [],
+                    color="#1f4fd8",
+                    lw=1.5,
+                    label=r"the true plane, edge-on (no $\bar\alpha$)",
+                )
+            )
+        fig.legend(
+            handles=handles,
+            loc="lower center",
+            bbox_to_anchor=(0.5, 0.03),
+            ncol=4,
+            frameon=False,
+            fontsize=8,
+        )
         fig.suptitle(
             f"Fig. 2a — learned constraint hyperplane ({title}; all pairs of "
             f"{res.row['target']}, samples with h ≤ {H_MAX:g})"
@@ -308,3 +337,57 @@ def plot_alpha_time(res: TrialResult, path: Path, title: str = "") -> Path:
         fig.savefig(path, dpi=DPI)
         plt.close(fig)
     return path
+
+
+def plot_errors(rows: list[dict[str, Any]], out: Path) -> list[Path]:
+    """Squared α error per trial [1/s²] of every method (log scale): the trials behind
+    Table I, each a point, the median a bar, the 'best 95 %' cut-off a tick; the trials
+    without an estimate counted under the method.  Drawn from the rows only."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    from bullet_cbf.alpha_trial import METHOD_KEYS, REFERENCE_KEYS
+    from bullet_cbf.plots import STYLE, _save
+
+    ok = [r for r in rows if r.get("status") == "ok"]
+    methods = [*METHOD_KEYS.items(), *((v, k) for k, v in REFERENCE_KEYS.items())]
+    names = {"online": "Ours online\n(end of run)", "oracle": "oracle mask\n(reference)"}
+    rng = np.random.default_rng(0)  # jitter only
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(7.2, 3.6))
+        labels = []
+        for k, (name, key) in enumerate(methods):
+            se = np.array([r[f"se.{key}"] for r in ok if r.get(f"se.{key}") is not None], float)
+            se = se[np.isfinite(se) & (se > 0)]
+            colour = "#d8401f" if k < len(METHOD_KEYS) else "0.45"
+            if se.size:
+                ax.scatter(k + rng.uniform(-0.18, 0.18, se.size), se, s=10, color=colour,
+                           alpha=0.7, lw=0, zorder=3)  # fmt: skip
+                ax.hlines(np.median(se), k - 0.3, k + 0.3, color="k", lw=1.6, zorder=4)
+                best = np.sort(se)[: max(1, int(np.floor(0.95 * se.size + 1e-9)))]
+                ax.hlines(best[-1], k - 0.15, k + 0.15, color="k", lw=0.8, ls="--", zorder=4)
+            missing = len(ok) - se.size
+            label = names.get(key, name)
+            labels.append(f"{label}\n(n={se.size}" + (f", {missing} none)" if missing else ")"))
+        ax.set_yscale("log")
+        ax.set_xticks(range(len(methods)), labels, fontsize=7)
+        ax.set_xlim(-0.6, len(methods) - 0.4)
+        ax.set(
+            ylabel="squared α error per trial [1/s²]", title=f"α estimation error, {len(ok)} trials"
+        )
+        ax.grid(axis="x", visible=False)
+        ax.legend(
+            handles=[
+                Line2D([], [], color="#d8401f", marker=".", ls="", ms=6, label="one trial"),
+                Line2D([], [], color="k", lw=1.6, label="median"),
+                Line2D([], [], color="k", lw=0.8, ls="--", label="largest of the best 95 %"),
+            ],
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.3),
+            ncol=3,
+            frameon=False,
+        )
+        return _save(fig, Path(out), "alpha_errors")

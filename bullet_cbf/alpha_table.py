@@ -194,14 +194,17 @@ def _alpha_trials() -> Iterator[None]:
 
 
 def _stats(values: list[float]) -> dict[str, float | None]:
-    """Mean and sample std (ddof = 1) of all values and of the best (smallest) 95 %."""
+    """Mean and sample std (ddof = 1) of all values and of the best (smallest) 95 %.
+
+    A statistic that is undefined (the std of one value) is None, shown as "–".
+    """
     v = np.sort(np.asarray(values, dtype=float))
     if v.size == 0:
         return dict.fromkeys(STATS)
     best = v[: max(1, math.floor(BEST_FRACTION * v.size + 1e-9))]
 
-    def sd(x: NDArray) -> float:
-        return float(x.std(ddof=1)) if x.size > 1 else 0.0
+    def sd(x: NDArray) -> float | None:
+        return float(x.std(ddof=1)) if x.size > 1 else None
 
     return {
         "mse_all_mean": float(v.mean()),

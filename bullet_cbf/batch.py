@@ -76,6 +76,9 @@ travel at walking pace: no merge or yield in these scenarios takes that long).""
 DIGITS = 4
 """Decimal places of every number in a row (times are multiples of the 0.05 s tick)."""
 
+OUTPUTS = (RESULTS, "results.csv", MANIFEST, SCENARIO_COPY, "perf.json")
+"""The files of a batch folder."""
+
 
 # -- one trial ------------------------------------------------------------------------------
 def trial_seed(batch_seed: int, index: int) -> int:
@@ -98,11 +101,13 @@ def trial(
     duration: float | None = None,
     index: int = 0,
     catch: bool = True,
+    controller_timeout: float | None = None,
 ) -> dict[str, Any]:
     """Run one trial and return its result row (flat: ``name`` or ``name.vehicle`` keys).
 
     ``scenario`` is a path, a shipped name, a :class:`~bullet_cbf.scenario.Scenario`,
-    or ``{"text": ..., "source": ...}`` (the scenario file's text and name);
+    or ``{"text": ..., "source": ..., "base_dir": ...}`` (the scenario file's text, name
+    and folder, where relative controller paths resolve);
     ``seed`` the trial's own seed (``bullet-cbf run SCENARIO --seed <seed>`` replays
     it).  The row holds:
 
@@ -124,7 +129,11 @@ def trial(
     """
     head = {"index": int(index), "trial_seed": int(seed)}
     try:
-        return head | {"status": "ok"} | _run_trial(scenario, seed, controllers, duration)
+        return (
+            head
+            | {"status": "ok"}
+            | _run_trial(scenario, seed, controllers, duration, controller_timeout)
+        )
     except Exception as exc:
         if not catch:
             raise
@@ -136,7 +145,11 @@ def trial(
 
 
 def _run_trial(
-    scenario: Any, seed: int, controllers: dict[str, str] | None, duration: float | None
+    scenario: Any,
+    seed: int,
+    controllers: dict[str, str] | None,
+    duration: float | None,
+    controller_timeout: float | None = None,
 ) -> dict[str, Any]:
     import numpy as np
 
@@ -147,13 +160,20 @@ def _run_trial(
         sc = scenario
     elif isinstance(scenario, dict):  # {"text", "source"}: how batches ship it to workers
         text, source = scenario["text"], scenario["source"]
+        base = Path(scenario["base_dir"]) if scenario.get("base_dir") else None
         if text.lstrip().startswith("{"):  # built with scenario.from_dict (JSON text)
-            sc = scenario_mod.from_dict(json.loads(text), source, text)
+            sc = scenario_mod.from_dict(json.loads(text), source, text, base)
         else:
-            sc = scenario_mod.loads(text, source)
+            sc = scenario_mod.loads(text, source, base)
     else:
         sc = scenario_mod.load(scenario)
-    with Simulation(sc, seed=seed, controllers=controllers or None, duration=duration) as sim:
+    with Simulation(
+        sc,
+        seed=seed,
+        controllers=controllers or None,
+        duration=duration,
+        controller_timeout=controller_timeout,
+    ) as sim:
         ids = sim.ids
         t, cmd_dev, speed_dev = [], [], []
         deadlock_t = None
@@ -211,11 +231,16 @@ def _task(spec: dict[str, Any]) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     row = trial(
-        {"text": spec["scenario_text"], "source": spec["scenario_source"]},
+        {
+            "text": spec["scenario_text"],
+            "source": spec["scenario_source"],
+            "base_dir": spec.get("scenario_dir"),
+        },
         spec["trial_seed"],
         spec["controllers"],
         spec["duration"],
         index=spec["index"],
+        controller_timeout=spec.get("controller_timeout"),
     )
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return {
@@ -253,6 +278,8 @@ class BatchResult:
     wall_s: float
     """Wall time of this invocation's trials [s] (pool start-up included)."""
     perf: list[dict[str, Any]] = field(default_factory=list)
+    files: tuple[str, ...] = OUTPUTS
+    """The files of the batch folder (all written or updated by every invocation)."""
 
 
 def run_batch(
@@ -268,6 +295,7 @@ def run_batch(
     retry_failed: bool = False,
     progress: bool = True,
     on_row: Callable[[dict[str, Any]], None] | None = None,
+    controller_timeout: float | None = None,
 ) -> BatchResult:
     """Run (or finish) a batch into ``out``; see the module docstring for the rules.
 
@@ -275,9 +303,10 @@ def run_batch(
     :class:`~bullet_cbf.scenario.Scenario` (so that paired batches share one text).
     ``backend`` is ``"local"``, ``"ray"`` or a :class:`Backend` already made by
     :func:`make_backend` (to share one pool or Ray connection across batches).
+    ``controller_timeout``: each controller call's budget [s] (default: the scenario's).
     Raises :class:`BatchError` for user errors (exit 2 in the CLI).
     """
-    from bullet_cbf import control
+    from bullet_cbf import control, output
     from bullet_cbf import scenario as scenario_mod
     from bullet_cbf.output import versions, write_atomic
 
@@ -287,10 +316,10 @@ def run_batch(
         raise BatchError(f"--workers: must be >= 1 (got {workers})")
     if seed < 0:
         raise BatchError(f"--seed: must be >= 0 (got {seed})")
-    if duration is not None and not 0 < duration < math.inf:
-        raise BatchError(f"--duration: must be a positive number of seconds (got {duration})")
     controllers = dict(sorted((controllers or {}).items()))
     try:
+        scenario_mod.check_seconds(duration)
+        scenario_mod.check_seconds(controller_timeout, "--controller-timeout")
         if isinstance(scenario, scenario_mod.Scenario):
             sc, path = scenario, None
         else:
@@ -314,8 +343,13 @@ def run_batch(
         "seed": int(seed),
         "controllers": controllers,
         "duration": duration,
+        "controller_timeout": controller_timeout,
     }
     out = Path(out)
+    try:
+        output.check_writable(out)
+    except output.FolderError as exc:
+        raise BatchError(str(exc)) from None
     manifest_path = out / MANIFEST
     try:
         old = json.loads(manifest_path.read_text()) if manifest_path.exists() else None
@@ -325,6 +359,12 @@ def run_batch(
         check_identity(out, old, identity)
     elif (out / RESULTS).exists():
         raise BatchError(f"{out}: has {RESULTS} but no {MANIFEST}; refusing to mix results")
+    elif out.is_dir() and any(out.iterdir()):
+        first = sorted(p.name for p in out.iterdir())[0]
+        raise BatchError(
+            f"--out {out}: is not empty ({first}) and holds no batch ({MANIFEST}); "
+            f"refusing to write into it: give a new or empty folder"
+        )
     made_backend = isinstance(backend, str)
     if made_backend:  # first: a bad --ray-address must leave no folder behind
         backend = make_backend(backend, workers, ray_address)
@@ -388,6 +428,8 @@ def run_batch(
                 "trial_seed": trial_seed(seed, i),
                 "controllers": controllers,
                 "duration": duration,
+                "controller_timeout": controller_timeout,
+                "scenario_dir": None if sc.base_dir is None else str(sc.base_dir),
             }
             for i in todo
         ]

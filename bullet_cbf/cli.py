@@ -8,10 +8,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,8 +27,34 @@ def _controller_overrides(items: list[str] | None) -> dict[str, str]:
         vehicle, sep, spec = item.partition("=")
         if not sep or not vehicle or not spec:
             raise UserError(f"--controller: expected VEHICLE=SPEC, got '{item}'")
+        if vehicle in out:
+            raise UserError(
+                f"--controller: '{vehicle}' is given twice ({vehicle}={out[vehicle]} and "
+                f"{item}); give each vehicle once"
+            )
         out[vehicle] = spec
     return out
+
+
+def _pace(simulated: float, wall: float) -> str:
+    """How fast a run went: '12x real time', '1.5x', '0.31x' (never a bare '0x')."""
+    ratio = simulated / max(wall, 1e-9)
+    if ratio >= 10:
+        return f"{ratio:.0f}x real time"
+    return f"{ratio:.2g}x real time"
+
+
+def _count(n: int, what: str) -> str:
+    return f"{n} {what}" if n == 1 else f"{n} {what}s"
+
+
+def _snapshot_note(sim: object, taken: float | None) -> dict[str, object]:
+    """The ``snapshot`` entry of summary.json: when the picture was taken, and why then."""
+    ego = sim.agents[sim.observer]
+    if taken is not None:
+        return {"t": taken, "moment": f"{ego.id} reached its merge point"}
+    why = "has no merge point" if ego.route.merge_s is None else "never reached its merge point"
+    return {"t": sim.t, "moment": f"end of the run: {ego.id} {why}"}
 
 
 def run_trial(
@@ -41,15 +65,19 @@ def run_trial(
     duration: float | None,
     gui: bool,
     progress: bool,
+    controller_timeout: float | None = None,
 ) -> Path:
-    """Run one scenario and write trajectory.csv, summary.json and snapshot.png into ``out``."""
+    """Run one scenario and write its outputs (:data:`bullet_cbf.output.RUN_FILES`) into
+    ``out``, which must be new or a previous run's folder (then replaced atomically)."""
     from PIL import Image
 
-    from bullet_cbf import control, output, render, scenario
+    from bullet_cbf import control, output, render, scenario, world
     from bullet_cbf.sim import Simulation
 
     try:
         sc = scenario.load(scenario_name)
+        scenario.check_seconds(duration)
+        scenario.check_seconds(controller_timeout, "--controller-timeout")
     except scenario.ScenarioError as exc:
         raise UserError(str(exc)) from None
     for vid, spec in controllers.items():
@@ -57,14 +85,24 @@ def run_trial(
             control.resolve(spec)
         except control.ControllerError as exc:
             raise UserError(f"--controller {vid}={spec}: {exc}") from None
-    if duration is not None and not 0 < duration < math.inf:
-        raise UserError("--duration: must be a positive number of seconds")
     if seed is not None and seed < 0:
         raise UserError("--seed: must be >= 0")
     seed = sc.spec.seed if seed is None else seed
     out = out or Path("runs") / f"{sc.spec.name}-seed{seed}"
     try:
-        sim = Simulation(sc, seed=seed, controllers=controllers, gui=gui, duration=duration)
+        output.check_run_folder(out)
+        if gui:
+            world.require_display("run without --gui, or under a virtual one: xvfb-run -a")
+        sim = Simulation(
+            sc,
+            seed=seed,
+            controllers=controllers,
+            gui=gui,
+            duration=duration,
+            controller_timeout=controller_timeout,
+        )
+    except (output.FolderError, world.NoDisplayError) as exc:
+        raise UserError(str(exc)) from None
     except (scenario.ScenarioError, control.ControllerError) as exc:
         raise UserError(str(exc)) from None
     target = sim.online.target if sim.online is not None else None
@@ -74,7 +112,7 @@ def run_trial(
         # the moment of the interaction: when the ego reaches its merge point
         ego = s.agents[s.observer]
         if not picture and ego.route.merge_s is not None and ego.s >= ego.route.merge_s:
-            picture.append(render.snapshot_image(s.world, s.observer, target))
+            picture.append((s.t, render.snapshot_image(s.world, s.observer, target, s.t)))
 
     sim.hooks.append(take_snapshot)
     t0 = time.perf_counter()
@@ -82,29 +120,51 @@ def run_trial(
         ticks = sim.run(progress=progress)
         wall = time.perf_counter() - t0
         summary = sim.summary()
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+        taken = picture[0][0] if picture else None
+        summary["snapshot"] = _snapshot_note(sim, taken)
+        path = scenario.find(scenario_name)
+        # where the scenario came from (a --video re-run resolves its relative paths there)
+        summary["scenario_path"] = None if scenario.is_shipped(path) else str(path.resolve())
+        if picture:
+            image = picture[0][1]
+        else:
+            note = summary["snapshot"]["moment"]
+            image = render.snapshot_image(sim.world, sim.observer, target, sim.t, note)
+        files = {
+            "trajectory.csv": output.trajectory_csv(ticks),
+            "summary.json": output.summary_json(summary),
+            "scenario.toml": sc.text,
+        }
+        if sim.online is not None:
+            files["causality.csv"] = output.causality_csv(sim.online.records)
+            files["learning.csv"] = output.learning_csv(sim.online.alpha_log)
         try:
-            output.write_atomic(tmp / "trajectory.csv", output.trajectory_csv(ticks))
-            output.write_atomic(tmp / "summary.json", output.summary_json(summary))
-            if sim.online is not None:
-                output.write_atomic(tmp / "causality.csv", output.causality_csv(sim.online.records))
-                output.write_atomic(tmp / "learning.csv", output.learning_csv(sim.online.alpha_log))
-            image = (
-                picture[0] if picture else render.snapshot_image(sim.world, sim.observer, target)
-            )
+            tmp = output.new_sibling_folder(out)
+        except OSError as exc:
+            raise UserError(f"--out {out}: cannot write: {exc.strerror}") from None
+        try:
+            for name, text in files.items():
+                output.write_atomic(tmp / name, text)
             Image.fromarray(image).save(tmp / "snapshot.png")
-            if out.exists():
-                shutil.rmtree(out)
-            tmp.rename(out)
+            output.check_run_folder(out)  # again: it may have changed during the run
+            output.replace_folder(tmp, out)
+        except output.FolderError as exc:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise UserError(str(exc)) from None
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
+    written = [name for name in output.RUN_FILES if (out / name).exists()]
+    errors = len(summary["controller_errors"])
     print(
         f"{sc.spec.name} seed {seed}: {sim.t:.1f} s simulated in {wall:.1f} s "
-        f"({sim.t / max(wall, 1e-9):.0f}x real time), {len(summary['collisions'])} collisions"
+        f"({_pace(sim.t, wall)}), {_count(len(summary['collisions']), 'collision')}, "
+        f"{_count(errors, 'controller error')}"
+        + (f"; stopped: {summary['stop_reason']}" if summary["stop_reason"] else "")
     )
-    print(f"wrote {out}/trajectory.csv, {out}/summary.json, {out}/snapshot.png")
+    if not picture:
+        print(f"snapshot.png: {summary['snapshot']['moment']} (taken at t = {sim.t:.2f} s)")
+    print(f"wrote {len(written)} files into {out}: {', '.join(written)}")
     return out
 
 
@@ -117,6 +177,7 @@ def _cmd_run(args: argparse.Namespace) -> None:
         args.duration,
         args.gui,
         not args.no_progress,
+        args.controller_timeout,
     )
 
 
@@ -128,35 +189,75 @@ def _cmd_bench(args: argparse.Namespace) -> None:
     print(json.dumps(bench(quick=args.quick), indent=2, sort_keys=True))
 
 
+def _shipped_scenarios() -> str:
+    from bullet_cbf.paths import SCENARIOS_DIR
+
+    return ", ".join(sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml")))
+
+
+def _controller_help(prefix: str) -> str:
+    from bullet_cbf.control import BUILTIN
+
+    return (
+        f"{prefix}: a registered name ({', '.join(BUILTIN)}), package.module:Class, or "
+        "path/to/file.py:Class (relative to the current folder); repeatable, once per vehicle"
+    )
+
+
+RUN_OUTPUTS = (
+    "Outputs, in OUT: trajectory.csv (one row per vehicle per control tick), summary.json "
+    "(metrics, collisions, controller errors, versions), snapshot.png (top-down picture "
+    "when the ego reaches its merge point), scenario.toml (a copy of the scenario text), "
+    "and with a [learning] target causality.csv and learning.csv. OUT must be new or a "
+    "folder of an earlier run, which is then replaced atomically; any other folder is "
+    "refused."
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from bullet_cbf import __version__
+
     parser = argparse.ArgumentParser(
         prog="bullet-cbf",
         description="pybullet testbed for causality-based parametric CBF multi-vehicle "
         "interaction.",
     )
+    parser.add_argument("--version", action="version", version=f"bullet-cbf {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     run = sub.add_parser(
         "run",
         help="run one scenario trial (DIRECT mode) and write its outputs",
-        description="Run one trial and write trajectory.csv, summary.json and snapshot.png.",
+        description="Run one trial and write its outputs. " + RUN_OUTPUTS,
     )
     run.add_argument(
-        "scenario", help="a scenario file (.toml) or a shipped scenario: roundabout, ramp_merge"
+        "scenario",
+        help=f"a scenario file (.toml) or a shipped scenario: {_shipped_scenarios()}",
     )
     run.add_argument("--seed", type=int, help="trial seed (default: the scenario's seed)")
     run.add_argument(
-        "--out", type=Path, help="output folder (default: runs/<scenario>-seed<N>); replaced"
+        "--out",
+        type=Path,
+        help="output folder (default: runs/<scenario>-seed<N>); new, or an earlier run's "
+        "folder (replaced)",
     )
     run.add_argument(
         "--controller",
         action="append",
         metavar="VEHICLE=SPEC",
-        help="replace a vehicle's controller: a name (nominal, constant, cbf_qp, impact_aware, "
-        "idm), package.module:Class, or path/to/file.py:Class; repeatable",
+        help=_controller_help("replace a vehicle's controller"),
     )
-    run.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
-    run.add_argument("--gui", action="store_true", help="open the pybullet GUI (needs a display)")
+    run.add_argument(
+        "--duration",
+        type=float,
+        help="simulated time [s] (default: the scenario's; at most 3600)",
+    )
+    _timeout_option(run)
+    run.add_argument(
+        "--gui",
+        action="store_true",
+        help="open the pybullet GUI (needs a display; headless: xvfb-run -a bullet-cbf run ...)",
+    )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.set_defaults(func=_cmd_run)
 
@@ -169,6 +270,17 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(func=_cmd_bench)
     _add_batch_commands(sub)
     return parser
+
+
+def _timeout_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--controller-timeout",
+        type=float,
+        metavar="S",
+        help="wall-time budget of one controller call [s] (default: the scenario's "
+        "[defaults] controller_timeout, 1 s); an overrun brakes the car, 3 in a row end "
+        "the trial",
+    )
 
 
 # -- batch, reproduce, plot (bullet_cbf.batch, .experiments, .plots, .video) -------------------
@@ -203,7 +315,7 @@ def _batch_options(
         metavar="ADDR",
         help="HOST:PORT of a running Ray cluster (default: start a local one)",
     )
-    p.add_argument("--duration", type=float, help="simulated time per trial [s]")
+    p.add_argument("--duration", type=float, help="simulated time per trial [s] (at most 3600)")
     p.add_argument(
         "--retry-failed", action="store_true", help="run the failed trials of the folder again"
     )
@@ -216,15 +328,22 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
         "batch",
         help="run N seeded trials of a scenario into a resumable results folder",
         description="Run N seeded trials (one row each in OUT/results.jsonl, fsynced as each "
-        "finishes). Rerunning the same command runs only the missing trials.",
+        "finishes). Rerunning the same command runs only the missing trials. Outputs, in "
+        "OUT: results.jsonl, results.csv (the rows by trial), manifest.json (what the batch "
+        "is, versions), scenario.toml (a copy of the scenario text), perf.json (wall times). "
+        "OUT must be new, empty, or a folder of the same batch.",
     )
-    batch.add_argument("scenario", help="a scenario file (.toml) or a shipped scenario name")
+    batch.add_argument(
+        "scenario",
+        help=f"a scenario file (.toml) or a shipped scenario: {_shipped_scenarios()}",
+    )
     batch.add_argument(
         "--controller",
         action="append",
         metavar="VEHICLE=SPEC",
-        help="replace a vehicle's controller (as for run); repeatable",
+        help=_controller_help("replace a vehicle's controller"),
     )
+    _timeout_option(batch)
     _batch_options(batch, None)
     batch.set_defaults(func=_cmd_batch)
 
@@ -243,14 +362,23 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
     plot = sub.add_parser(
         "plot",
         help="paper-style figures of a run, batch or reproduce folder",
-        description="Figures (PNG and PDF) into DIR/figures: control deviation and "
-        "inter-car distance of a run; completion-time distributions of a batch or an "
-        "efficiency reproduction. --video re-runs the trial for a top-down GIF.",
+        description="Figures into OUT (default FOLDER/figures), each as PNG (200 dpi) and "
+        "PDF. A run folder: control_deviation.png/.pdf, distance.png/.pdf, and with "
+        "causality.csv causality.png/.pdf. A batch or 'reproduce efficiency' folder: "
+        "completion_times.png/.pdf. A 'reproduce alpha-table' folder: alpha_errors.png/.pdf "
+        "(Fig. 2a/2b re-run a trial: python -m bullet_cbf.alpha_table figures FOLDER). "
+        "Plotting reads only the folder's files and never runs its controllers; --video "
+        "re-runs the trial (running the scenario's controllers) for a top-down GIF.",
     )
-    plot.add_argument("folder", type=Path, help="a run, batch or reproduce output folder")
+    plot.add_argument(
+        "folder", type=Path, help="a run, batch or reproduce (efficiency, alpha-table) folder"
+    )
     plot.add_argument("--out", type=Path, help="where to write (default: FOLDER/figures)")
     plot.add_argument(
-        "--video", action="store_true", help="also an animated top-down GIF (re-runs the trial)"
+        "--video",
+        action="store_true",
+        help="also an animated top-down GIF, <run>.gif or trial<N>.gif (re-runs the trial: "
+        "this runs the controllers the folder's scenario names)",
     )
     plot.add_argument(
         "--trial",
@@ -270,12 +398,13 @@ def _cmd_batch(args: argparse.Namespace) -> None:
             args.trials,
             args.out,
             controllers=_controller_overrides(args.controller),
+            controller_timeout=args.controller_timeout,
             **_batch_run_options(args),
         )
     n = len(res.rows)
     print(
         f"{n} trial rows in {res.out} ({res.ran} run now, {res.failed} failed); "
-        f"wrote results.jsonl, results.csv, manifest.json"
+        f"wrote {', '.join(res.files)}"
     )
 
 
@@ -325,15 +454,20 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
 
 
 def _cmd_plot(args: argparse.Namespace) -> None:
-    from bullet_cbf import plots
+    from bullet_cbf import output, plots
 
+    out = args.out if args.out is not None else args.folder / output.FIGURES
     try:
+        if not args.folder.is_dir():
+            raise plots.PlotError(f"{args.folder}: no such folder")
+        output.check_writable(out)
         written = plots.plot_folder(args.folder, args.out)
         if args.video:
             from bullet_cbf import video
 
-            written.append(video.video_of_folder(args.folder, args.out, trial=args.trial))
-    except plots.PlotError as exc:
+            gif = video.video_of_folder(args.folder, args.out, trial=args.trial, announce=print)
+            written.append(gif)
+    except (plots.PlotError, output.FolderError) as exc:
         raise UserError(str(exc)) from None
     for path in written:
         print(f"wrote {path}")

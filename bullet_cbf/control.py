@@ -7,17 +7,27 @@ torques and steering.  A spec is one of
 * a registered name (``nominal``, ``constant``, ``cbf_qp``, ``impact_aware``, ``idm``)
   — the built-ins are files in the shipped ``controllers/`` folder;
 * an import string ``package.module:Class``;
-* a file ``path/to/file.py:Class``;
+* a file ``path/to/file.py:Class`` (a relative path in a scenario file is relative to
+  the scenario file's folder; on the command line, to the current folder);
 * a name registered by a third party in the entry-point group ``bullet_cbf.controllers``.
+
+Each ``act`` call has a wall-time budget (:func:`time_budget`): a controller that sleeps
+or loops is interrupted and its car brakes, as for any controller error.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.metadata
 import importlib.util
+import math
+import signal
 import sys
+import threading
+import time
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -117,8 +127,12 @@ def _entry_points() -> dict[str, importlib.metadata.EntryPoint]:
     return {ep.name: ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)}
 
 
-def resolve(spec: str) -> type[Controller]:
-    """The controller class a spec names (see the module docstring)."""
+def resolve(spec: str, base: Path | None = None) -> type[Controller]:
+    """The controller class a spec names (see the module docstring).
+
+    ``base``: the folder a relative ``file.py`` path is relative to (default: the
+    current folder).
+    """
     if spec in BUILTIN:
         file, cls = BUILTIN[spec].split(":")
         return getattr(_load_file(CONTROLLERS_DIR / file), cls)
@@ -130,7 +144,8 @@ def resolve(spec: str) -> type[Controller]:
         raise ControllerError(f"unknown controller '{spec}' (known: {', '.join(known)})")
     target, cls_name = spec.rsplit(":", 1)
     if target.endswith(".py"):
-        module = _load_file(Path(target))
+        path = Path(target)
+        module = _load_file(path if base is None or path.is_absolute() else base / path)
     else:
         try:
             module = importlib.import_module(target)
@@ -145,12 +160,61 @@ def resolve(spec: str) -> type[Controller]:
     return cls
 
 
-def create(spec: str, params: dict[str, Any] | None = None) -> Controller:
-    """Instantiate a controller from a spec and its parameters."""
-    cls = resolve(spec)
+def create(spec: str, params: dict[str, Any] | None = None, base: Path | None = None) -> Controller:
+    """Instantiate a controller from a spec and its parameters (``base``: see :func:`resolve`)."""
+    cls = resolve(spec, base)
     try:
         return cls(**(params or {}))
     except ControllerError:
         raise
     except Exception as exc:
         raise ControllerError(f"controller '{spec}': {type(exc).__name__}: {exc}") from exc
+
+
+# -- the time budget of one call --------------------------------------------------------------
+class ControllerTimeout(BaseException):
+    """A controller call overran its wall-time budget (raised inside the call).
+
+    A BaseException, so that a controller's own ``except Exception`` cannot swallow it.
+    """
+
+
+@contextlib.contextmanager
+def time_budget(seconds: float | None) -> Iterator[None]:
+    """Interrupt the block with :class:`ControllerTimeout` after ``seconds`` of wall time.
+
+    A SIGALRM interval timer (``setitimer``), armed for the block and always disarmed,
+    with the previous handler restored, afterwards.  Python checks for signals between
+    bytecodes, so a pure-Python ``sleep`` or loop is interrupted on time; a call that
+    blocks inside C code (a solver that never returns) is interrupted when it returns
+    to Python.  Where a timer cannot be used — outside the main thread (signals go to
+    the main thread only), on platforms without SIGALRM, or while another ITIMER_REAL
+    runs (it is left alone) — the block runs without a budget.
+    """
+    if (
+        seconds is None
+        or not math.isfinite(seconds)
+        or not hasattr(signal, "setitimer")
+        or threading.current_thread() is not threading.main_thread()
+        or signal.getitimer(signal.ITIMER_REAL)[0] > 0.0
+    ):
+        yield
+        return
+    armed = True
+    start = time.perf_counter()
+
+    def on_alarm(signum: int, frame: Any) -> None:
+        if armed:  # a late signal, after the block, must not raise elsewhere
+            raise ControllerTimeout(f"took longer than its {seconds:g} s budget")
+
+    previous = signal.signal(signal.SIGALRM, on_alarm)
+    try:
+        # repeating, in case the controller swallows the first one (``except BaseException``)
+        signal.setitimer(signal.ITIMER_REAL, seconds, min(seconds, 0.1))
+        yield
+        if time.perf_counter() - start > seconds:  # the alarm came while in C code
+            raise ControllerTimeout(f"took longer than its {seconds:g} s budget")
+    finally:
+        armed = False
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, previous)

@@ -282,11 +282,13 @@ class EventSpec(_Model):
 # -- load-time checks ------------------------------------------------------------------------
 def check_events(sc: Scenario) -> None:
     """Cross-field checks of ``sc.spec.events``; raises ScenarioError naming the field."""
-    from bullet_cbf.scenario import ScenarioError, check_controller
+    from bullet_cbf.scenario import ScenarioError, basis_terms, check_controller
 
     src, spec = sc.source, sc.spec
     ids = set(sc.vehicle_ids)
     names: dict[str, int] = {}
+    # every controller (and its q) a car may have during the trial: for the α checks
+    bases: dict[str, list[tuple[str, str, int | None]]] = {}
 
     for i, ev in enumerate(spec.events):
         where = f"{src}: events[{i}]"
@@ -335,7 +337,17 @@ def check_events(sc: Scenario) -> None:
         if hasattr(ac, "vehicle"):
             need(ac.vehicle, "action.vehicle")
         if isinstance(ac, SetController):
-            check_controller(ac.controller, ac.params, f"{where}.action")
+            params = check_controller(
+                ac.controller, ac.params, f"{where}.action", sc.controller_base(), build=True
+            )
+            q = basis_terms(params)
+            alpha = sc.resolve(sc.vehicle(ac.vehicle), "alpha")
+            if q is not None and len(alpha) > q:
+                raise ScenarioError(
+                    f"{where}.action.controller: {ac.controller} has q = {q}, but "
+                    f"{ac.vehicle}'s α has {len(alpha)} terms"
+                )
+            bases.setdefault(ac.vehicle, []).append((f"events[{i}]", ac.controller, q))
         elif isinstance(ac, NoiseBurst):
             if not ac.changes():
                 raise ScenarioError(f"{where}.action: a noise action changes nothing")
@@ -343,3 +355,24 @@ def check_events(sc: Scenario) -> None:
                 NoiseParams.model_validate({**spec.noise, **ac.changes()})
             except ValidationError as exc:  # pragma: no cover - fields are bounded above
                 raise ScenarioError(f"{where}.action: {exc.errors()[0]['msg']}") from None
+    _check_alpha_events(sc, bases)
+
+
+def _check_alpha_events(sc: Scenario, bases: dict[str, list[tuple[str, str, int | None]]]) -> None:
+    """A ``set_alpha`` must fit the basis (q) of every controller its car may have."""
+    from bullet_cbf.scenario import ScenarioError, basis_terms, check_controller
+
+    for i, ev in enumerate(sc.spec.events):
+        ac = ev.action
+        if not isinstance(ac, SetAlpha):
+            continue
+        v = sc.vehicle(ac.vehicle)
+        spec = sc.resolve(v, "controller")
+        first = basis_terms(check_controller(spec, v.params, "", sc.controller_base(v.id)))
+        k = sc.vehicle_ids.index(v.id)
+        for where, name, q in [(f"vehicles[{k}]", spec, first), *bases.get(v.id, [])]:
+            if q is not None and len(ac.alpha) > q:
+                raise ScenarioError(
+                    f"{sc.source}: events[{i}].action.alpha: {len(ac.alpha)} terms, but "
+                    f"{v.id}'s controller {name} ({where}) has q = {q}"
+                )

@@ -269,10 +269,19 @@ class EventEngine:
             entry["released"] = a.override.name if a.override is not None else None
             self._override(sim, a, None)
         elif isinstance(action, SetController):
-            ctrl = control.create(action.controller, action.params)
-            ctrl.reset(a.id, sim.seed)
-            a.controller = ctrl
             entry["controller"] = action.controller
+            try:  # checked at load (it is built once then); a failure now keeps the old one
+                ctrl = control.create(
+                    action.controller, action.params, sim.scenario.controller_base()
+                )
+                ctrl.reset(a.id, sim.seed)
+            except Exception as exc:
+                entry["error"] = f"{type(exc).__name__}: {exc}"
+                sim.controller_errors.append(
+                    {"t": round(sim.t, 4), "vehicle": a.id, "error": entry["error"]}
+                )
+            else:
+                a.controller = ctrl
         elif isinstance(action, SetAlpha):
             a.alpha = np.asarray(action.alpha, dtype=float)
             entry["alpha"] = list(action.alpha)

@@ -1,13 +1,25 @@
-"""Writing a run's outputs: ``trajectory.csv``, ``summary.json`` (byte-stable), versions."""
+"""Writing a run's outputs: ``trajectory.csv``, ``summary.json`` (byte-stable), versions;
+and the output folder itself, which a run only ever replaces when it is its own.
+
+A ``bullet-cbf run`` folder is recognised by its content: a ``summary.json`` with the
+keys a run writes, and nothing but the files a run or ``plot`` writes
+(:data:`RUN_FILES`, ``figures/`` with :data:`RUN_FIGURES`).  Anything else (a
+``thesis.tex``, the current folder) is never replaced.  The new run is written into a
+sibling temporary folder and swapped in atomically (:func:`replace_folder`).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import ctypes
 import io
 import json
 import math
 import os
 import platform
+import secrets
+import shutil
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -84,6 +96,8 @@ def summary_json(summary: dict) -> str:
 
 
 def versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
     import casadi
     import filterpy
     import numpy
@@ -91,13 +105,18 @@ def versions() -> dict[str, str]:
 
     import bullet_cbf
 
+    try:
+        pybullet_version = version("pybullet")  # the package (3.2.7), not the API number
+    except PackageNotFoundError:  # pragma: no cover - a pybullet built from source
+        pybullet_version = f"API {pybullet.getAPIVersion()}"
+
     return {
         "bullet_cbf": bullet_cbf.__version__,
         "python": platform.python_version(),
         "numpy": numpy.__version__,
         "casadi": casadi.__version__,
         "filterpy": filterpy.__version__,
-        "pybullet": str(pybullet.getAPIVersion()),
+        "pybullet": pybullet_version,
     }
 
 
@@ -110,3 +129,114 @@ def write_atomic(path: Path, text: str | bytes) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
+
+
+# -- output folders --------------------------------------------------------------------------
+RUN_FILES = (
+    "trajectory.csv",
+    "summary.json",
+    "snapshot.png",
+    "causality.csv",
+    "learning.csv",
+    "scenario.toml",
+)
+"""Every file ``bullet-cbf run`` writes into its folder (the last three when they apply)."""
+FIGURES = "figures"
+"""The subfolder ``bullet-cbf plot`` writes into by default."""
+RUN_FIGURES = ("control_deviation", "distance", "causality")
+"""Stems of the figures ``plot`` draws of a run (``.png``/``.pdf``; ``--video``: ``*.gif``)."""
+SUMMARY_KEYS = ("scenario_sha256", "seed", "versions", "completion_time")
+"""Keys that make a ``summary.json`` a run's."""
+
+
+class FolderError(ValueError):
+    """An output folder that must not be written or replaced (a user error: exit 2)."""
+
+
+def check_writable(path: Path, flag: str = "--out") -> None:
+    """``path`` can become a folder we write into: it is not a file, not under a file,
+    and the nearest existing folder accepts a new entry (tried, then removed)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise FolderError(f"{flag} {path}: is a file, not a folder")
+    existing = next(p for p in (path, *path.absolute().parents) if p.exists())
+    if not existing.is_dir():
+        raise FolderError(f"{flag} {path}: {existing} is a file, not a folder")
+    probe = existing / f".bullet-cbf-probe-{secrets.token_hex(4)}"
+    try:
+        os.mkdir(probe)
+    except OSError as exc:
+        raise FolderError(f"{flag} {path}: cannot write in {existing}: {exc.strerror}") from None
+    os.rmdir(probe)
+
+
+def foreign_entry(folder: Path) -> str | None:
+    """The first entry of ``folder`` that is not a run's own (None: it is a run folder)."""
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+    except (OSError, ValueError):
+        return "no summary.json of a run"
+    if not isinstance(summary, dict) or not all(k in summary for k in SUMMARY_KEYS):
+        return "summary.json is not a run's"
+    for entry in sorted(folder.iterdir()):
+        if entry.name == FIGURES and entry.is_dir() and not entry.is_symlink():
+            for fig in sorted(entry.iterdir()):
+                ours = fig.suffix == ".gif" or (
+                    fig.stem in RUN_FIGURES and fig.suffix in (".png", ".pdf")
+                )
+                if not (ours and fig.is_file() and not fig.is_symlink()):
+                    return f"{FIGURES}/{fig.name}"
+        elif entry.name not in RUN_FILES or not entry.is_file() or entry.is_symlink():
+            return entry.name
+    return None
+
+
+def check_run_folder(out: Path) -> None:
+    """``out`` may receive a run: new, or a previous run's folder (then replaced)."""
+    out = Path(out)
+    cwd = Path.cwd().resolve()
+    if out.resolve() == cwd or out.resolve() in cwd.parents:
+        raise FolderError(f"--out {out}: is the current folder or holds it; give a new folder")
+    check_writable(out)
+    if out.is_dir():
+        other = foreign_entry(out)
+        if other is not None:
+            raise FolderError(
+                f"--out {out}: exists and is not a bullet-cbf run folder ({other}); "
+                f"refusing to replace it: give a new folder"
+            )
+
+
+def new_sibling_folder(target: Path) -> Path:
+    """An empty hidden folder beside ``target`` (created with the user's umask)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        tmp = target.parent / f".{target.name}.tmp-{secrets.token_hex(4)}"
+        with contextlib.suppress(FileExistsError):
+            os.mkdir(tmp, 0o777)
+            return tmp
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False if unsupported."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
+def replace_folder(new: Path, target: Path) -> None:
+    """Put the folder ``new`` (a sibling) at ``target``, whose old content (checked with
+    :func:`check_run_folder`) is deleted: a crash leaves the old run or the new one."""
+    if not target.exists():
+        new.rename(target)
+        return
+    if _exchange(new, target):  # target is the new run now, new holds the old one
+        shutil.rmtree(new)
+        return
+    trash = target.parent / f".{target.name}.old-{secrets.token_hex(4)}"
+    target.rename(trash)
+    new.rename(target)
+    shutil.rmtree(trash)

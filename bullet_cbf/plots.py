@@ -97,26 +97,47 @@ def read_trajectory(folder: Path) -> dict[str, dict[str, np.ndarray]]:
 
 
 def safety_radius(folder: Path, summary: dict[str, Any], ego: str) -> tuple[float, str]:
-    """R_safe of the ego [m] and where it came from (summary, scenario copy, shipped)."""
-    if isinstance(summary.get("safety_radius"), dict) and ego in summary["safety_radius"]:
-        return float(summary["safety_radius"][ego]), "summary.json"
-    from bullet_cbf import scenario
+    """R_safe of the ego [m] and where it came from.
+
+    ``summary.json`` records it (``safety_radius``); for older folders the scenario copy
+    beside it (or the shipped scenario of that name) is read as plain TOML.  The scenario
+    is never *loaded*: validation imports its controller files, and plotting a folder
+    someone sent must not run their code.
+    """
+    radii = summary.get("safety_radius")
+    if isinstance(radii, dict) and _is_number(radii.get(ego)):
+        return float(radii[ego]), "summary.json"
+    from bullet_cbf.paths import SCENARIOS_DIR
 
     candidates = [folder / "scenario.toml", folder.parent / "scenario.toml"]
-    if summary.get("scenario_path"):
-        candidates.append(Path(summary["scenario_path"]))
+    name = summary.get("scenario")
+    if isinstance(name, str) and name.isidentifier():
+        candidates.append(SCENARIOS_DIR / f"{name}.toml")
     for path in candidates:
-        if path.exists():
-            try:
-                sc = scenario.load(path)
-                return float(sc.resolve(sc.vehicle(ego), "safety_radius")), path.name
-            except (scenario.ScenarioError, KeyError):
-                pass
+        radius = _radius_in_toml(path, ego)
+        if radius is not None:
+            return radius, path.name
+    return 5.0, "assumed"
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+def _radius_in_toml(path: Path, ego: str) -> float | None:
+    """``safety_radius`` of vehicle ``ego`` in a scenario file read as data (or None)."""
+    import tomllib
+
+    from bullet_cbf.scenario import Defaults
+
     try:
-        sc = scenario.load(summary.get("scenario", ""))
-        return float(sc.resolve(sc.vehicle(ego), "safety_radius")), f"{sc.source} (shipped)"
-    except (scenario.ScenarioError, KeyError):
-        return 5.0, "assumed"
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        vehicle = next(v for v in data["vehicles"] if v.get("id") == ego)
+        radius = vehicle.get("safety_radius", data.get("defaults", {}).get("safety_radius"))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, StopIteration):
+        return None
+    radius = Defaults().safety_radius if radius is None else radius
+    return float(radius) if _is_number(radius) else None
 
 
 def plot_run(folder: Path, out: Path) -> list[Path]:
@@ -135,25 +156,13 @@ def plot_run(folder: Path, out: Path) -> list[Path]:
     written: list[Path] = []
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(figsize=(6.4, 3.0))
-        for vid in [*others, ego]:
-            c = traj[vid]
-            ax.plot(
-                c["t"],
-                c["cmd_speed"] - c["nominal_speed"],
-                color=colours[vid],
-                lw=1.8 if vid == ego else 1.0,
-                label=vid,
-                zorder=3 if vid == ego else 2,
-            )
-        ax.axhline(0.0, color="0.3", lw=0.8)
-        if task is not None:
-            ax.axvline(task, color="0.3", ls=":", lw=1.0, label=f"task done ({task:.2f} s)")
+        _deviation_lines(ax, traj, [*others, ego], ego, colours, summary)
         ax.set(
             xlabel="time t [s]",
             ylabel="u − ū  (commanded − nominal) [m/s]",
             title=f"Control deviation — {title}",
         )
-        _legend(ax, len(ids))
+        _legend(ax, len(ax.get_legend_handles_labels()[0]))
         written += _save(fig, out, "control_deviation")
 
         r_safe, source = safety_radius(folder, summary, ego)
@@ -192,8 +201,77 @@ def plot_run(folder: Path, out: Path) -> list[Path]:
         if (folder / "causality.csv").exists():
             from bullet_cbf.causality_eval import figure_cms
 
-            written.append(figure_cms(folder, out / "causality.png", title=f"CMS — {title}"))
+            png = figure_cms(folder, out / "causality.png", title=f"CMS — {title}")
+            written += [png, png.with_suffix(".pdf")]
     return written
+
+
+SILENT = 0.05
+"""A car whose |u − ū| stays below this [m/s] is drawn once with the others like it."""
+
+
+def _deviation_lines(
+    ax: plt.Axes,
+    traj: dict[str, dict[str, np.ndarray]],
+    order: list[str],
+    ego: str,
+    colours: dict[str, Any],
+    summary: dict[str, Any],
+) -> None:
+    """u − ū per car, each line cut at that car's completion (after it a car only pulls
+    up at its route's end, which is no interaction); cars that never deviate, or whose
+    line equals one already drawn, share one legend entry instead of hiding under it."""
+    done = summary.get("completion_time") or {}
+    task = done.get("task")
+    t_end = max(float(traj[v]["t"][-1]) for v in order)
+    silent: list[str] = []
+    drawn: list[tuple[str, np.ndarray, np.ndarray]] = []
+    labels: dict[str, list[str]] = {}
+    for vid in order:
+        c = traj[vid]
+        keep = (
+            c["t"] <= done[vid] + 1e-9 if done.get(vid) is not None else np.ones_like(c["t"], bool)
+        )
+        t, dev = c["t"][keep], (c["cmd_speed"] - c["nominal_speed"])[keep]
+        if vid != ego and np.all(np.abs(np.nan_to_num(dev)) < SILENT):
+            silent.append(vid)
+            continue
+        same = next(
+            (
+                k
+                for k, tk, dk in drawn
+                if tk.shape == t.shape and np.all(np.abs(np.nan_to_num(dk - dev)) < SILENT)
+            ),
+            None,
+        )
+        if same is not None:
+            labels[same].append(vid)
+            continue
+        drawn.append((vid, t, dev))
+        labels[vid] = [vid]
+    for vid, t, dev in drawn:
+        finished = done.get(vid) is not None
+        ax.plot(
+            t,
+            dev,
+            color=colours[vid],
+            lw=1.8 if vid == ego else 1.0,
+            label=" = ".join(labels[vid]),
+            zorder=3 if vid == ego else 2,
+            marker="o" if finished else None,
+            markevery=[len(t) - 1] if finished and len(t) else None,
+            ms=3,
+        )
+    ax.axhline(0.0, color="0.3", lw=0.8)
+    if any(done.get(vid) is not None for vid, _, _ in drawn):
+        ax.plot([], [], "o", color="0.3", ms=3, label="completed (the line ends)")
+    if silent:
+        ax.plot([], [], color="0.3", lw=0.8, label=f"{', '.join(silent)}: 0 throughout")
+    if task is not None:
+        ax.axvline(task, color="0.3", ls=":", lw=1.0, label=f"task done ({task:.2f} s)")
+        if task < t_end:
+            ax.axvspan(task, t_end, color="0.5", alpha=0.12, lw=0, label="after the task")
+    ax.set_xlim(0.0, t_end)
 
 
 def _legend(ax: plt.Axes, n: int) -> None:
@@ -297,10 +375,15 @@ def plot_folder(folder: Path, out: Path | None = None) -> list[Path]:
         ident = manifest["identity"]
         method = (ident.get("controllers") or {}).get("ego") or "scenario controllers"
         return plot_completion({(ident["scenario"], method): read_rows(folder)}, out)
+    if (folder / "alpha_table.json").exists() and (folder / "trials" / RESULTS).exists():
+        from bullet_cbf.alpha_figures import plot_errors
+
+        return plot_errors(read_rows(folder / "trials"), out)
     grid = load_grid(folder)
     if grid:
         return plot_completion(grid, out)
     raise PlotError(
         f"{folder}: nothing to plot (expected trajectory.csv + summary.json from 'run', "
-        f"{RESULTS} from 'batch', or <scenario>/<method>/{RESULTS} from 'reproduce')"
+        f"{RESULTS} from 'batch', <scenario>/<method>/{RESULTS} from 'reproduce "
+        f"efficiency', or alpha_table.json + trials/{RESULTS} from 'reproduce alpha-table')"
     )

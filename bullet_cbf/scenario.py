@@ -9,7 +9,9 @@ a :class:`ScenarioError` whose message names the file and the field, e.g.
 
 from __future__ import annotations
 
+import datetime
 import hashlib
+import json
 import math
 import tomllib
 from pathlib import Path
@@ -34,18 +36,21 @@ class _Model(BaseModel):
 
 PosFloat = Annotated[float, Field(gt=0)]
 
+MAX_DURATION = 3600.0
+"""The longest trial a scenario (or ``--duration``) may ask for [s]."""
+
 
 class TrackSpec(_Model):
     """Which track, and its geometry parameters (see :mod:`bullet_cbf.track`)."""
 
     type: Literal["roundabout", "ramp_merge"]
-    radius: PosFloat | None = None
+    radius: Annotated[float, Field(gt=0, le=500)] | None = None
     """Roundabout centreline radius [m]."""
-    lane_width: PosFloat | None = None
+    lane_width: Annotated[float, Field(gt=0, le=20)] | None = None
     """[m]"""
-    arm_length: PosFloat | None = None
+    arm_length: Annotated[float, Field(gt=0, le=2000)] | None = None
     """Roundabout arm length [m]."""
-    height: PosFloat | None = None
+    height: Annotated[float, Field(gt=0, le=50)] | None = None
     """Ramp overpass height above the main lane [m]."""
     grade: Annotated[float, Field(gt=0, le=0.12)] | None = None
     """Ramp descent grade [-]."""
@@ -129,12 +134,15 @@ class Defaults(_Model):
     safety_radius: PosFloat = 6.0
     speed_max: Annotated[float, Field(gt=0, le=40)] = 25.0
     """Upper end of every car's admissible speed range [m/s]."""
+    controller_timeout: Annotated[float, Field(gt=0, le=MAX_DURATION)] = 1.0
+    """Wall-time budget of one controller call [s]: an overrun is a controller error (the
+    car brakes), :data:`bullet_cbf.sim.OVERRUN_STRIKES` in a row end the trial."""
 
 
 class ScenarioSpec(_Model):
     name: str = "scenario"
     description: str = ""
-    duration: Annotated[float, Field(gt=0, le=3600)] = 20.0
+    duration: Annotated[float, Field(gt=0, le=MAX_DURATION)] = 20.0
     """[s]"""
     seed: Annotated[int, Field(ge=0)] = 0
     track: TrackSpec
@@ -152,12 +160,25 @@ class ScenarioSpec(_Model):
 class Scenario:
     """A validated scenario: the spec, its track geometry, and its source text."""
 
-    def __init__(self, spec: ScenarioSpec, source: str, text: str) -> None:
+    def __init__(
+        self,
+        spec: ScenarioSpec,
+        source: str,
+        text: str,
+        base_dir: Path | None = None,
+        cli_controllers: frozenset[str] = frozenset(),
+    ) -> None:
         self.spec = spec
         self.source = source
         """File name shown in error messages."""
         self.text = text
         self.sha256 = hashlib.sha256(text.encode()).hexdigest()
+        self.base_dir = base_dir
+        """The scenario file's folder: relative controller file paths in the file resolve
+        against it (None: the current folder, for text and dicts)."""
+        self.cli_controllers = cli_controllers
+        """Vehicles whose controller came from :meth:`with_controllers` (``--controller``):
+        their relative controller paths resolve against the current folder."""
         self.track = spec.track.build()
         self.vehicle_ids = [v.id for v in spec.vehicles]
 
@@ -170,6 +191,11 @@ class Scenario:
     def resolve(self, v: VehicleSpec, field: str) -> Any:
         value = getattr(v, field)
         return getattr(self.spec.defaults, field) if value is None else value
+
+    def controller_base(self, vid: str | None = None) -> Path | None:
+        """The folder that a relative ``path/to/file.py:Class`` of ``vid``'s controller
+        (or of an event's, ``vid`` None) resolves against."""
+        return None if vid in self.cli_controllers else self.base_dir
 
     def starts(self, seed: int) -> dict[str, float]:
         """Start arc length of every car [m]; random ranges drawn from ``seed``."""
@@ -196,7 +222,23 @@ class Scenario:
             )
         spec = self.spec.model_copy(update={"vehicles": vehicles})
         extra = "".join(f"\n# --controller {k}={s}" for k, s in sorted(overrides.items()))
-        return Scenario(spec, self.source, self.text + extra)
+        return Scenario(
+            spec,
+            self.source,
+            self.text + extra,
+            self.base_dir,
+            self.cli_controllers | frozenset(overrides),
+        )
+
+
+def check_seconds(value: float | None, flag: str = "--duration") -> None:
+    """A time given beside a scenario file (``--duration``, ``--controller-timeout``):
+    positive and at most the file's own limit :data:`MAX_DURATION`."""
+    if value is not None and not 0 < value <= MAX_DURATION:
+        raise ScenarioError(
+            f"{flag}: must be a positive number of seconds, at most {MAX_DURATION:g} "
+            f"(the scenario file's limit), got {value:g}"
+        )
 
 
 def _fmt_loc(loc: tuple) -> str:
@@ -209,79 +251,195 @@ def _fmt_loc(loc: tuple) -> str:
     return out or "(top level)"
 
 
+def shipped_names() -> list[str]:
+    """The names of the shipped scenarios (``scenarios/*.toml``)."""
+    return sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml"))
+
+
 def find(name_or_path: str) -> Path:
-    """A scenario path, or the shipped scenario of that name."""
+    """A scenario file, or the shipped scenario of that name.
+
+    A path that is a file wins; then a shipped name (so that a folder named like a
+    shipped scenario, e.g. ``runs/ramp_merge`` seen as ``ramp_merge``, does not hide it);
+    then any other path (reading it gives the error).
+    """
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
+    if path.is_file():
         return path
     shipped = SCENARIOS_DIR / f"{name_or_path}.toml"
-    if shipped.exists():
+    if path.suffix != ".toml" and shipped.is_file():
         return shipped
-    known = ", ".join(sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml")))
+    if path.suffix == ".toml" or path.exists():
+        return path
+    known = ", ".join(shipped_names())
     raise ScenarioError(f"{name_or_path}: no such scenario file or shipped scenario ({known})")
 
 
-def load(name_or_path: str | Path) -> Scenario:
-    """Load and validate a scenario file (or a shipped scenario by name)."""
+def is_shipped(path: Path) -> bool:
+    """True for a file of the shipped ``scenarios/`` folder."""
+    return Path(path).resolve().parent == SCENARIOS_DIR.resolve()
+
+
+def load(name_or_path: str | Path, base_dir: Path | None = None) -> Scenario:
+    """Load and validate a scenario file (or a shipped scenario by name).
+
+    Relative controller file paths in it resolve against ``base_dir``, by default the
+    file's own folder.
+    """
     path = find(str(name_or_path))
     source = path.name
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as exc:
         raise ScenarioError(f"{source}: cannot read: {exc.strerror}") from None
-    return loads(text, source)
+    return loads(decode(raw, source), source, base_dir or path.resolve().parent)
 
 
-def loads(text: str, source: str = "<string>") -> Scenario:
-    """Validate scenario TOML text; ``source`` names it in error messages."""
+def decode(raw: bytes, source: str) -> str:
+    """Scenario file bytes as text (UTF-8, as TOML requires); ScenarioError if not."""
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ScenarioError(
+            f"{source}: not UTF-8 text: byte 0x{raw[exc.start]:02x} at line {line} "
+            f"(TOML files are UTF-8)"
+        ) from None
+
+
+def loads(text: str, source: str = "<string>", base_dir: Path | None = None) -> Scenario:
+    """Validate scenario TOML text; ``source`` names it in error messages.
+
+    ``base_dir``: where relative controller file paths resolve (default: the current
+    folder).
+    """
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
-    return from_dict(data, source, text)
+    return from_dict(data, source, text, base_dir)
 
 
-def from_dict(data: dict, source: str = "<dict>", text: str | None = None) -> Scenario:
+def _plain(value: Any, loc: tuple) -> Any:
+    """``value`` as JSON-able data (for strict validation); ScenarioError naming ``loc``."""
+    if isinstance(value, BaseModel):
+        value = value.model_dump()
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ScenarioError(f"{_fmt_loc(loc)}: keys must be strings, got {k!r}")
+            out[k] = _plain(v, (*loc, k))
+        return out
+    if isinstance(value, list | tuple):
+        return [_plain(v, (*loc, i)) for i, v in enumerate(value)]
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist(), loc)
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, datetime.date | datetime.time):
+        return value.isoformat()  # TOML dates: a string, which no number field accepts
+    if value is None or isinstance(value, str | bool | int | float):
+        return value
+    raise ScenarioError(f"{_fmt_loc(loc)}: unsupported value {value!r}")
+
+
+def validate_strict(model: type[BaseModel], data: Any, loc: tuple = ()) -> Any:
+    """``model`` validated from ``data`` in pydantic's strict mode, as JSON.
+
+    Strict: ``speed = "20"`` or ``duration = true`` are errors (no coercion from text or
+    booleans); JSON: a TOML array fills a tuple field.  Raises ValidationError.
+    """
+    text = json.dumps(_plain(data, loc), allow_nan=True)
+    return model.model_validate_json(text, strict=True)
+
+
+def from_dict(
+    data: dict, source: str = "<dict>", text: str | None = None, base_dir: Path | None = None
+) -> Scenario:
     """Validate a scenario given as a dict (the Python API's entry point)."""
     if text is None:
-        import json
-
         text = json.dumps(data, sort_keys=True, default=str)
     try:
-        spec = ScenarioSpec.model_validate(data)
+        if not isinstance(data, dict):
+            raise ScenarioError(f"(top level): must be a table, got {type(data).__name__}")
+        spec = validate_strict(ScenarioSpec, data)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
     except ValidationError as exc:
         err = exc.errors()[0]
         msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
         raise ScenarioError(f"{source}: {_fmt_loc(err['loc'])}: {msg}") from None
+    except (RecursionError, ValueError) as exc:  # json.dumps: a circular reference
+        raise ScenarioError(f"{source}: (top level): cannot read the data: {exc}") from None
     try:
-        scenario = Scenario(spec, source, text)
+        scenario = Scenario(spec, source, text, base_dir)
     except ValueError as exc:
         raise ScenarioError(f"{source}: track: {exc}") from None
     _check_semantics(scenario, data)
     return scenario
 
 
-def check_controller(spec: str, params: dict[str, Any], where: str) -> None:
-    """A controller spec that resolves and parameters its ``Params`` accept.
-
-    Errors name ``<where>.controller`` or ``<where>.params.<name>``.
-    """
+def controller_class(spec: str, base: Path | None, where: str) -> type:
+    """The class a controller spec names; ScenarioError naming ``<where>.controller``."""
     from bullet_cbf import control
 
     try:
-        cls = control.resolve(spec)
+        return control.resolve(spec, base)
     except control.ControllerError as exc:
         raise ScenarioError(f"{where}.controller: {exc}") from None
+
+
+def check_controller(
+    spec: str,
+    params: dict[str, Any],
+    where: str,
+    base: Path | None = None,
+    alpha: tuple[float, ...] | None = None,
+    build: bool = False,
+) -> BaseModel | None:
+    """A controller spec that resolves and parameters its ``Params`` accept (strictly);
+    returns the validated parameters (None for a class without a pydantic ``Params``).
+
+    ``alpha``: the car's α, which must fit the controller's basis (α no longer than its
+    ``q``).  ``build``: also construct it (for controllers built mid-run by a
+    ``set_controller`` event, whose constructor must not fail then).  Errors name
+    ``<where>.controller``, ``<where>.params.<name>`` or ``<where>.alpha``.
+    """
+    from bullet_cbf import control
+
+    cls = controller_class(spec, base, where)
     model = getattr(cls, "Params", None)
+    validated = None
     if isinstance(model, type) and issubclass(model, BaseModel):
         try:
-            model.model_validate(params)
+            validated = validate_strict(model, params)
         except ValidationError as exc:
             err = exc.errors()[0]
             msg = "unknown parameter" if err["type"] == "extra_forbidden" else err["msg"]
-            raise ScenarioError(f"{where}.params.{_fmt_loc(err['loc'])}: {msg}") from None
+            msg = msg.removeprefix("Value error, ")
+            loc = "".join(f".{p}" if isinstance(p, str) else f"[{p}]" for p in err["loc"])
+            raise ScenarioError(f"{where}.params{loc}: {msg}") from None
+    q = basis_terms(validated)
+    if alpha is not None and q is not None and len(alpha) > q:
+        raise ScenarioError(
+            f"{where}.alpha: {len(alpha)} terms, but {spec}'s basis H has q = {q} "
+            f"(give at most {q}, or set params.q)"
+        )
+    if build:
+        try:
+            control.create(spec, params, base)
+        except control.ControllerError as exc:
+            raise ScenarioError(f"{where}.controller: {exc}") from None
+    return validated
+
+
+def basis_terms(params: BaseModel | None) -> int | None:
+    """q of a controller's validated parameters (None: it has no parametric basis)."""
+    q = getattr(params, "q", None)
+    return q if isinstance(q, int) and not isinstance(q, bool) else None
 
 
 def _check_semantics(sc: Scenario, data: dict) -> None:
@@ -317,10 +475,12 @@ def _check_semantics(sc: Scenario, data: dict) -> None:
                 f"({route.length:.1f} m long; starts must leave "
                 f"{ROUTE_END_MARGIN + 5.0:.0f} m)"
             )
-        check_controller(sc.resolve(v, "controller"), v.params, where)
         alpha = sc.resolve(v, "alpha")
         if len(alpha) < 1:
             raise ScenarioError(f"{where}.alpha: needs at least one component")
+        check_controller(
+            sc.resolve(v, "controller"), v.params, where, sc.controller_base(v.id), alpha
+        )
     for key in ("target", "observer"):
         vid = getattr(spec.learning, key)
         if vid is not None and vid not in seen:
@@ -328,14 +488,41 @@ def _check_semantics(sc: Scenario, data: dict) -> None:
     obs = spec.learning.observer or spec.vehicles[0].id
     if spec.learning.target is not None and spec.learning.target == obs:
         raise ScenarioError(f"{src}: learning.target: the observer cannot learn about itself")
+    _check_learning_alpha(sc)
     try:
-        sensing.NoiseParams.model_validate(spec.noise)
+        validate_strict(sensing.NoiseParams, spec.noise)
     except ValidationError as exc:
         err = exc.errors()[0]
         msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
         raise ScenarioError(f"{src}: noise.{_fmt_loc(err['loc'])}: {msg}") from None
     check_events(sc)
     _check_overlaps(sc)
+
+
+def _check_learning_alpha(sc: Scenario) -> None:
+    """The learner estimates as many α terms as the prior ``defaults.alpha`` has: the
+    target's true α must fit in them (else its MSE has no meaning)."""
+    target = sc.spec.learning.target
+    if target is None:
+        return
+    q = len(sc.spec.defaults.alpha)
+    i = sc.vehicle_ids.index(target)
+    alpha = sc.resolve(sc.vehicle(target), "alpha")
+    if len(alpha) > q:
+        raise ScenarioError(
+            f"{sc.source}: vehicles[{i}].alpha: {len(alpha)} terms, but the learner of "
+            f"learning.target '{target}' estimates {q} (as many as defaults.alpha)"
+        )
+    # the learned ᾱ (q terms) reaches the observer's controller, which pads it to its q
+    obs = sc.spec.learning.observer or sc.vehicle_ids[0]
+    v = sc.vehicle(obs)
+    spec = sc.resolve(v, "controller")
+    own = basis_terms(check_controller(spec, v.params, "", sc.controller_base(obs)))
+    if own is not None and own < q:
+        raise ScenarioError(
+            f"{sc.source}: defaults.alpha: {q} terms are learned for '{target}', but the "
+            f"observer's controller {spec} has q = {own}"
+        )
 
 
 def _footprint(sc: Scenario, veh: VehicleSpec, s: float) -> np.ndarray:

@@ -6,8 +6,10 @@ One control tick (``step``):
 2. sense and estimate: each car observes the others through noise and its own
    trackers (:mod:`bullet_cbf.sensing`, :mod:`bullet_cbf.estimation`) — controllers
    see only these estimates;
-3. each controller decides a desired speed; one that raises or returns NaN/inf is
-   logged and its car brakes; infeasible safety QPs brake too (flagged);
+3. each controller decides a desired speed within its wall-time budget; one that
+   raises, returns NaN/inf or overruns is logged and its car brakes (and
+   :data:`OVERRUN_STRIKES` overruns in a row end the trial); infeasible safety QPs
+   brake too (flagged);
 4. motion noise N(0, σ_m) perturbs each driver's command (the paper's uncertainty);
 5. the low level turns speeds into steering and wheel-motor commands;
 6. physics substeps; contacts become collisions; off-road and completion checks;
@@ -42,6 +44,10 @@ from bullet_cbf.world import NEAR_DISTANCE, World
 DEADLOCK_SPEED = 0.5
 """Below this speed [m/s] a car counts as stopped (for deadlock detection)."""
 
+OVERRUN_STRIKES = 3
+"""Consecutive overruns of a controller's time budget that end the trial [-]: one is a
+hiccup (the car brakes for a tick), three in a row a controller that hangs."""
+
 
 @dataclass
 class Agent:
@@ -64,6 +70,8 @@ class Agent:
     infeasible_steps: int = 0
     emergency_brakes: int = 0
     errors: int = 0
+    overruns: int = 0
+    """Consecutive ticks at which the controller overran its time budget."""
     completed: float | None = None
     off_road: bool = False
     info: dict[str, Any] = field(default_factory=dict)
@@ -111,6 +119,7 @@ class Simulation:
         gui: bool = False,
         duration: float | None = None,
         lowlevel: LowLevelParams | None = None,
+        controller_timeout: float | None = None,
     ) -> None:
         if controllers:
             unknown = sorted(set(controllers) - set(scenario.vehicle_ids))
@@ -123,6 +132,12 @@ class Simulation:
         self.scenario = scenario
         self.gui = gui
         self.duration = duration if duration is not None else scenario.spec.duration
+        self.controller_timeout = (
+            scenario.spec.defaults.controller_timeout
+            if controller_timeout is None
+            else controller_timeout
+        )
+        """Wall-time budget of one controller call [s] (see :func:`control.time_budget`)."""
         self.lowlevel_params = lowlevel or LowLevelParams()
         self.noise = NoiseParams.model_validate(scenario.spec.noise)
         self.hooks: list[Hook] = []
@@ -152,7 +167,7 @@ class Simulation:
             car = self.world.add_car(v.id)
             car.spawn(q.x, q.y, q.z, q.heading, q.grade, v.speed)
             self.world.register(v.id)
-            ctrl = control.create(sc.resolve(v, "controller"), v.params)
+            ctrl = control.create(sc.resolve(v, "controller"), v.params, sc.controller_base(v.id))
             ctrl.reset(v.id, self.seed)
             agent = Agent(
                 spec=v,
@@ -283,15 +298,24 @@ class Simulation:
         """Run the controller; failures and infeasibility become an emergency brake."""
         a.info = {}
         try:
-            out = a.controller.act(obs)
+            with control.time_budget(self.controller_timeout):
+                out = a.controller.act(obs)
+            a.overruns = 0
             if isinstance(out, control.Decision):
                 speed, infeasible, a.info = float(out.speed), out.infeasible, dict(out.info)
             else:
                 speed, infeasible = float(out), False
             if not math.isfinite(speed):
                 raise ValueError(f"returned a non-finite speed ({speed})")
-        except Exception as exc:
+        except (Exception, control.ControllerTimeout) as exc:
             a.errors += 1
+            if isinstance(exc, control.ControllerTimeout):
+                a.overruns += 1
+                if a.overruns >= OVERRUN_STRIKES:
+                    self.stop(
+                        f"{a.id}'s controller overran its {self.controller_timeout:g} s "
+                        f"time budget {a.overruns} ticks in a row"
+                    )
             if len(self.controller_errors) < 100:
                 self.controller_errors.append(
                     {
@@ -485,6 +509,7 @@ class Simulation:
             "controllers": {
                 a.id: self.scenario.resolve(a.spec, "controller") for a in self.agents.values()
             },
+            "safety_radius": {a.id: a.radius for a in self.agents.values()},
             "collisions": self.collisions,
             "min_distance": None if math.isinf(self.min_distance) else self.min_distance,
             "min_distance_pair": self.min_distance_pair,

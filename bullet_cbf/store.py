@@ -169,7 +169,12 @@ def check_identity(out: Path, old: dict[str, Any], new: dict[str, Any]) -> None:
             f"(sha256 {str(o.get('scenario_sha256'))[:12]}), not of '{new['scenario']}' "
             f"(sha256 {new['scenario_sha256'][:12]}); refusing to mix results: use another --out"
         )
-    flags = (("seed", "--seed"), ("controllers", "--controller"), ("duration", "--duration"))
+    flags = (
+        ("seed", "--seed"),
+        ("controllers", "--controller"),
+        ("duration", "--duration"),
+        ("controller_timeout", "--controller-timeout"),
+    )
     for key, flag in flags:
         if o.get(key) != new[key]:
             raise BatchError(

@@ -14,7 +14,11 @@ half width, so car–car contacts cannot tunnel.  Use ``[physics] rate = 120`` (
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import itertools
+import os
+import sys
 from dataclasses import dataclass
 
 import pybullet as p
@@ -24,6 +28,31 @@ from bullet_cbf.vehicle import Car, CarParams
 
 NEAR_DISTANCE = 7.0
 """Centre distance under which two cars are checked for contact each substep [m]."""
+
+
+class NoDisplayError(RuntimeError):
+    """The pybullet GUI was asked for where there is no display to open it on."""
+
+
+def require_display(hint: str) -> None:
+    """Raise :class:`NoDisplayError` (ending with ``hint``) unless an X display can be
+    opened: pybullet's GUI calls exit() when it cannot reach an X server."""
+    if not sys.platform.startswith("linux"):
+        return
+    name = os.environ.get("DISPLAY")
+    if not name:
+        raise NoDisplayError(f"the pybullet GUI needs a display (DISPLAY is not set); {hint}")
+    lib = ctypes.util.find_library("X11")
+    if lib is None:
+        return  # cannot check without Xlib; pybullet will try
+    x11 = ctypes.CDLL(lib)
+    x11.XOpenDisplay.restype = ctypes.c_void_p
+    x11.XOpenDisplay.argtypes = [ctypes.c_char_p]
+    display = x11.XOpenDisplay(None)
+    if not display:
+        raise NoDisplayError(f"the pybullet GUI cannot open the display {name!r}; {hint}")
+    x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
+    x11.XCloseDisplay(display)
 
 
 @dataclass(frozen=True)

@@ -69,7 +69,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from bullet_cbf.cbf import DEFAULT_Q, barrier, barrier_rate, basis, rate_affine_in_speed
 from bullet_cbf.control import Controller, Decision, Params
@@ -129,6 +129,14 @@ class ImpactAwareParams(Params):
         if not v or min(v) < 0.0:
             raise ValueError("must be a non-empty list of values ≥ 0 [1/s]")
         return v
+
+    @model_validator(mode="after")
+    def _prior_fits(self) -> ImpactAwareParams:
+        if len(self.prior_alpha) > self.q:
+            raise ValueError(
+                f"prior_alpha has {len(self.prior_alpha)} terms, more than q = {self.q}"
+            )
+        return self
 
 
 class ImpactAware(Controller):

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bullet_cbf import batch, cli, plots, scenario
+from bullet_cbf import batch, cli, plots, scenario, video
 
 DURATION = 4.0
 """Simulated time of the test run [s]."""
@@ -120,13 +120,20 @@ def test_video_of_a_run_is_an_animated_gif_of_the_trial(
     with Image.open(gif) as im:
         # one frame every 2 control ticks of 0.05 s
         assert im.n_frames == round(DURATION / 0.05 / 2)
-        assert im.size == (320, 320)
+        assert im.size == (video.FRAME_SIZE, video.FRAME_SIZE)
         im.seek(im.n_frames // 2)
         a = np.asarray(im.convert("RGB"), dtype=float)
     assert a.std() > 5
-    # the ego (blue) is in the frame
+    assert "--video: re-running the run" in out.splitlines()[0]  # said before it runs code
+    # the ego (blue) is drawn to scale: a 4.5 × 1.8 m car at FRAME_SIZE px per 70 m (the
+    # ramp's frame), below the legend (whose blue swatch is the same colour)
     blue = (a[:, :, 2] > 150) & (a[:, :, 0] < 80) & (a[:, :, 1] < 120)
-    assert blue.sum() > 4
+    px_per_m = video.FRAME_SIZE / 70.0
+    car = 4.5 * 1.8 * px_per_m**2
+    assert 0.5 * car < blue[80:].sum() < 1.5 * car
+    # a legend names the colours: dark text on white in the top-left corner
+    corner = a[:60, :120].min(axis=2)
+    assert (corner > 250).mean() > 0.3 and (corner < 80).sum() > 50
 
 
 def test_plot_of_an_empty_folder_exits_2_with_one_message(

@@ -52,7 +52,10 @@ CONTROL_RATE = 20.0
 """control_rate of both shipped scenarios [Hz]."""
 
 
-RUN_FILES = ["causality.csv", "learning.csv", "snapshot.png", "summary.json", "trajectory.csv"]
+RUN_FILES = [
+    "causality.csv", "learning.csv", "scenario.toml", "snapshot.png", "summary.json",
+    "trajectory.csv",
+]  # fmt: skip
 """What ``run`` writes for a scenario with a ``[learning]`` target (both shipped ones)."""
 
 
@@ -531,17 +534,22 @@ def test_snapshot_is_a_multicoloured_800px_png(ramp_run: Path) -> None:
         assert mask.sum() > 50, name
 
 
-def test_run_replaces_an_existing_output_folder(
+def test_run_replaces_the_folder_of_an_earlier_run(
     ramp_file: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = ramp_file.parent / "out"
-    out.mkdir()
-    (out / "stale.txt").write_text("from an older run")
+    rc, _, err = run_cli(capsys, "run", ramp_file, "--duration", 1, "--seed", 1, "--out", out)
+    assert rc == 0, err
+    first = read_summary(out)
+    (out / "figures").mkdir()  # what 'plot' adds is the run's own too
+    (out / "figures" / "distance.png").write_bytes(b"png")
     rc, stdout, err = run_cli(capsys, "run", ramp_file, "--duration", 1, "--out", out)
     assert rc == 0, err
     assert sorted(p.name for p in out.iterdir()) == RUN_FILES
     assert sorted(p.name for p in out.parent.iterdir()) == ["out", "ramp_merge.toml"]
+    assert first["seed"] == 1 and read_summary(out)["seed"] == 0
     assert str(out) in stdout
+    assert f"wrote {len(RUN_FILES)} files" in stdout
 
 
 # -- 6. controller swap-in ----------------------------------------------------------------
@@ -805,10 +813,9 @@ def test_console_exit_status_in_a_subprocess(tmp_path: Path) -> None:
 
     res = run(bad, "--out", tmp_path / "bad_out")
     assert res.returncode == 2, res.stderr
-    # pybullet prints its build-time banner on import; everything else is our one message
-    lines = [
-        ln for ln in res.stderr.splitlines() if ln.strip() and not ln.startswith("pybullet build")
-    ]
+    # exactly our one message: not even pybullet's build-time banner
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert "pybullet build" not in res.stdout
     assert lines == [
         "bullet-cbf: error: bad.toml: vehicles[1].route: unknown route 'mian' "
         "(known: main, ramp, ramp_reverse)"

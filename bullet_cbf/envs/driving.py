@@ -11,8 +11,6 @@ the simulation's.
 from __future__ import annotations
 
 import math
-import os
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -58,12 +56,9 @@ class AgentDriver(Controller):
 
 
 def _require_display() -> None:
-    if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-        # pybullet's GUI calls exit() when it cannot reach an X server: check first.
-        raise RuntimeError(
-            "render_mode='human' opens the pybullet GUI, which needs a display "
-            "(DISPLAY is not set); use render_mode='rgb_array' on a headless machine"
-        )
+    from bullet_cbf.world import require_display
+
+    require_display("render_mode='human' needs it: use 'rgb_array' on a headless machine")
 
 
 class ScenarioEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
