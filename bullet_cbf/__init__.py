@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+from types import ModuleType
+
 __version__ = "0.1.0"
 
 
-def _import_pybullet_quietly() -> None:
-    """Import pybullet with its "pybullet build time: ..." banner (printed by the C module
-    on import, to stderr) sent to /dev/null; every later ``import pybullet`` is silent."""
+def import_pybullet() -> ModuleType:
+    """pybullet, imported with its "pybullet build time: ..." banner (printed by the C
+    module on import, to stderr) sent to /dev/null.  The modules that use pybullet import
+    it through this; ``import bullet_cbf`` itself stays light (no pybullet)."""
     import os
     import sys
 
     if "pybullet" in sys.modules:
-        return
+        return sys.modules["pybullet"]
     for stream in (sys.stdout, sys.stderr):
         if stream is not None:
             stream.flush()
@@ -21,13 +24,13 @@ def _import_pybullet_quietly() -> None:
     except OSError:  # no usable stdout/stderr descriptors: nothing to hide
         import pybullet
 
-        return
+        return pybullet
     null = os.open(os.devnull, os.O_WRONLY)
     try:
         os.dup2(null, 1)
         os.dup2(null, 2)
         try:
-            import pybullet  # noqa: F401
+            import pybullet
         finally:
             try:
                 import ctypes
@@ -40,8 +43,7 @@ def _import_pybullet_quietly() -> None:
         os.dup2(saved[1], 2)
         for fd in (*saved, null):
             os.close(fd)
+    return sys.modules["pybullet"]
 
-
-_import_pybullet_quietly()
 
 from bullet_cbf import envs as envs  # noqa: E402  (registers the gymnasium ids)

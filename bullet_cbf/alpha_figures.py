@@ -350,7 +350,7 @@ def plot_errors(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     from matplotlib.lines import Line2D
 
     from bullet_cbf.alpha_trial import METHOD_KEYS, REFERENCE_KEYS
-    from bullet_cbf.plots import STYLE, _save
+    from bullet_cbf.plots import STYLE, save_figure
 
     ok = [r for r in rows if r.get("status") == "ok"]
     methods = [*METHOD_KEYS.items(), *((v, k) for k, v in REFERENCE_KEYS.items())]
@@ -390,4 +390,4 @@ def plot_errors(rows: list[dict[str, Any]], out: Path) -> list[Path]:
             ncol=3,
             frameon=False,
         )
-        return _save(fig, Path(out), "alpha_errors")
+        return save_figure(fig, Path(out), "alpha_errors")

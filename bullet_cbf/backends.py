@@ -100,15 +100,9 @@ def _init_worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # pybullet prints its build time on stderr at import: once per worker would
     # clutter the progress bar
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 2)
-            import pybullet  # noqa: F401
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
+    from bullet_cbf import import_pybullet
+
+    import_pybullet()
 
 
 class LocalBackend:

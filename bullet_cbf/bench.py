@@ -11,7 +11,9 @@ import platform
 import time
 from typing import Any
 
-import pybullet as p
+from bullet_cbf import import_pybullet
+
+p = import_pybullet()
 
 
 def _loop(controllers: str | None, seconds: float, learning: bool = True) -> dict[str, Any]:

@@ -479,7 +479,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args.func(args)
     except UserError as exc:
-        print(f"bullet-cbf: error: {exc}", file=sys.stderr)
+        from bullet_cbf.scenario import one_line
+
+        print(f"bullet-cbf: error: {one_line(str(exc))}", file=sys.stderr)
         return USAGE_ERROR
     return 0
 

@@ -179,42 +179,64 @@ class ControllerTimeout(BaseException):
     """
 
 
+_BUDGET: list[float] = []
+"""The budget [s] of the call in progress (empty: no call is armed)."""
+
+
+def _on_alarm(signum: int, frame: Any) -> None:
+    if _BUDGET:  # a late signal, after the call, must not raise elsewhere
+        raise ControllerTimeout(f"took longer than its {_BUDGET[-1]:g} s budget")
+
+
+def _timer_usable() -> bool:
+    # signals reach the main thread only; Windows has no setitimer
+    return hasattr(signal, "setitimer") and threading.current_thread() is threading.main_thread()
+
+
+@contextlib.contextmanager
+def alarm_handler() -> Iterator[None]:
+    """The SIGALRM handler of :func:`time_budget`, installed for a block of calls (one
+    control tick: one install instead of one per car, ~30 µs each) and the previous
+    handler restored after it."""
+    if not _timer_usable() or signal.getsignal(signal.SIGALRM) is _on_alarm:
+        yield
+        return
+    previous = signal.signal(signal.SIGALRM, _on_alarm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGALRM, previous)
+
+
 @contextlib.contextmanager
 def time_budget(seconds: float | None) -> Iterator[None]:
     """Interrupt the block with :class:`ControllerTimeout` after ``seconds`` of wall time.
 
-    A SIGALRM interval timer (``setitimer``), armed for the block and always disarmed,
-    with the previous handler restored, afterwards.  Python checks for signals between
-    bytecodes, so a pure-Python ``sleep`` or loop is interrupted on time; a call that
-    blocks inside C code (a solver that never returns) is interrupted when it returns
-    to Python.  Where a timer cannot be used — outside the main thread (signals go to
-    the main thread only), on platforms without SIGALRM, or while another ITIMER_REAL
-    runs (it is left alone) — the block runs without a budget.
+    A SIGALRM interval timer (``setitimer``), armed for the block and always disarmed
+    afterwards, the previous handler restored (see :func:`alarm_handler`).  Python checks
+    for signals between bytecodes, so a pure-Python ``sleep`` or loop is interrupted on
+    time; a call that blocks inside C code (a solver that never returns) is interrupted
+    when it returns to Python.  Where a timer cannot be used — outside the main thread
+    (signals go to the main thread only), on platforms without SIGALRM, or while another
+    ITIMER_REAL runs (it is left alone) — the block runs without a budget.
     """
     if (
         seconds is None
         or not math.isfinite(seconds)
-        or not hasattr(signal, "setitimer")
-        or threading.current_thread() is not threading.main_thread()
+        or not _timer_usable()
         or signal.getitimer(signal.ITIMER_REAL)[0] > 0.0
     ):
         yield
         return
-    armed = True
-    start = time.perf_counter()
-
-    def on_alarm(signum: int, frame: Any) -> None:
-        if armed:  # a late signal, after the block, must not raise elsewhere
-            raise ControllerTimeout(f"took longer than its {seconds:g} s budget")
-
-    previous = signal.signal(signal.SIGALRM, on_alarm)
-    try:
-        # repeating, in case the controller swallows the first one (``except BaseException``)
-        signal.setitimer(signal.ITIMER_REAL, seconds, min(seconds, 0.1))
-        yield
-        if time.perf_counter() - start > seconds:  # the alarm came while in C code
-            raise ControllerTimeout(f"took longer than its {seconds:g} s budget")
-    finally:
-        armed = False
-        signal.setitimer(signal.ITIMER_REAL, 0.0)
-        signal.signal(signal.SIGALRM, previous)
+    with alarm_handler():
+        start = time.perf_counter()
+        _BUDGET.append(seconds)
+        try:
+            # repeating, in case the controller swallows one (``except BaseException``)
+            signal.setitimer(signal.ITIMER_REAL, seconds, min(seconds, 0.1))
+            yield
+            if time.perf_counter() - start > seconds:  # the alarm came while in C code
+                raise ControllerTimeout(f"took longer than its {seconds:g} s budget")
+        finally:
+            _BUDGET.clear()
+            signal.setitimer(signal.ITIMER_REAL, 0.0)

@@ -225,6 +225,15 @@ ACTIONS: dict[str, type[_Model]] = {
 }
 
 
+def _tuples(value: Any) -> Any:
+    """``value`` with every list, at any depth, turned into a tuple."""
+    if isinstance(value, dict):
+        return {k: _tuples(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return tuple(_tuples(v) for v in value)
+    return value
+
+
 def _tagged(kind: str, models: dict[str, type[_Model]]) -> WrapValidator:
     """Dispatch on ``type`` with a clear unknown-type error and field errors located at
     ``…action.deceleration`` (pydantic would put the tag in the path: ``action.brake.…``)."""
@@ -236,8 +245,11 @@ def _tagged(kind: str, models: dict[str, type[_Model]]) -> WrapValidator:
             tag = value.get("type")
             if tag is None:
                 raise ValueError(f"missing 'type' (one of: {', '.join(models)})")
-            if tag not in models:
+            if not isinstance(tag, str) or tag not in models:
                 raise ValueError(f"unknown {kind} type '{tag}' (known: {', '.join(models)})")
+            # the handler validates this Python value (strictly, when the scenario is): an
+            # array of the file must still fill a tuple field
+            value = _tuples(value)
         try:
             return handler(value)
         except ValidationError as exc:

@@ -101,9 +101,10 @@ def versions() -> dict[str, str]:
     import casadi
     import filterpy
     import numpy
-    import pybullet
 
     import bullet_cbf
+
+    pybullet = bullet_cbf.import_pybullet()
 
     try:
         pybullet_version = version("pybullet")  # the package (3.2.7), not the API number
@@ -192,13 +193,15 @@ def foreign_entry(folder: Path) -> str | None:
 
 
 def check_run_folder(out: Path) -> None:
-    """``out`` may receive a run: new, or a previous run's folder (then replaced)."""
+    """``out`` may receive a run: new, empty, or a previous run's folder (then replaced)."""
     out = Path(out)
     cwd = Path.cwd().resolve()
     if out.resolve() == cwd or out.resolve() in cwd.parents:
         raise FolderError(f"--out {out}: is the current folder or holds it; give a new folder")
+    if out.is_symlink():
+        raise FolderError(f"--out {out}: is a symbolic link; give the folder itself")
     check_writable(out)
-    if out.is_dir():
+    if out.is_dir() and any(out.iterdir()):  # an empty folder holds nothing to lose
         other = foreign_entry(out)
         if other is not None:
             raise FolderError(

@@ -11,8 +11,14 @@
   (``<scenario>/<method>/results.jsonl``): ``completion_times`` — the task
   completion time distribution per method (violin, box and every trial as a
   point), the paper's mean ± std beside each method when known.
+* A **reproduce alpha-table** folder (``alpha_table.json``, ``trials/results.jsonl``):
+  ``alpha_errors`` — every trial's squared α error per method
+  (:func:`bullet_cbf.alpha_figures.plot_errors`).
 
-Every figure is written as PNG (200 dpi) and PDF into ``FOLDER/figures``.
+Every figure is written as PNG (200 dpi) and PDF into ``FOLDER/figures``.  Plots are
+drawn from the folder's files alone (``summary.json`` records each car's safety radius):
+a scenario is never loaded here, because loading imports the controller files it names,
+and plotting a results folder someone sent must not run their code.
 """
 
 from __future__ import annotations
@@ -57,7 +63,8 @@ class PlotError(ValueError):
     """The folder has nothing to plot (a user error: exit 2)."""
 
 
-def _save(fig: plt.Figure, out: Path, stem: str) -> list[Path]:
+def save_figure(fig: plt.Figure, out: Path, stem: str) -> list[Path]:
+    """Save ``fig`` as ``out/stem.png`` (DPI) and ``out/stem.pdf``, close it, return both."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / f"{stem}.png", out / f"{stem}.pdf"]
     fig.savefig(paths[0], dpi=DPI)
@@ -163,7 +170,7 @@ def plot_run(folder: Path, out: Path) -> list[Path]:
             title=f"Control deviation — {title}",
         )
         _legend(ax, len(ax.get_legend_handles_labels()[0]))
-        written += _save(fig, out, "control_deviation")
+        written += save_figure(fig, out, "control_deviation")
 
         r_safe, source = safety_radius(folder, summary, ego)
         fig, ax = plt.subplots(figsize=(6.4, 3.0))
@@ -196,7 +203,7 @@ def plot_run(folder: Path, out: Path) -> list[Path]:
             xlabel="time t [s]", ylabel="distance to ego [m]", title=f"Inter-car distance — {title}"
         )
         _legend(ax, len(ids) + 1)
-        written += _save(fig, out, "distance")
+        written += save_figure(fig, out, "distance")
 
         if (folder / "causality.csv").exists():
             from bullet_cbf.causality_eval import figure_cms
@@ -356,18 +363,31 @@ def plot_completion(grid: dict[tuple[str, str], list[dict[str, Any]]], out: Path
             handles=handles, loc="upper center", ncol=3, frameon=False, bbox_to_anchor=(0.5, 1.06)
         )
         fig.tight_layout()
-        return _save(fig, out, "completion_times")
+        return save_figure(fig, out, "completion_times")
 
 
 def plot_folder(folder: Path, out: Path | None = None) -> list[Path]:
-    """Every figure that ``folder`` supports, into ``out`` (default ``folder/figures``)."""
-    from bullet_cbf.batch import RESULTS, read_rows
-    from bullet_cbf.experiments import load_grid
+    """Every figure that ``folder`` supports, into ``out`` (default ``folder/figures``).
 
+    Only the folder's files are read (never its scenario's controllers); a damaged file
+    is a :class:`PlotError` naming the folder.
+    """
     folder = Path(folder)
     if not folder.is_dir():
         raise PlotError(f"{folder}: no such folder")
     out = Path(out) if out is not None else folder / "figures"
+    try:
+        return _plot_folder(folder, out)
+    except PlotError:
+        raise
+    except (ValueError, KeyError, TypeError, IndexError) as exc:  # a damaged or foreign file
+        raise PlotError(f"{folder}: cannot read its files: {type(exc).__name__}: {exc}") from None
+
+
+def _plot_folder(folder: Path, out: Path) -> list[Path]:
+    from bullet_cbf.batch import RESULTS, read_rows
+    from bullet_cbf.experiments import load_grid
+
     if (folder / "trajectory.csv").exists():
         return plot_run(folder, out)
     if (folder / RESULTS).exists():

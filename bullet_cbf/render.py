@@ -13,10 +13,12 @@ import math
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
 from PIL import Image, ImageDraw, ImageFont
 
+from bullet_cbf import import_pybullet
 from bullet_cbf.world import World
+
+p = import_pybullet()
 
 EGO_RGBA = (0.1, 0.35, 0.95, 1.0)
 OTHER_RGBA = (0.9, 0.25, 0.15, 1.0)

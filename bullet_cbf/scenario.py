@@ -26,8 +26,20 @@ from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.track import ROUTE_END_MARGIN, TRACKS, Track
 
 
+def one_line(text: str) -> str:
+    """``text`` with control characters (newlines, tabs, ...) escaped: one printable line,
+    whatever a file's keys and strings hold."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 class ScenarioError(ValueError):
-    """A scenario file or option is wrong; the message names the file and the field."""
+    """A scenario file or option is wrong; the message (one line) names the file and the
+    field."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(one_line(message))
 
 
 class _Model(BaseModel):
@@ -44,16 +56,16 @@ class TrackSpec(_Model):
     """Which track, and its geometry parameters (see :mod:`bullet_cbf.track`)."""
 
     type: Literal["roundabout", "ramp_merge"]
-    radius: Annotated[float, Field(gt=0, le=500)] | None = None
+    radius: Annotated[float, Field(ge=10, le=500)] | None = None
     """Roundabout centreline radius [m]."""
-    lane_width: Annotated[float, Field(gt=0, le=20)] | None = None
-    """[m]"""
-    arm_length: Annotated[float, Field(gt=0, le=2000)] | None = None
+    lane_width: Annotated[float, Field(ge=2.5, le=10)] | None = None
+    """[m] (a car is 1.8 m wide)"""
+    arm_length: Annotated[float, Field(ge=20, le=2000)] | None = None
     """Roundabout arm length [m]."""
-    height: Annotated[float, Field(gt=0, le=50)] | None = None
+    height: Annotated[float, Field(gt=0, le=20)] | None = None
     """Ramp overpass height above the main lane [m]."""
-    grade: Annotated[float, Field(gt=0, le=0.12)] | None = None
-    """Ramp descent grade [-]."""
+    grade: Annotated[float, Field(ge=0.005, le=0.12)] | None = None
+    """Ramp descent grade [-] (at least 0.5 %: the ramp is height/grade long)."""
     merge_angle: Annotated[float, Field(gt=0, lt=45)] | None = None
     """Angle of the ramp's approach to the main lane [deg]."""
 
@@ -72,7 +84,7 @@ class TrackSpec(_Model):
 class PhysicsSpec(_Model):
     rate: Annotated[float, Field(ge=30, le=1000)] = 60.0
     """Physics rate [Hz]."""
-    control_rate: Annotated[float, Field(gt=0, le=100)] = 20.0
+    control_rate: Annotated[float, Field(ge=1, le=100)] = 20.0
     """Control rate [Hz]; must divide the physics rate."""
     solver_iterations: Annotated[int, Field(ge=1, le=500)] = 30
 
@@ -358,8 +370,6 @@ def from_dict(
     data: dict, source: str = "<dict>", text: str | None = None, base_dir: Path | None = None
 ) -> Scenario:
     """Validate a scenario given as a dict (the Python API's entry point)."""
-    if text is None:
-        text = json.dumps(data, sort_keys=True, default=str)
     try:
         if not isinstance(data, dict):
             raise ScenarioError(f"(top level): must be a table, got {type(data).__name__}")
@@ -374,6 +384,8 @@ def from_dict(
         raise ScenarioError(f"{source}: {_fmt_loc(err['loc'])}: {msg}") from None
     except (RecursionError, ValueError) as exc:  # json.dumps: a circular reference
         raise ScenarioError(f"{source}: (top level): cannot read the data: {exc}") from None
+    if text is None:  # after validation: every key is a string, nothing is circular
+        text = json.dumps(data, sort_keys=True, default=str)
     try:
         scenario = Scenario(spec, source, text, base_dir)
     except ValueError as exc:
@@ -490,11 +502,14 @@ def _check_semantics(sc: Scenario, data: dict) -> None:
         raise ScenarioError(f"{src}: learning.target: the observer cannot learn about itself")
     _check_learning_alpha(sc)
     try:
-        validate_strict(sensing.NoiseParams, spec.noise)
+        noise = validate_strict(sensing.NoiseParams, spec.noise)
     except ValidationError as exc:
         err = exc.errors()[0]
         msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
         raise ScenarioError(f"{src}: noise.{_fmt_loc(err['loc'])}: {msg}") from None
+    ratio = spec.physics.control_rate / noise.rate
+    if not math.isfinite(ratio) or abs(ratio - round(ratio)) > 1e-9:
+        raise ScenarioError(f"{src}: noise.rate: must divide the control rate")
     check_events(sc)
     _check_overlaps(sc)
 

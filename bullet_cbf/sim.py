@@ -35,7 +35,7 @@ from bullet_cbf.geometry import PathSample
 from bullet_cbf.lowlevel import LowLevel, LowLevelParams
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
 from bullet_cbf.online import OnlineLearning, alpha_mse
-from bullet_cbf.scenario import Scenario, ScenarioError, VehicleSpec
+from bullet_cbf.scenario import Scenario, ScenarioError, VehicleSpec, check_seconds
 from bullet_cbf.sensing import NoiseParams, Sensor
 from bullet_cbf.track import ROUTE_END_MARGIN, Route
 from bullet_cbf.vehicle import Car, CarState
@@ -129,6 +129,8 @@ class Simulation:
                     f"(vehicles: {', '.join(scenario.vehicle_ids)})"
                 )
             scenario = scenario.with_controllers(controllers)
+        check_seconds(duration, "duration")
+        check_seconds(controller_timeout, "controller_timeout")
         self.scenario = scenario
         self.gui = gui
         self.duration = duration if duration is not None else scenario.spec.duration
@@ -347,8 +349,9 @@ class Simulation:
         meas = self.last_measurements = self.sensor.measure(self.t, truth)
         self.estimates = self.trackers.update(self.t, meas)
         t1 = clock()
-        for a in self.agents.values():
-            self._decide(a, self._observation(a))
+        with control.alarm_handler():  # the controllers' time budgets (once per tick)
+            for a in self.agents.values():
+                self._decide(a, self._observation(a))
         t1b = clock()
         if self.online is not None:
             me = self.agents[self.observer].state

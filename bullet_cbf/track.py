@@ -28,9 +28,11 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet as p
 
+from bullet_cbf import import_pybullet
 from bullet_cbf.geometry import Path, arc, hermite, join, line
+
+p = import_pybullet()
 
 CURB_HEIGHT = 0.25
 """Height of the island's curb above the road [m]."""

@@ -10,9 +10,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import pybullet as p
-
+from bullet_cbf import import_pybullet
 from bullet_cbf.paths import ASSETS_DIR
+
+p = import_pybullet()
 
 CAR_URDF = ASSETS_DIR / "car.urdf"
 

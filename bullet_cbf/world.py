@@ -21,10 +21,11 @@ import os
 import sys
 from dataclasses import dataclass
 
-import pybullet as p
-
+from bullet_cbf import import_pybullet
 from bullet_cbf.track import Track, TrackBodies
 from bullet_cbf.vehicle import Car, CarParams
+
+p = import_pybullet()
 
 NEAR_DISTANCE = 7.0
 """Centre distance under which two cars are checked for contact each substep [m]."""

@@ -25,6 +25,7 @@ import pytest
 
 from bullet_cbf import alpha_table, cli
 from bullet_cbf.batch import trial_seed
+from bullet_cbf.cbf import basis
 from bullet_cbf.store import read_rows
 
 TRIALS = 12
@@ -176,3 +177,63 @@ def test_trial_seed_and_draws_are_deterministic():
     speeds = a["speeds"][1::2]
     assert all(alpha_table.LAYOUT.pace_slow[0] <= s <= alpha_table.LAYOUT.pace_slow[1]
                for s in speeds)  # fmt: skip
+
+
+def test_an_undefined_statistic_is_a_dash_not_zero(tmp_path):
+    """With one trial (or one in the best 95 %) a std does not exist: "–", not 0.0000 and
+    a "−100 %" relative error."""
+    from bullet_cbf.experiments import write_table
+
+    keys = [*alpha_table.METHOD_KEYS.values(), *alpha_table.REFERENCE_KEYS]
+    rows = [{"index": 0, "status": "ok"} | {f"se.{k}": 0.04 for k in keys}]
+    report, _ = alpha_table.table_rows(rows)
+    for r in report:
+        assert r["mse_all_mean"] == pytest.approx(0.04)
+        assert r["mse_all_std"] is None and r["mse_best_std"] is None
+        assert r["rel_mse_all_std"] is None and r["rel_mse_best_std"] is None
+    paths = write_table(tmp_path, "t", "title", alpha_table._columns(), report)
+    ours = next(ln for ln in paths["md"].read_text().splitlines() if ln.startswith("| Ours w/CMS"))
+    cells = [c.strip() for c in ours.strip("|").split("|")]
+    # mean, paper, rel | std, paper, rel | best mean, paper, rel | best std, paper, rel
+    assert cells[4] == "–" and cells[6] == "–" and cells[10] == "–" and cells[12] == "–"
+    assert "0.0000" not in ours and "-100" not in ours
+
+
+def test_the_plane_figure_keeps_every_sample_inside_and_its_legend_outside(tmp_path, monkeypatch):
+    """Fig. 2a: no sample clipped by the axes' limits; the legend below the panels, not
+    on top of the data."""
+    import matplotlib.pyplot as plt
+
+    from bullet_cbf import alpha_figures
+
+    rng = np.random.default_rng(0)
+    n = 300
+    h = rng.uniform(0.0, 4.0, n)
+    h_dot = -(1.2 * h + 0.05 * h**3) + rng.normal(0, 1.5, n)
+    h_dot[:3] = [-12.0, 6.0, -9.0]  # outliers beyond any percentile-based range
+    res = alpha_table.TrialResult(
+        row={"target": "s5"},
+        recorder=None,
+        series={"s1": {"h": h, "h_dot": h_dot, "causal": rng.uniform(size=n) < 0.3}},
+        estimates={"ours_cms": np.array([1.1, 0.04])},
+        alpha_true=np.array([1.2, 0.05]),
+        perf={},
+    )
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)
+    alpha_figures.plot_plane(res, tmp_path / "plane.png")
+    (fig,) = figures
+    ax3d, ax2 = fig.axes
+    assert ax3d.get_legend() is None and ax2.get_legend() is None
+    assert len(fig.legends) == 1
+    legend_top = fig.legends[0].get_window_extent().transformed(fig.transFigure.inverted()).y1
+    for ax in (ax3d, ax2):
+        assert legend_top <= ax.get_position().y0 + 0.02  # below the panels
+    lo, hi = ax2.get_ylim()
+    assert lo < h_dot.min() and h_dot.max() < hi
+    zlo, zhi = ax3d.get_zlim()
+    assert zlo < h_dot.min() and h_dot.max() < zhi
+    x = -(basis(h, 2) @ res.estimates["ours_cms"])
+    assert ax2.get_xlim()[0] < x.min() and x.max() < ax2.get_xlim()[1]
+    monkeypatch.undo()
+    plt.close(fig)

@@ -7,6 +7,7 @@ is not one flat colour, and has more ink (non-white pixels) than an empty frame.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -143,3 +144,104 @@ def test_plot_of_an_empty_folder_exits_2_with_one_message(
     assert code == 2
     msgs = [line for line in err.splitlines() if line.startswith("bullet-cbf: error:")]
     assert len(msgs) == 1 and "nothing to plot" in msgs[0]
+
+
+# -- plotting never runs the folder's code ---------------------------------------------------
+EVIL = """
+from pathlib import Path
+
+Path({marker!r}).write_text("controller code ran")
+
+from bullet_cbf.control import Controller
+
+
+class Evil(Controller):
+    def act(self, obs):
+        return 0.0
+"""
+
+
+def _plant_evil_scenario(folder: Path, marker: Path) -> None:
+    """A scenario copy in ``folder`` whose ego runs evil.py (which writes ``marker`` when
+    imported), with a safety radius of 7 m."""
+    (folder / "evil.py").write_text(EVIL.format(marker=str(marker)))
+    text = (scenario.SCENARIOS_DIR / "ramp_merge.toml").read_text()
+    text = text.replace('controller = "impact_aware"', 'controller = "evil.py:Evil"')
+    text = text.replace("safety_radius = 6.0", "safety_radius = 7.0")
+    (folder / "scenario.toml").write_text(text)
+
+
+def test_plotting_a_folder_never_imports_its_controllers(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, run_folder: Path
+) -> None:
+    marker = tmp_path / "ran.txt"
+    # a run folder from before summary.json recorded the safety radius
+    old_run = tmp_path / "old_run"
+    shutil.copytree(run_folder, old_run, ignore=shutil.ignore_patterns("figures"))
+    summary = json.loads((old_run / "summary.json").read_text())
+    del summary["safety_radius"]
+    (old_run / "summary.json").write_text(json.dumps(summary))
+    _plant_evil_scenario(old_run, marker)
+    # a batch folder and a reproduce folder holding the same scenario
+    _fake_batch(tmp_path / "batch", "ramp_merge", "impact_aware", [3.1, 3.5, None])
+    _plant_evil_scenario(tmp_path / "batch", marker)
+    _fake_batch(tmp_path / "rep" / "ramp_merge" / "cbf_qp", "ramp_merge", "cbf_qp", [4.0, 4.2])
+    _plant_evil_scenario(tmp_path / "rep" / "ramp_merge" / "cbf_qp", marker)
+    for folder in (old_run, tmp_path / "batch", tmp_path / "rep"):
+        code, _, err = run_cli(capsys, "plot", folder)
+        assert code == 0, err
+    assert not marker.exists()
+    # the radius came from the copy, read as data
+    assert plots.safety_radius(old_run, summary, "ego") == (7.0, "scenario.toml")
+    new = json.loads((run_folder / "summary.json").read_text())
+    assert plots.safety_radius(run_folder, new, "ego") == (6.0, "summary.json")
+
+
+def test_plot_of_an_alpha_table_folder_draws_the_error_distributions(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    from bullet_cbf.alpha_trial import METHOD_KEYS, REFERENCE_KEYS
+
+    keys = [*METHOD_KEYS.values(), *REFERENCE_KEYS]
+    rng = np.random.default_rng(3)
+    trials = tmp_path / "trials"
+    trials.mkdir()
+    with open(trials / batch.RESULTS, "w") as fh:
+        for i in range(12):
+            row = {"index": i, "status": "ok"}
+            row |= {f"se.{k}": float(rng.lognormal(-2, 1)) for k in keys}
+            row["se.oracle"] = None if i % 3 else row["se.oracle"]
+            fh.write(batch.encode_row(row) + "\n")
+    (tmp_path / "alpha_table.json").write_text("{}")
+    code, out, err = run_cli(capsys, "plot", tmp_path)
+    assert code == 0, err
+    assert_figure(tmp_path / "figures" / "alpha_errors.png", min_ink=0.02)
+    assert "alpha_errors.pdf" in out
+
+
+def test_the_deviation_figure_is_not_scaled_by_stops_after_the_task() -> None:
+    """Each car's line ends at its completion (after it, cars only pull up at their route's
+    end); a car that never deviates is named once, not drawn hidden under the others."""
+    import matplotlib.pyplot as plt
+
+    t = np.round(np.arange(1, 121) * 0.05, 2)
+
+    def car(dev: np.ndarray) -> dict[str, np.ndarray]:
+        return {"t": t, "cmd_speed": 20.0 + dev, "nominal_speed": np.full(t.size, 20.0)}
+
+    ego = np.where((t > 1.0) & (t < 2.0), -3.0, 0.0)
+    ego[t > 4.0] = -20.0  # stopped at the end of its route, after completing at 3.5 s
+    s1 = np.where((t > 2.0) & (t < 2.5), -1.5, 0.0)
+    traj = {"ego": car(ego), "s1": car(s1), "s2": car(np.zeros(t.size))}
+    summary = {"completion_time": {"ego": 3.5, "s1": None, "s2": 5.0, "task": 3.5}}
+    fig, ax = plt.subplots()
+    colours = {"ego": "b", "s1": "r", "s2": "g"}
+    plots._deviation_lines(ax, traj, ["s1", "s2", "ego"], "ego", colours, summary)
+    labels = ax.get_legend_handles_labels()[1]
+    assert "s2: 0 throughout" in labels and "s2" not in labels
+    assert {"ego", "s1", "after the task", "task done (3.50 s)"} <= set(labels)
+    ax.autoscale_view()
+    assert ax.get_ylim()[0] > -5.0  # set by the ego's -3 m/s, not by its stop at -20
+    ego_line = next(ln for ln in ax.get_lines() if ln.get_label() == "ego")
+    assert ego_line.get_xdata().max() == pytest.approx(3.5)
+    plt.close(fig)

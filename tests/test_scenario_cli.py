@@ -160,7 +160,7 @@ BAD_FILES = {
         "lane_width = 4.0",
         "lane_width = 4.0\nradius = -5",
         "track.radius",
-        ["greater than 0"],
+        ["greater than or equal to 10"],
     ),
     "unknown_route": ('route = "main"', 'route = "mian"', "vehicles[1].route", ["'mian'"]),
     "unknown_controller": (
@@ -212,6 +212,55 @@ BAD_FILES = {
         "noise.bogus_std",
         ["unknown key"],
     ),
+    # strict types: no coercion from text, booleans or fractions
+    "speed_as_text": (
+        'speed = 20.0\ncontroller = "impact_aware"',
+        'speed = "20"\ncontroller = "impact_aware"',
+        "vehicles[0].speed",
+        ["valid number"],
+    ),
+    "duration_as_bool": ("duration = 12.0", "duration = true", "duration", ["valid number"]),
+    "task_as_number": ("task = true\n", "task = 1\n", "vehicles[0].task", ["valid boolean"]),
+    "fractional_seed": ("seed = 0\n", "seed = 1.5\n", "seed", ["valid integer"]),
+    "noise_as_text": ("motion_std = 1.0", 'motion_std = "1.0"', "noise.motion_std", ["number"]),
+    "param_as_text": (
+        "alpha = [3.0, 0.1]",
+        'alpha = [3.0, 0.1]\nparams = { active_tol = "1e-6" }',
+        "vehicles[1].params.active_tol",
+        ["valid number"],
+    ),
+    "sensor_rate_not_dividing": (
+        "motion_std = 1.0",
+        "motion_std = 1.0\nrate = 7.0",
+        "noise.rate",
+        ["must divide the control rate"],
+    ),
+    # α longer than the basis q (checked at load, not after the run)
+    "alpha_longer_than_q": (
+        "alpha = [3.0, 0.1]",
+        "alpha = [3.0, 0.1, 0.01]",
+        "vehicles[1].alpha",
+        ["3 terms", "cbf_qp", "q = 2"],
+    ),
+    "alpha_longer_than_the_learner": (
+        "alpha = [3.0, 0.1]",
+        "alpha = [3.0, 0.1, 0.01]\nparams = { q = 3 }",
+        "vehicles[1].alpha",
+        ["3 terms", "learner", "estimates 2"],
+    ),
+    "prior_alpha_longer_than_q": (
+        'controller = "impact_aware"',
+        'controller = "impact_aware"\nparams = { prior_alpha = [1.0, 0.05, 0.01] }',
+        "vehicles[0].params",
+        ["prior_alpha has 3 terms, more than q = 2"],
+    ),
+    "set_alpha_longer_than_q": (
+        'target = "s1"\n',
+        'target = "s1"\n\n[[events]]\ntrigger = { type = "time", at = 1.0 }\n'
+        'action = { type = "set_alpha", vehicle = "s1", alpha = [1.0, 0.1, 0.01] }\n',
+        "events[0].action.alpha",
+        ["3 terms", "s1's controller cbf_qp (vehicles[1]) has q = 2"],
+    ),
 }
 
 
@@ -235,6 +284,103 @@ def test_bad_scenario_file_exits_2_with_one_message(
     assert rc == 2
     assert one_error(err) == msg
     assert_nothing_written(out, {"bad.toml"})
+
+
+def test_a_file_that_is_not_utf8_exits_2_with_one_message(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_bytes(ramp_text().encode().replace(b'"ramp_merge"', b'"ramp\xff\xfemerge"', 1))
+    out = tmp_path / "out"
+    rc, _, err = run_cli(capsys, "run", path, "--out", out)
+    assert rc == 2
+    assert one_error(err) == "bad.toml: not UTF-8 text: byte 0xff at line 4 (TOML files are UTF-8)"
+    assert_nothing_written(out, {"bad.toml"})
+    import gymnasium as gym
+
+    with pytest.raises(ScenarioError, match=r"bad\.toml: not UTF-8"):
+        gym.make("bullet_cbf/Scenario-v0", scenario=str(path))
+
+
+RAISING_INIT = """
+from bullet_cbf.control import Controller
+
+
+class Broken(Controller):
+    def __init__(self, **params):
+        super().__init__(**params)
+        raise RuntimeError("no licence for this controller")
+
+    def act(self, obs):
+        return 0.0
+"""
+
+
+@pytest.mark.parametrize("relative", [False, True], ids=["absolute", "relative to the file"])
+def test_a_set_controller_whose_class_raises_in_init_exits_2_at_load(
+    relative: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    (tmp_path / "broken.py").write_text(RAISING_INIT)
+    spec = "broken.py:Broken" if relative else f"{tmp_path / 'broken.py'}:Broken"
+    event = (
+        '\n[[events]]\ntrigger = { type = "time", at = 1.0 }\n'
+        f'action = {{ type = "set_controller", vehicle = "s1", controller = "{spec}" }}\n'
+    )
+    path = write_ramp(tmp_path, ramp_text() + event, "bad.toml")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # a relative path is the scenario file's, not the cwd's
+    out = tmp_path / "out"
+    rc, _, err = run_cli(capsys, "run", path, "--out", out)
+    assert rc == 2
+    msg = one_error(err)
+    assert msg.startswith("bad.toml: events[0].action.controller: ")
+    assert "RuntimeError: no licence for this controller" in msg
+    assert not out.exists()
+
+
+def test_relative_controller_paths_resolve_against_the_scenario_files_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    study = tmp_path / "study"
+    (study / "ctrl").mkdir(parents=True)
+    (study / "ctrl" / "slow.py").write_text(CONTROLLER_FILE)
+    text = edit(ramp_text(), 'controller = "impact_aware"', 'controller = "ctrl/slow.py:Slow"')
+    path = write_ramp(study, text, "study.toml")
+    elsewhere = tmp_path / "elsewhere"
+    (elsewhere / "ctrl").mkdir(parents=True)
+    (elsewhere / "ctrl" / "slow.py").write_text(CONTROLLER_FILE.replace("3.0", "7.0"))
+    monkeypatch.chdir(elsewhere)
+    rc, _, err = run_cli(capsys, "run", path, "--duration", 0.5, "--out", tmp_path / "run")
+    assert rc == 0, err
+    assert {r["cmd_speed"] for r in rows_of(read_csv(tmp_path / "run"), "ego")} == {"3"}
+    # a batch's workers resolve it the same way
+    rc, _, err = run_cli(
+        capsys, "batch", path, "--trials", 1, "--workers", 1, "--duration", 0.5,
+        "--no-progress", "--out", tmp_path / "batch",
+    )  # fmt: skip
+    assert rc == 0, err
+    rows = [json.loads(x) for x in (tmp_path / "batch" / "results.jsonl").read_text().splitlines()]
+    assert rows[0]["status"] == "ok", rows[0].get("error")
+    # while --controller on the command line is relative to the current folder
+    rc, _, err = run_cli(
+        capsys, "run", path, "--duration", 0.5, "--controller", "ego=ctrl/slow.py:Slow",
+        "--out", tmp_path / "run2",
+    )  # fmt: skip
+    assert rc == 0, err
+    assert {r["cmd_speed"] for r in rows_of(read_csv(tmp_path / "run2"), "ego")} == {"7"}
+
+
+def test_a_folder_named_like_a_shipped_scenario_does_not_hide_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ramp_merge").mkdir()  # e.g. a results folder
+    assert scenario.find("ramp_merge") == SCENARIOS_DIR / "ramp_merge.toml"
+    assert scenario.load("ramp_merge").source == "ramp_merge.toml"
+    (tmp_path / "roundabout").write_text(ramp_text())  # a file of that name wins
+    assert scenario.find("roundabout") == Path("roundabout")
+    assert scenario.load("roundabout").spec.name == "ramp_merge"
 
 
 def test_invalid_toml_exits_2_with_one_message(
@@ -664,7 +810,7 @@ def test_failing_controller_brakes_and_is_recorded(
     cls: str, error: str, ramp_file: Path, ctrl_file: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = ramp_file.parent / "out"
-    rc, _, err = run_cli(
+    rc, stdout, err = run_cli(
         capsys,
         "run",
         ramp_file,
@@ -677,6 +823,7 @@ def test_failing_controller_brakes_and_is_recorded(
     )
     assert rc == 0, err
     n = round(1 * CONTROL_RATE)
+    assert f"0 collisions, {n} controller errors" in stdout.splitlines()[0]  # both said
     rows = read_csv(out)
     ego = rows_of(rows, "ego")
     assert len(ego) == n and len(rows) == 2 * n  # the run completed

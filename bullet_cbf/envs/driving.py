@@ -343,8 +343,9 @@ class ScenarioEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         world = self.sim.world
         if self.render_mode == "rgb_array":
             return render.top_down(world, (st.x, st.y), self.render_half_width, self.render_size)
-        import pybullet as p
+        from bullet_cbf import import_pybullet
 
+        p = import_pybullet()
         p.resetDebugVisualizerCamera(
             cameraDistance=2.0 * self.render_half_width,
             cameraYaw=math.degrees(st.yaw) - 90.0,

@@ -1,0 +1,208 @@
+"""Fuzzing the scenario loader: every input is a valid Scenario or a ScenarioError.
+
+Three kinds of input (hypothesis, a bounded number of examples each, in the default
+suite): random bytes as a scenario *file*; the shipped ramp text with random edits
+(cut, inserted, replaced characters); and the ramp scenario as a dict with random
+changes over its schema — any value replaced by a random one (wrong types, NaN/inf,
+huge numbers, nested tables), keys deleted, unknown keys added.  Whatever comes in,
+the loader either returns a Scenario or raises a ScenarioError with a one-line
+message naming the source; any other exception (or a RuntimeWarning, which pytest
+turns into an error for bullet_cbf modules) fails the test.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bullet_cbf import scenario
+from bullet_cbf.paths import SCENARIOS_DIR
+from bullet_cbf.scenario import Scenario, ScenarioError
+
+EXAMPLES = 50
+"""Examples per strategy (each load takes ~20 ms: the suite stays quick)."""
+
+FUZZ = settings(
+    max_examples=EXAMPLES,
+    deadline=None,
+    derandomize=True,  # the same examples on every run: a failure is reproducible
+    database=None,  # and nothing written into the checkout (.hypothesis/)
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+
+EVENTS = """
+[[events]]
+name = "brake"
+trigger = { type = "near_merge", vehicle = "ego", distance = 30.0 }
+action = { type = "brake", vehicle = "s1", deceleration = 8.0, duration = 1.5 }
+
+[[events]]
+trigger = { type = "time", at = 1.0 }
+action = { type = "set_alpha", vehicle = "s1", alpha = [2.0, 0.1] }
+
+[[events]]
+trigger = { type = "barrier", vehicles = ["ego", "s1"], below = 1.0 }
+action = { type = "set_controller", vehicle = "s1", controller = "nominal" }
+"""
+
+BASE_TEXT = (SCENARIOS_DIR / "ramp_merge.toml").read_text().replace(
+    "start = { distance_to_merge = [38.0, 46.0] }\nspeed = 20.0\nalpha",
+    "start = { distance_to_merge = [52.0, 60.0] }\nspeed = 20.0\nalpha",
+) + EVENTS
+"""The shipped ramp with s1 moved back (as in test_scenario_cli) and three events."""
+BASE = tomllib.loads(BASE_TEXT)
+ROUNDABOUT = tomllib.loads((SCENARIOS_DIR / "roundabout.toml").read_text())
+
+CONTROLLERS = ["nominal", "cbf_qp", "impact_aware", "idm", "nope", "missing.py:X", "a:b", ""]
+"""What a fuzzed ``controller`` field becomes: never arbitrary text, which would import
+whatever module it names."""
+
+NUMBERS = st.sampled_from([0, -1, 1, 0.5, 1e308, -1e308, 2**64, math.nan, math.inf, -math.inf])
+SCALARS = (
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | NUMBERS
+    | st.text(max_size=8)
+)
+VALUES = st.recursive(
+    SCALARS,
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=8,
+)
+
+
+def _paths(node: Any, at: tuple = ()) -> list[tuple]:
+    """Every path (keys and indices) into a nested dict/list, the root included."""
+    out = [at]
+    if isinstance(node, dict):
+        for k, v in node.items():
+            out += _paths(v, (*at, k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            out += _paths(v, (*at, i))
+    return out
+
+
+def _mutate(data: dict, draw: Any) -> dict:
+    data = copy.deepcopy(data)
+    for _ in range(draw(st.integers(1, 3))):
+        paths = [p for p in _paths(data) if p]
+        if not paths:
+            break
+        path = draw(st.sampled_from(paths))
+        parent = data
+        for key in path[:-1]:
+            parent = parent[key]
+        key = path[-1]
+        op = draw(st.sampled_from(["replace", "replace", "delete", "extra"]))
+        if key == "controller" and op == "replace":
+            parent[key] = draw(st.sampled_from(CONTROLLERS))
+        elif op == "replace":
+            parent[key] = draw(VALUES)
+        elif op == "delete":
+            del parent[key]
+        elif isinstance(parent, dict):
+            parent[draw(st.text(min_size=1, max_size=6))] = draw(VALUES)
+        else:
+            parent.append(draw(VALUES))
+    return data
+
+
+FLOATS = st.floats(allow_nan=True, allow_infinity=True) | NUMBERS | st.floats(-100, 100)
+NAMES = st.sampled_from(["ego", "s1", "s2", "main", "ramp", "ramp_reverse", "x", ""])
+
+
+def _same_type(value: Any, draw: Any) -> Any:
+    """A random value of the same shape: a number for a number, a name for a string,
+    a list of numbers of another length for a list of numbers."""
+    if isinstance(value, bool):
+        return draw(st.booleans())
+    if isinstance(value, int | float):
+        return draw(FLOATS | st.integers(-(2**70), 2**70))
+    if isinstance(value, str):
+        return draw(NAMES)
+    if isinstance(value, list) and all(isinstance(v, int | float) for v in value):
+        return draw(st.lists(FLOATS, max_size=5))
+    return value
+
+
+def _nudge(data: dict, draw: Any) -> dict:
+    """1–4 leaves of ``data`` replaced by values of their own type (these pass the type
+    checks and reach the semantic ones: routes, starts, overlaps, events, α vs q)."""
+    data = copy.deepcopy(data)
+    for _ in range(draw(st.integers(1, 4))):
+        leaves = [p for p in _paths(data) if p and not isinstance(_at(data, p), dict)]
+        path = draw(st.sampled_from(leaves))
+        parent = _at(data, path[:-1])
+        if path[-1] == "controller":
+            parent[path[-1]] = draw(st.sampled_from(CONTROLLERS))
+        else:
+            parent[path[-1]] = _same_type(parent[path[-1]], draw)
+    return data
+
+
+def _at(data: Any, path: tuple) -> Any:
+    for key in path:
+        data = data[key]
+    return data
+
+
+def _outcome(load: Any, source: str) -> Scenario | ScenarioError:
+    try:
+        return load()
+    except ScenarioError as exc:
+        msg = str(exc)
+        assert "\n" not in msg, msg
+        assert msg.startswith(f"{source}: ") or msg.startswith("--"), msg
+        return exc
+
+
+def test_the_base_of_the_fuzzing_is_valid() -> None:
+    sc = scenario.from_dict(BASE, "fuzz")
+    assert sc.vehicle_ids == ["ego", "s1"] and len(sc.spec.events) == 3
+
+
+@FUZZ
+@given(st.data())
+def test_random_changes_to_the_schema_load_or_fail_cleanly(data: st.DataObject) -> None:
+    mutated = _mutate(BASE, data.draw)
+    _outcome(lambda: scenario.from_dict(mutated, "fuzz"), "fuzz")
+
+
+@FUZZ
+@given(st.data())
+def test_values_of_the_right_type_load_or_fail_cleanly(data: st.DataObject) -> None:
+    nudged = _nudge(data.draw(st.sampled_from([BASE, BASE, ROUNDABOUT])), data.draw)
+    _outcome(lambda: scenario.from_dict(nudged, "fuzz"), "fuzz")
+
+
+@FUZZ
+@given(st.data())
+def test_random_edits_of_the_text_load_or_fail_cleanly(data: st.DataObject) -> None:
+    text = BASE_TEXT
+    for _ in range(data.draw(st.integers(1, 4))):
+        i = data.draw(st.integers(0, len(text)))
+        j = data.draw(st.integers(i, min(len(text), i + 12)))
+        text = text[:i] + data.draw(st.text(max_size=6)) + text[j:]
+    _outcome(lambda: scenario.loads(text, "fuzz.toml"), "fuzz.toml")
+
+
+@FUZZ
+@given(raw=st.binary(max_size=300) | st.binary(max_size=40).map(lambda b: BASE_TEXT.encode() + b))
+def test_random_bytes_in_a_file_load_or_fail_cleanly(
+    raw: bytes, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    path = Path(tmp_path_factory.mktemp("fuzz")) / "fuzz.toml"
+    path.write_bytes(raw)
+    _outcome(lambda: scenario.load(path), "fuzz.toml")
