@@ -194,11 +194,16 @@ def _timer_usable() -> bool:
 
 
 @contextlib.contextmanager
-def alarm_handler() -> Iterator[None]:
-    """The SIGALRM handler of :func:`time_budget`, installed for a block of calls (one
-    control tick: one install instead of one per car, ~30 µs each) and the previous
-    handler restored after it."""
-    if not _timer_usable() or signal.getsignal(signal.SIGALRM) is _on_alarm:
+def alarm_handler(seconds: float | None) -> Iterator[None]:
+    """The SIGALRM handler of :func:`time_budget`, installed for a block of calls with
+    that budget (one control tick: one install instead of one per car, ~30 µs each) and
+    the previous handler restored after it; nothing when there is no budget."""
+    if (
+        seconds is None
+        or not math.isfinite(seconds)
+        or not _timer_usable()
+        or signal.getsignal(signal.SIGALRM) is _on_alarm
+    ):
         yield
         return
     previous = signal.signal(signal.SIGALRM, _on_alarm)
@@ -228,7 +233,7 @@ def time_budget(seconds: float | None) -> Iterator[None]:
     ):
         yield
         return
-    with alarm_handler():
+    with alarm_handler(seconds):
         start = time.perf_counter()
         _BUDGET.append(seconds)
         try:

@@ -349,7 +349,7 @@ class Simulation:
         meas = self.last_measurements = self.sensor.measure(self.t, truth)
         self.estimates = self.trackers.update(self.t, meas)
         t1 = clock()
-        with control.alarm_handler():  # the controllers' time budgets (once per tick)
+        with control.alarm_handler(self.controller_timeout):  # budgets: once per tick
             for a in self.agents.values():
                 self._decide(a, self._observation(a))
         t1b = clock()

@@ -8,6 +8,7 @@ rate over dt, so (h_t, ḣ_t) is exactly aligned with the control of tick t.
 from __future__ import annotations
 
 import dataclasses
+import math
 import pickle
 
 import numpy as np
@@ -293,3 +294,13 @@ def test_methods_share_one_signature_and_pickle():
         fit_algorithm2(h, h_dot, active.astype(int))
     with pytest.raises(ValueError, match="equal length"):
         fit_nbf(h, h_dot[:-1])
+
+
+def test_alpha_mse_pads_a_shorter_alpha_with_zero_terms():
+    """α = [γ] is [γ, 0]: an estimate of two terms against a one-term truth is compared
+    term by term, never broadcast."""
+    from bullet_cbf.online import alpha_mse
+
+    assert alpha_mse([1.0, 0.1], np.array([1.0])) == pytest.approx(0.005)
+    assert alpha_mse([2.0], np.array([1.0, 0.2])) == pytest.approx((1.0 + 0.04) / 2)
+    assert math.isnan(alpha_mse(None, np.array([1.0])))
