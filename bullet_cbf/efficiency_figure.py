@@ -100,7 +100,7 @@ def _read(path: Path) -> list[dict[str, Any]]:
 def draw(path: Path, folder: Path, title: str = "") -> list[Path]:
     """Fig. 3 from a ``representative_seed.csv``: speeds, the others' command deviation,
     and the distance to the ego with R_safe (both egos, on the same seed)."""
-    from bullet_cbf.plots import METHOD_COLOURS, STYLE, _save, plt
+    from bullet_cbf.plots import METHOD_COLOURS, STYLE, plt, save_figure
 
     data = _read(path)
     methods = list(dict.fromkeys(r["method"] for r in data))
@@ -140,4 +140,4 @@ def draw(path: Path, folder: Path, title: str = "") -> list[Path]:
         for ax in axes:
             ax.legend(loc="best", framealpha=0.9, fontsize=7)
         fig.tight_layout()
-        return _save(fig, folder, "representative_seed")
+        return save_figure(fig, folder, "representative_seed")

@@ -225,6 +225,15 @@ ACTIONS: dict[str, type[_Model]] = {
 }
 
 
+def _tuples(value: Any) -> Any:
+    """``value`` with every list, at any depth, turned into a tuple."""
+    if isinstance(value, dict):
+        return {k: _tuples(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return tuple(_tuples(v) for v in value)
+    return value
+
+
 def _tagged(kind: str, models: dict[str, type[_Model]]) -> WrapValidator:
     """Dispatch on ``type`` with a clear unknown-type error and field errors located at
     ``…action.deceleration`` (pydantic would put the tag in the path: ``action.brake.…``)."""
@@ -236,8 +245,11 @@ def _tagged(kind: str, models: dict[str, type[_Model]]) -> WrapValidator:
             tag = value.get("type")
             if tag is None:
                 raise ValueError(f"missing 'type' (one of: {', '.join(models)})")
-            if tag not in models:
+            if not isinstance(tag, str) or tag not in models:
                 raise ValueError(f"unknown {kind} type '{tag}' (known: {', '.join(models)})")
+            # the handler validates this Python value (strictly, when the scenario is): an
+            # array of the file must still fill a tuple field
+            value = _tuples(value)
         try:
             return handler(value)
         except ValidationError as exc:
@@ -282,11 +294,13 @@ class EventSpec(_Model):
 # -- load-time checks ------------------------------------------------------------------------
 def check_events(sc: Scenario) -> None:
     """Cross-field checks of ``sc.spec.events``; raises ScenarioError naming the field."""
-    from bullet_cbf.scenario import ScenarioError, check_controller
+    from bullet_cbf.scenario import ScenarioError, basis_terms, check_controller
 
     src, spec = sc.source, sc.spec
     ids = set(sc.vehicle_ids)
     names: dict[str, int] = {}
+    # every controller (and its q) a car may have during the trial: for the α checks
+    bases: dict[str, list[tuple[str, str, int | None]]] = {}
 
     for i, ev in enumerate(spec.events):
         where = f"{src}: events[{i}]"
@@ -335,7 +349,17 @@ def check_events(sc: Scenario) -> None:
         if hasattr(ac, "vehicle"):
             need(ac.vehicle, "action.vehicle")
         if isinstance(ac, SetController):
-            check_controller(ac.controller, ac.params, f"{where}.action")
+            params = check_controller(
+                ac.controller, ac.params, f"{where}.action", sc.controller_base(), build=True
+            )
+            q = basis_terms(params)
+            alpha = sc.resolve(sc.vehicle(ac.vehicle), "alpha")
+            if q is not None and len(alpha) > q:
+                raise ScenarioError(
+                    f"{where}.action.controller: {ac.controller} has q = {q}, but "
+                    f"{ac.vehicle}'s α has {len(alpha)} terms"
+                )
+            bases.setdefault(ac.vehicle, []).append((f"events[{i}]", ac.controller, q))
         elif isinstance(ac, NoiseBurst):
             if not ac.changes():
                 raise ScenarioError(f"{where}.action: a noise action changes nothing")
@@ -343,3 +367,24 @@ def check_events(sc: Scenario) -> None:
                 NoiseParams.model_validate({**spec.noise, **ac.changes()})
             except ValidationError as exc:  # pragma: no cover - fields are bounded above
                 raise ScenarioError(f"{where}.action: {exc.errors()[0]['msg']}") from None
+    _check_alpha_events(sc, bases)
+
+
+def _check_alpha_events(sc: Scenario, bases: dict[str, list[tuple[str, str, int | None]]]) -> None:
+    """A ``set_alpha`` must fit the basis (q) of every controller its car may have."""
+    from bullet_cbf.scenario import ScenarioError, basis_terms, check_controller
+
+    for i, ev in enumerate(sc.spec.events):
+        ac = ev.action
+        if not isinstance(ac, SetAlpha):
+            continue
+        v = sc.vehicle(ac.vehicle)
+        spec = sc.resolve(v, "controller")
+        first = basis_terms(check_controller(spec, v.params, "", sc.controller_base(v.id)))
+        k = sc.vehicle_ids.index(v.id)
+        for where, name, q in [(f"vehicles[{k}]", spec, first), *bases.get(v.id, [])]:
+            if q is not None and len(ac.alpha) > q:
+                raise ScenarioError(
+                    f"{sc.source}: events[{i}].action.alpha: {len(ac.alpha)} terms, but "
+                    f"{v.id}'s controller {name} ({where}) has q = {q}"
+                )

@@ -6,8 +6,10 @@ One control tick (``step``):
 2. sense and estimate: each car observes the others through noise and its own
    trackers (:mod:`bullet_cbf.sensing`, :mod:`bullet_cbf.estimation`) — controllers
    see only these estimates;
-3. each controller decides a desired speed; one that raises or returns NaN/inf is
-   logged and its car brakes; infeasible safety QPs brake too (flagged);
+3. each controller decides a desired speed within its wall-time budget; one that
+   raises, returns NaN/inf or overruns is logged and its car brakes (and
+   :data:`OVERRUN_STRIKES` overruns in a row end the trial); infeasible safety QPs
+   brake too (flagged);
 4. motion noise N(0, σ_m) perturbs each driver's command (the paper's uncertainty);
 5. the low level turns speeds into steering and wheel-motor commands;
 6. physics substeps; contacts become collisions; off-road and completion checks;
@@ -35,7 +37,7 @@ from bullet_cbf.lowlevel import LowLevel, LowLevelParams
 from bullet_cbf.metrics import TrialMetrics
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
 from bullet_cbf.online import OnlineLearning, alpha_mse
-from bullet_cbf.scenario import Scenario, ScenarioError, VehicleSpec
+from bullet_cbf.scenario import Scenario, ScenarioError, VehicleSpec, check_seconds
 from bullet_cbf.sensing import NoiseParams, Sensor
 from bullet_cbf.track import ROUTE_END_MARGIN, Route
 from bullet_cbf.vehicle import Car, CarState
@@ -43,6 +45,10 @@ from bullet_cbf.world import NEAR_DISTANCE, World
 
 ONSETS_KEPT = 200
 """Infeasibility onsets listed in ``summary()`` (all are counted) [-]."""
+
+OVERRUN_STRIKES = 3
+"""Consecutive overruns of a controller's time budget that end the trial [-]: one is a
+hiccup (the car brakes for a tick), three in a row a controller that hangs."""
 
 
 @dataclass
@@ -70,6 +76,8 @@ class Agent:
     """This tick's command is one the car cannot follow (:func:`bullet_cbf.cbf.unreachable`)."""
     emergency_brakes: int = 0
     errors: int = 0
+    overruns: int = 0
+    """Consecutive ticks at which the controller overran its time budget."""
     completed: float | None = None
     off_road: bool = False
     info: dict[str, Any] = field(default_factory=dict)
@@ -117,6 +125,7 @@ class Simulation:
         gui: bool = False,
         duration: float | None = None,
         lowlevel: LowLevelParams | None = None,
+        controller_timeout: float | None = None,
     ) -> None:
         if controllers:
             unknown = sorted(set(controllers) - set(scenario.vehicle_ids))
@@ -126,9 +135,17 @@ class Simulation:
                     f"(vehicles: {', '.join(scenario.vehicle_ids)})"
                 )
             scenario = scenario.with_controllers(controllers)
+        check_seconds(duration, "duration")
+        check_seconds(controller_timeout, "controller_timeout")
         self.scenario = scenario
         self.gui = gui
         self.duration = duration if duration is not None else scenario.spec.duration
+        self.controller_timeout = (
+            scenario.spec.defaults.controller_timeout
+            if controller_timeout is None
+            else controller_timeout
+        )
+        """Wall-time budget of one controller call [s] (see :func:`control.time_budget`)."""
         self.lowlevel_params = lowlevel or LowLevelParams()
         self.noise = NoiseParams.model_validate(scenario.spec.noise)
         self.hooks: list[Hook] = []
@@ -158,7 +175,7 @@ class Simulation:
             car = self.world.add_car(v.id)
             car.spawn(q.x, q.y, q.z, q.heading, q.grade, v.speed)
             self.world.register(v.id)
-            ctrl = control.create(sc.resolve(v, "controller"), v.params)
+            ctrl = control.create(sc.resolve(v, "controller"), v.params, sc.controller_base(v.id))
             ctrl.reset(v.id, self.seed)
             agent = Agent(
                 spec=v,
@@ -301,7 +318,9 @@ class Simulation:
         """Run the controller; failures and infeasibility become an emergency brake."""
         a.info = {}
         try:
-            out = a.controller.act(obs)
+            with control.time_budget(self.controller_timeout):
+                out = a.controller.act(obs)
+            a.overruns = 0
             brake = None
             if isinstance(out, control.Decision):
                 speed, infeasible, a.info = float(out.speed), out.infeasible, dict(out.info)
@@ -310,8 +329,15 @@ class Simulation:
                 speed, infeasible = float(out), False
             if not math.isfinite(speed):
                 raise ValueError(f"returned a non-finite speed ({speed})")
-        except Exception as exc:
+        except (Exception, control.ControllerTimeout) as exc:
             a.errors += 1
+            if isinstance(exc, control.ControllerTimeout):
+                a.overruns += 1
+                if a.overruns >= OVERRUN_STRIKES:
+                    self.stop(
+                        f"{a.id}'s controller overran its {self.controller_timeout:g} s "
+                        f"time budget {a.overruns} ticks in a row"
+                    )
             if len(self.controller_errors) < 100:
                 self.controller_errors.append(
                     {
@@ -348,8 +374,9 @@ class Simulation:
         meas = self.last_measurements = self.sensor.measure(self.t, truth)
         self.estimates = self.trackers.update(self.t, meas)
         t1 = clock()
-        for a in self.agents.values():
-            self._decide(a, self._observation(a))
+        with control.alarm_handler(self.controller_timeout):  # budgets: once per tick
+            for a in self.agents.values():
+                self._decide(a, self._observation(a))
         t1b = clock()
         if self.online is not None:
             me = self.agents[self.observer].state
@@ -516,6 +543,7 @@ class Simulation:
             "controllers": {
                 a.id: self.scenario.resolve(a.spec, "controller") for a in self.agents.values()
             },
+            "safety_radius": {a.id: a.radius for a in self.agents.values()},
             "collisions": self.collisions,
             "min_distance": None if math.isinf(self.min_distance) else self.min_distance,
             "min_distance_pair": self.min_distance_pair,

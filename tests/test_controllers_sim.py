@@ -186,7 +186,13 @@ def known_failure(reason: str) -> pytest.MarkDecorator:
 
 
 # -- claim 1: noise-free safety of the acceleration-level form on every shipped scenario -----
-SHIPPED = ("ramp_merge", "ramp_merge_cautious", "ramp_merge_paper", "roundabout", "roundabout_entry")
+SHIPPED = (
+    "ramp_merge",
+    "ramp_merge_cautious",
+    "ramp_merge_paper",
+    "roundabout",
+    "roundabout_entry",
+)
 """Every shipped scenario (each is run with its own controllers and with a cbf_qp ego)."""
 
 

@@ -112,7 +112,7 @@ def test_cbf_qp_merge_respects_the_barrier():
 
 def hocbf_margin(obs: Observation, s: float, k: str) -> float:
     """ψ̇_ik(s) + βψ_ik + γψ_ik³ [1/s²] of neighbour k (the row's identity is in test_cbf)."""
-    ids, a, c = observation_rows(obs, obs.alpha, ids=[k], responsible=False, barrier="hocbf")
+    _, a, c = observation_rows(obs, obs.alpha, ids=[k], responsible=False, barrier="hocbf")
     return float(a[0] * s - c[0])
 
 
