@@ -309,6 +309,10 @@ def _notes(counts: dict[str, Any], layout: TableLayout, duration: float | None) 
     ]
 
 
+ALPHA_FORMS = ("hocbf", "paper")
+"""Barrier forms of the drivers, one table each (every car of a trial in the same form)."""
+
+
 def reproduce_alpha_table(
     out: Path,
     trials: int = 200,
@@ -320,16 +324,47 @@ def reproduce_alpha_table(
     retry_failed: bool = False,
     progress: bool = True,
     figures: bool = True,
+    forms: tuple[str, ...] = ALPHA_FORMS,
 ) -> dict[str, Path]:
-    """Run (or resume) the trials into ``out/trials`` and write ``out/alpha_table.*``."""
+    """One table per barrier form: trials in ``out/<form>/trials``, the table in
+    ``out/<form>/alpha_table.*``, and both tables in ``out/alpha_table.md``."""
+    from bullet_cbf.output import write_atomic
+
+    out = Path(out)
+    paths: dict[str, Path] = {}
+    parts = []
+    for form in forms:
+        mine = _reproduce_form(
+            out / form, form, trials, seed, workers, backend, ray_address, duration,
+            retry_failed, progress, figures,
+        )  # fmt: skip
+        parts.append(mine["md"].read_text())
+        paths |= {f"{form}_{k}": v for k, v in mine.items()}
+    write_atomic(out / "alpha_table.md", "\n".join(parts))
+    return {"md": out / "alpha_table.md"} | paths
+
+
+def _reproduce_form(
+    out: Path,
+    form: str,
+    trials: int,
+    seed: int,
+    workers: int | None,
+    backend: str,
+    ray_address: str | None,
+    duration: float | None,
+    retry_failed: bool,
+    progress: bool,
+    figures: bool,
+) -> dict[str, Path]:
+    """Run (or resume) one form's trials into ``out/trials`` and write ``out/alpha_table.*``."""
     from bullet_cbf import scenario
     from bullet_cbf.batch import BatchError, git_commit, run_batch
     from bullet_cbf.experiments import write_table
     from bullet_cbf.output import versions
 
-    out = Path(out)
     try:
-        base = table_scenario()
+        base = scenario.with_barrier(table_scenario(), form)
     except scenario.ScenarioError as exc:
         raise BatchError(str(exc)) from None
     with _alpha_trials():
@@ -349,6 +384,7 @@ def reproduce_alpha_table(
     report, counts = table_rows(rows)
     meta = {
         "experiment": "alpha-table",
+        "barrier": form,
         "trials": trials,
         "seed": seed,
         "duration": duration,
@@ -359,7 +395,11 @@ def reproduce_alpha_table(
         "versions": versions(),
         "git": git_commit(),
     }
-    title = f"α estimation accuracy (paper Table I): {trials} roundabout trials, seed {seed}"
+    drivers = {"hocbf": "acceleration-level", "paper": "the paper's speed-level"}.get(form, form)
+    title = (
+        f"α estimation accuracy (paper Table I), {drivers} drivers (barrier {form}): "
+        f"{trials} roundabout trials, seed {seed}"
+    )
     paths = write_table(
         out, "alpha_table", title, _columns(), report, _notes(counts, LAYOUT, duration), meta
     )

@@ -1,7 +1,9 @@
 """Timing of the safety QPs: CbfQp and ImpactAware per tick vs the same problem in Ipopt.
 
 ``bench(n)`` draws n random but realistic observations (an ego and 7 neighbours
-in sensing range, road speeds), runs both controllers on each, and re-solves the
+in sensing range, road speeds), runs both controllers in both barrier forms on
+each (``cbf_qp``, ``impact_aware``: acceleration level, the default;
+``cbf_qp_paper``, ``impact_aware_paper``: the paper's form), and re-solves the
 very QPs they built
 
 * with an Ipopt NLP (``casadi.nlpsol``, built once) — the general-purpose
@@ -36,19 +38,25 @@ RADIUS = 5.0
 """R_safe [m]."""
 
 
-def random_observation(rng: np.random.Generator, n_others: int = NEIGHBOURS) -> Observation:
-    """An ego at the origin and ``n_others`` cars 8–50 m away at 0–20 m/s."""
+def random_observation(
+    rng: np.random.Generator, n_others: int = NEIGHBOURS, barrier: str = "hocbf"
+) -> Observation:
+    """An ego at the origin and ``n_others`` cars 8–50 m away at 0–20 m/s, turning
+    gently (route curvature and the others' accelerations)."""
     heading = rng.uniform(-np.pi, np.pi)
     t = np.array([np.cos(heading), np.sin(heading)])
     speed = rng.uniform(5.0, 20.0)
-    me = SelfState(np.zeros(2), speed * t, speed, heading, 0.0, 300.0, t, 40.0, 25.0)
+    curvature = rng.uniform(-0.03, 0.03)
+    me = SelfState(np.zeros(2), speed * t, speed, heading, 0.0, 300.0, t, 40.0, 25.0, curvature)
     others, learned = {}, {}
     for k in range(n_others):
         bearing, dist = rng.uniform(-np.pi, np.pi), rng.uniform(8.0, 50.0)
         yaw, v = rng.uniform(-np.pi, np.pi), rng.uniform(0.0, 20.0)
         p = dist * np.array([np.cos(bearing), np.sin(bearing)])
         name = f"car{k}"
-        others[name] = Estimate(name, p, v * np.array([np.cos(yaw), np.sin(yaw)]), np.eye(4))
+        vel = v * np.array([np.cos(yaw), np.sin(yaw)])
+        acc = rng.uniform(-0.03, 0.03) * v * np.array([-vel[1], vel[0]])  # a turn
+        others[name] = Estimate(name, p, vel, np.eye(4), acc)
         if k % 2:  # half of the targets have a learned α
             learned[name] = LearnedAlpha(rng.uniform([0.5, 0.0], [3.0, 0.1]), samples=5)
     return Observation(
@@ -61,6 +69,7 @@ def random_observation(rng: np.random.Generator, n_others: int = NEIGHBOURS) -> 
         alpha=rng.uniform([0.5, 0.0], [3.0, 0.1]),
         safety_radius=RADIUS,
         speed_range=(0.0, 25.0),
+        barrier=barrier,
         learned=learned,
     )
 
@@ -132,14 +141,21 @@ def bench(n: int = 2000, seed: int = 0) -> dict:
     controllers = {
         "cbf_qp": control.create("cbf_qp"),
         "impact_aware": control.create("impact_aware"),
+        "cbf_qp_paper": control.create("cbf_qp"),
+        "impact_aware_paper": control.create("impact_aware"),
     }
     ipopt = IpoptSpeedQp(NEIGHBOURS)
     out: dict[str, Any] = {"n": n, "neighbours": NEIGHBOURS, "solver": DEFAULT_SOLVER}
     problems: dict[str, list[tuple]] = {k: [] for k in controllers}
     record = {k: {"qp": [], "act": [], "feasible": 0, "active": 0, "flag": 0} for k in controllers}
     for _ in range(n):
-        obs = random_observation(rng)
+        state = rng.bit_generator.state
+        by_form = {}
+        for form in ("hocbf", "paper"):  # the same situation in both forms
+            rng.bit_generator.state = state
+            by_form[form] = random_observation(rng, barrier=form)
         for name, ctrl in controllers.items():
+            obs = by_form["paper" if name.endswith("_paper") else "hocbf"]
             ctrl.reset("ego", seed)  # each instance is a fresh tick, not a trajectory
             t0 = time.perf_counter()
             d = ctrl.act(obs)
@@ -161,8 +177,9 @@ def bench(n: int = 2000, seed: int = 0) -> dict:
             "feasible_fraction": rec["feasible"] / n,
             "active_fraction": rec["active"] / n,
         }
-    out["impact_aware"]["predicted_infeasible_fraction"] = record["impact_aware"]["flag"] / n
-    everything = problems["cbf_qp"] + problems["impact_aware"]
+    for name in ("impact_aware", "impact_aware_paper"):
+        out[name]["predicted_infeasible_fraction"] = record[name]["flag"] / n
+    everything = [p for name in controllers for p in problems[name]]
     with contextlib.redirect_stdout(io.StringIO()):  # qpOASES reports failures on stdout
         alternatives = {s: _replay(_conic(s), everything) for s in SOLVER_OPTIONS}
     alternatives["closed_form"] = _replay(_closed_form, everything)

@@ -354,6 +354,12 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
         "numbers (Markdown, CSV, JSON).",
     )
     rep.add_argument("experiment", choices=["efficiency", "alpha-table"], help="which experiment")
+    rep.add_argument(
+        "--barrier",
+        action="append",
+        choices=["hocbf", "paper"],
+        help="the drivers' barrier form (repeatable; default both: hocbf, then paper)",
+    )
     _batch_options(
         rep, 100, "trials (>= 1; default as in the paper: efficiency 100, alpha-table 200)"
     )
@@ -443,10 +449,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
 
     with _batch_errors():
         trials = {} if args.trials is None else {"trials": args.trials}
+        forms = {} if not args.barrier else {"forms": tuple(dict.fromkeys(args.barrier))}
         paths = experiments.reproduce(
             args.experiment,
             args.out,
             **trials,
+            **forms,
             **_batch_run_options(args),
         )
     print(paths["md"].read_text(), end="")

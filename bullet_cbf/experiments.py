@@ -337,10 +337,10 @@ def efficiency_rows(
         form, _, sc = key.rpartition("/")
         paper = paper_efficiency(key)
         ref = grid.get((key, base))
-        both = set()
-        if ref is not None:  # the seeds where both egos finished
-            finished = {r["index"] for r in ref if r.get("task_time") is not None}
-            both = {r["index"] for r in done} & finished
+        both = {r["index"] for r in done}  # the seeds where every method of this key finished
+        for (k, _), others in grid.items():
+            if k == key:
+                both &= {r["index"] for r in others if r.get("task_time") is not None}
         row: dict[str, Any] = {
             "scenario": sc,
             "form": form or None,

@@ -401,6 +401,11 @@ def _plot_folder(folder: Path, out: Path) -> list[Path]:
         from bullet_cbf.alpha_figures import plot_errors
 
         return plot_errors(read_rows(folder / "trials"), out)
+    forms = sorted(p.parent for p in folder.glob(f"*/trials/{RESULTS}"))
+    if forms and all((f.parent / "alpha_table.json").exists() for f in forms):
+        from bullet_cbf.alpha_figures import plot_errors  # one table per barrier form
+
+        return [p for f in forms for p in plot_errors(read_rows(f), out / f.parent.name)]
     grid = load_grid(folder)
     if grid:
         written = plot_completion(grid, out)

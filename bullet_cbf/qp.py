@@ -176,6 +176,13 @@ def fallback(a: ArrayLike, c: ArrayLike, lbx: float, ubx: float) -> tuple[float,
     return s, False
 
 
+def violated(a: ArrayLike, c: ArrayLike, s: float, tol: float = 1e-6) -> NDArray:
+    """Indices of the rows a_k s ≥ c_k that ``s`` violates (by more than tol·(1 + |c_k|))."""
+    a = np.asarray(a, dtype=float)
+    c = np.asarray(c, dtype=float)
+    return np.flatnonzero(a * s - c < -tol * (1.0 + np.abs(c)))
+
+
 def solve_closed_form(
     h: float, g: float, a: ArrayLike, c: ArrayLike, lbx: float, ubx: float
 ) -> QpResult:

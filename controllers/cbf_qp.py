@@ -43,6 +43,7 @@ from bullet_cbf.qp import (
     fallback,
     observation_rows,
     padded_alpha,
+    violated,
 )
 
 
@@ -91,7 +92,9 @@ class CbfQp(Controller):
         }
         if not res.feasible:
             speed, brake = fallback(a, c, lo, hi)
-            info.update(speed=speed, n_active=0, active="", emergency_brake=brake)
+            # the rows it cannot meet are what drives the car now (the activity label)
+            info["n_active"], info["active"] = active_ids(ids, violated(a, c, speed))
+            info.update(speed=speed, emergency_brake=brake)
             return Decision(speed=speed, infeasible=True, emergency_brake=brake, info=info)
         info["n_active"], info["active"] = active_ids(ids, res.active(self.params.active_tol))
         info["speed"] = res.x

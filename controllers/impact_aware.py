@@ -91,6 +91,7 @@ from bullet_cbf.qp import (
     feasible_intervals,
     observation_rows,
     padded_alpha,
+    violated,
 )
 
 
@@ -307,7 +308,9 @@ class ImpactAware(Controller):
         if not res.feasible:
             speed, brake = fallback(a, c, lo, hi)
             self._previous = speed
-            info.update(speed=speed, n_active=0, active="", emergency_brake=brake)
+            # the rows it cannot meet are what drives the car now (the activity label)
+            info["n_active"], info["active"] = active_ids(ids, violated(a, c, speed))
+            info.update(speed=speed, emergency_brake=brake)
             return Decision(speed=speed, infeasible=True, emergency_brake=brake, info=info)
         info["n_active"], info["active"] = active_ids(ids, res.active(par.active_tol))
         info["speed"] = self._previous = res.x

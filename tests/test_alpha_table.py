@@ -23,7 +23,7 @@ import math
 import numpy as np
 import pytest
 
-from bullet_cbf import alpha_table, cli
+from bullet_cbf import alpha_table, cli, scenario
 from bullet_cbf.batch import trial_seed
 from bullet_cbf.cbf import basis
 from bullet_cbf.store import read_rows
@@ -34,11 +34,14 @@ WORKERS = 2
 
 @pytest.fixture(scope="module")
 def table(tmp_path_factory: pytest.TempPathFactory):
+    """The acceleration-level drivers' table (``--barrier hocbf``): OUT/hocbf."""
     out = tmp_path_factory.mktemp("alpha") / "table"
     argv = ["reproduce", "alpha-table", "--trials", TRIALS, "--workers", WORKERS, "--seed", 0]
+    argv += ["--barrier", "hocbf"]
     code = cli.main([str(a) for a in [*argv, "--out", out, "--no-progress"]])
     assert code == 0
-    return out
+    assert (out / "alpha_table.md").read_text() == (out / "hocbf" / "alpha_table.md").read_text()
+    return out / "hocbf"
 
 
 def _median(rows: list[dict], key: str) -> float:
@@ -91,10 +94,11 @@ def test_rerun_resumes_and_gives_the_same_table(table):
     before = json.loads((table / "alpha_table.json").read_text())["rows"]
     lines = (table / "trials" / "results.jsonl").read_text()
     paths = alpha_table.reproduce_alpha_table(
-        table, trials=TRIALS, seed=0, workers=1, progress=False, figures=False
-    )
+        table.parent, trials=TRIALS, seed=0, workers=1, progress=False, figures=False,
+        forms=("hocbf",),
+    )  # fmt: skip
     assert (table / "trials" / "results.jsonl").read_text() == lines  # nothing re-run
-    assert json.loads(paths["json"].read_text())["rows"] == before
+    assert json.loads(paths["hocbf_json"].read_text())["rows"] == before
 
 
 def test_the_ego_controller_receives_alpha_during_the_run(table):
@@ -103,7 +107,8 @@ def test_the_ego_controller_receives_alpha_during_the_run(table):
     assert got, "the ego's controller never had a learned ᾱ"
     row = got[0]
     assert row["controller_first_alpha_t"] < row["sim_time"]
-    res = alpha_table.run_trial(alpha_table.table_scenario(), row["trial_seed"])
+    base = scenario.with_barrier(alpha_table.table_scenario(), "hocbf")
+    res = alpha_table.run_trial(base, row["trial_seed"])
     assert {k: v for k, v in res.row.items()} == {
         k: v for k, v in row.items() if k not in ("index", "trial_seed", "status")
     }  # same seed, same row (figures re-run trials)

@@ -414,37 +414,59 @@ def test_report_writer_puts_the_paper_beside_ours(tmp_path: Path) -> None:
     assert "| ours | 2.00 ± 1.00 | 0.33 ± 3.13 |" in md and "| nbf | – | – |" in md
     assert "- a note" in md
     csv_lines = paths["csv"].read_text().splitlines()
-    assert csv_lines[0] == "method,mse_mean,mse_std,mse_n,mse_paper_mean,mse_paper_std,mse_paper"
+    # no column that is empty in every row (nbf's paper value is None: no "mse_paper")
+    assert csv_lines[0] == "method,mse_mean,mse_std,mse_n,mse_paper_mean,mse_paper_std"
     assert csv_lines[1].startswith("ours,2.0,1.0,3,0.33,3.13")
     doc = json.loads(paths["json"].read_text())
     assert doc["rows"][0]["mse"] == {"mean": 2.0, "std": 1.0, "n": 3}
     assert doc["meta"] == {"trials": 3}
 
 
+def test_report_markdown_escapes_pipes_in_headers_and_cells(tmp_path: Path) -> None:
+    from bullet_cbf.experiments import Column, write_table
+
+    rows = [{"a": "x|y", "b": 1.0}]
+    cols = [Column("a", "|u − ū| [m/s]"), Column("b", "b")]
+    md = write_table(tmp_path, "t", "T", cols, rows)["md"].read_text().splitlines()
+    header, rule, row = md[2], md[3], md[4]
+
+    # every line of the table has as many unescaped separators as the rule
+    def cells(line: str) -> int:
+        return line.replace("\\|", "").count("|")
+
+    assert cells(header) == cells(rule) == cells(row) == 3
+
+
 def test_efficiency_rows_pair_trials_by_index() -> None:
-    def rows(times: list[float | None]) -> list[dict]:
+    def rows(times: list[float | None], deadlock: bool = False) -> list[dict]:
         base = {
             "status": "ok",
             "collisions": 0,
             "emergency_brakes": 1,
             "infeasible_steps": 2,
-            "deadlock": False,
+            "deadlock": deadlock,
             "min_distance": 6.0,
+            "sim_time": 12.0,
         }
         return [base | {"index": i, "task_time": t} for i, t in enumerate(times)]
 
     grid = {
-        ("ramp_merge", "impact_aware"): rows([3.0, 4.0, None, 5.0]),
-        ("ramp_merge", "cbf_qp"): rows([4.0, 4.0, 6.0, None]),
+        ("hocbf/ramp_merge", "impact_aware"): rows([3.0, 4.0, None, 5.0]),
+        ("hocbf/ramp_merge", "cbf_qp"): rows([4.0, 4.0, 6.0, None], deadlock=True),
     }
     ia, cq = experiments.efficiency_rows(grid)
+    assert ia["form"] == "hocbf" and ia["scenario"] == "ramp_merge"
     assert ia["not_completed"] == 1 and cq["not_completed"] == 1
-    assert ia["task_time"].mean == 4.0 and math.isclose(cq["task_time"].mean, 14 / 3)
-    assert math.isclose(ia["improvement"], 100 * (14 / 3 - 4) / (14 / 3))
-    assert ia["paired_n"] == 2 and ia["faster_in"] == 1 and ia["slower_in"] == 0
-    assert ia["paired_gain"].mean == 0.5
+    # censored: an unfinished task counts as the run's 12 s
+    assert ia["task_time"].mean == 6.0 and cq["task_time"].mean == 6.5
+    assert math.isclose(ia["improvement"], 100 * 0.5 / 6.5)
+    assert ia["paired_n"] == 4 and ia["faster_in"] == 2 and ia["slower_in"] == 1
+    assert ia["paired_gain"].mean == 0.5  # (1 + 0 − 6 + 7) / 4
+    # over the seeds where both finished (0 and 1): 4 → 3 and 4 → 4
+    assert ia["task_time_both"].mean == 3.5 and cq["task_time_both"].mean == 4.0
+    assert math.isclose(ia["improvement_both"], 100 * 0.5 / 4.0)
     assert ia["task_time_paper"] == (3.42, 1.34) and ia["improvement_paper"] == 19.34
-    assert ia["emergency_brakes"] == 4 and ia["deadlocks"] == 0
+    assert ia["emergency_brakes"] == 4 and ia["deadlocks"] == 0 and cq["deadlocks"] == 4
 
 
 def test_reproduce_efficiency_end_to_end(
@@ -467,29 +489,32 @@ def test_reproduce_efficiency_end_to_end(
     )
     assert code == 0, err
     for sc in experiments.EFFICIENCY_SCENARIOS:
-        for m in experiments.EFFICIENCY_METHODS:
-            assert len(lines(out / sc / m)) == 2
-            ident = json.loads((out / sc / m / batch.MANIFEST).read_text())["identity"]
-            assert ident["controllers"] == {"ego": m}
+        for form in experiments.EFFICIENCY_FORMS:
+            for m in experiments.EFFICIENCY_METHODS:
+                folder = out / form / sc / m
+                assert len(lines(folder)) == 2
+                ident = json.loads((folder / batch.MANIFEST).read_text())["identity"]
+                assert ident["controllers"] == {"ego": m}
+                scenario_text = json.loads((folder / batch.SCENARIO_COPY).read_text())
+                assert scenario_text["defaults"]["barrier"] == form
 
     # paired: the same trial seeds for both methods
     def seeds(method: str) -> dict[int, int]:
-        rows = by_index(out / "ramp_merge" / method)
+        rows = by_index(out / "hocbf" / "ramp_merge" / method)
         return {i: json.loads(line)["trial_seed"] for i, line in rows.items()}
 
     assert seeds("cbf_qp") == seeds("impact_aware") == {0: trial_seed(0, 0), 1: trial_seed(0, 1)}
     doc = json.loads((out / "efficiency.json").read_text())
-    assert [(r["scenario"], r["method"]) for r in doc["rows"]] == [
-        ("ramp_merge", "impact_aware"),
-        ("ramp_merge", "cbf_qp"),
-        ("roundabout", "impact_aware"),
-        ("roundabout", "cbf_qp"),
-        ("roundabout_entry", "impact_aware"),
-        ("roundabout_entry", "cbf_qp"),
+    keys = [(r["form"], r["scenario"], r["method"]) for r in doc["rows"]]
+    assert keys == [
+        (form, sc, m)
+        for form in experiments.EFFICIENCY_FORMS
+        for sc in experiments.EFFICIENCY_SCENARIOS
+        for m in experiments.EFFICIENCY_METHODS
     ]
     assert doc["rows"][0]["task_time_paper"] == {"mean": 3.42, "std": 1.34}
-    assert doc["rows"][2]["improvement_paper"] == 4.87
-    assert doc["rows"][4]["task_time_paper"] is None  # our variant: no paper figure
+    entry = keys.index(("hocbf", "roundabout_entry", "impact_aware"))
+    assert doc["rows"][entry]["improvement_paper"] == 4.87
     md = (out / "efficiency.md").read_text()
     assert "completion time (paper)" in md and "3.42 ± 1.34" in md and md in stdout
-    assert (out / "efficiency.csv").read_text().count("\n") == 7
+    assert (out / "efficiency.csv").read_text().count("\n") == len(keys) + 1

@@ -117,9 +117,11 @@ def hocbf_margin(obs: Observation, s: float, k: str) -> float:
 
 
 def test_hocbf_cbf_qp_merge_brakes_within_the_box():
-    # The merging car of the paper-form test: the acceleration-level driver asks for a
-    # deceleration its speed loop can give, and its condition holds at the command.
-    obs = make_obs(position=(-15.0, 0.0), others={"car1": ramp(14.0)}, barrier="hocbf")
+    # A car merging from a 20° ramp that would reach the merge point 4 m ahead of us:
+    # the acceleration-level driver asks for a deceleration its speed loop can give,
+    # and its condition holds at the command.  (The band where the condition binds and
+    # is feasible is narrow: 30 m out it is slack at 35 m and infeasible at 25 m.)
+    obs = make_obs(position=(-34.0, 0.0), others={"car1": ramp(30.0)}, barrier="hocbf")
     assert hocbf_margin(obs, 20.0, "car1") < 0  # holding the speed would violate it
     d = control.create("cbf_qp").act(obs)
     lo, hi = command_bounds(obs)

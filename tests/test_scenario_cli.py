@@ -142,7 +142,7 @@ THIRD_CAR_ON_EGO = """
 [[vehicles]]
 id = "s2"
 route = "ramp"
-start = { distance_to_merge = [38.0, 46.0] }
+start = { distance_to_merge = [58.0, 66.0] }
 speed = 20.0
 """
 
@@ -294,7 +294,9 @@ def test_a_file_that_is_not_utf8_exits_2_with_one_message(
     out = tmp_path / "out"
     rc, _, err = run_cli(capsys, "run", path, "--out", out)
     assert rc == 2
-    assert one_error(err) == "bad.toml: not UTF-8 text: byte 0xff at line 4 (TOML files are UTF-8)"
+    line = ramp_text().splitlines().index('name = "ramp_merge"') + 1
+    msg = f"bad.toml: not UTF-8 text: byte 0xff at line {line} (TOML files are UTF-8)"
+    assert one_error(err) == msg
     assert_nothing_written(out, {"bad.toml"})
     import gymnasium as gym
 
@@ -392,7 +394,13 @@ def test_invalid_toml_exits_2_with_one_message(
     assert rc == 2
     msg = one_error(err)
     assert msg.startswith("bad.toml: not valid TOML: ")
-    assert "line 6" in msg  # where: the TOML parser's line (there is no field yet)
+    line = (
+        ramp_text()
+        .splitlines()
+        .index(next(x for x in ramp_text().splitlines() if x.startswith("duration = 12.0")))
+        + 1
+    )
+    assert f"line {line}" in msg  # where: the TOML parser's line (there is no field yet)
     assert_nothing_written(out, {"bad.toml"})
 
 
@@ -434,8 +442,8 @@ def test_failed_run_leaves_an_existing_output_folder_alone(
 
 
 def test_random_ranges_that_can_overlap_are_rejected() -> None:
-    """ego 38–46 m and s1 46.5–54 m before the merge on the same route can spawn 0.5 m apart."""
-    text = edit(ramp_text(), S1_START, "start = { distance_to_merge = [46.5, 54.0] }")
+    """ego 58–66 m and s1 66.5–74 m before the merge on the same route can spawn 0.5 m apart."""
+    text = edit(ramp_text(), S1_START, "start = { distance_to_merge = [66.5, 74.0] }")
     text = edit(text, 'route = "main"', 'route = "ramp"')
     with pytest.raises(ScenarioError, match="overlaps"):
         sc = scenario.loads(text, "bad.toml")
@@ -895,13 +903,19 @@ def test_two_simulations_stepped_alternately_match_lone_runs(which: str) -> None
 
 
 # -- 9. shipped scenarios --------------------------------------------------------------------
-@pytest.mark.parametrize(
-    "name",
-    [
-        "roundabout",
-        "ramp_merge",
-    ],
-)
+SPAWN_RANGES = {
+    "roundabout": (("ego",), (38.0, 46.0)),
+    "roundabout_entry": (("ego",), (38.0, 46.0)),
+    "ramp_merge": (("ego", "s1"), (58.0, 66.0)),
+    "ramp_merge_cautious": (("ego", "s1"), (58.0, 66.0)),
+    "ramp_merge_paper": (("ego", "s1"), (38.0, 46.0)),
+}
+"""Shipped scenario → its randomly placed cars and their range before the merge [m]
+(the paper's 38–46 m; the ramp's efficiency scenarios add the 20 m a car with inertia
+needs, ramp_merge_paper keeps the paper's)."""
+
+
+@pytest.mark.parametrize("name", list(SPAWN_RANGES))
 def test_shipped_scenario_loads_by_name(
     name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -910,12 +924,11 @@ def test_shipped_scenario_loads_by_name(
     assert sc.source == f"{name}.toml"
     assert sc.spec.name == name
     assert sc.vehicle_ids[0] == "ego"
-    # the paper: the ego (and on the ramp the other car too) starts 38–46 m from its merge
-    random_cars = ["ego", "s1"] if name == "ramp_merge" else ["ego"]
+    random_cars, (lo, hi) = SPAWN_RANGES[name]
     for vid in random_cars:
         merge_s = sc.track.route(sc.vehicle(vid).route).merge_s
         dists = [merge_s - sc.starts(seed)[vid] for seed in range(12)]
-        assert all(38.0 <= d <= 46.0 for d in dists), (vid, dists)
+        assert all(lo <= d <= hi for d in dists), (vid, dists)
         assert max(dists) - min(dists) > 2.0  # really drawn, not one fixed value
         assert sc.starts(5) == sc.starts(5)
 
@@ -929,11 +942,11 @@ def test_roundabout_has_the_ego_and_seven_drivers() -> None:
     assert sc.vehicle("ego").task
 
 
-def test_ramp_copy_ego_starts_38_to_46_m_before_the_merge() -> None:
+def test_ramp_copy_ego_starts_58_to_66_m_before_the_merge() -> None:
     sc = scenario.loads(ramp_text(), "ramp_merge.toml")
     merge_s = sc.track.route("ramp").merge_s
     dists = [merge_s - sc.starts(seed)["ego"] for seed in range(12)]
-    assert all(38.0 <= d <= 46.0 for d in dists), dists
+    assert all(58.0 <= d <= 66.0 for d in dists), dists
     assert len(set(dists)) == len(dists)
 
 
@@ -988,4 +1001,4 @@ def test_roundabout_entry_differs_from_the_roundabout_only_in_s3s_start():
         s3 = next(v for v in doc["vehicles"] if v["id"] == "s3")
         s3["start"] = dict(s3["start"], s=None)
     assert entry == base
-    assert scenario.load("roundabout_entry").vehicle("s3").start.s == 132.0
+    assert scenario.load("roundabout_entry").vehicle("s3").start.s == 128.0
