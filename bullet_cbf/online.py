@@ -20,8 +20,11 @@ Alignment (``lag``).  The ground truth at tick s says which CBF row bound the co
 the target applied at s; its effect on u_j (a speed dip and its recovery) shows up
 over the following second (low-level lag, then the recovery), so a window that ends
 at s has barely seen it.  Scored against the truth of s on the shipped roundabout
-(20 seeds), the index of the window ending at s + lag gave ROC AUC 0.72 (lag 0),
-0.86 (15), 0.89 (20), 0.91 (25 = window − 5, the window then starts just before s).
+with the paper's form (20 seeds), the index of the window ending at s + lag gave ROC
+AUC 0.72 (lag 0), 0.86 (15), 0.89 (20), 0.91 (25); with acceleration-level drivers,
+which react sooner, the best lag is 15 (development seeds 1000-1005, with the gate
+below: 0.948 at 10, 0.962 at 15, 0.959 at 20, 0.948 at 25).  At an infeasible tick
+the truth is the set of rows the target could not meet (they drive its braking).
 
 Proximity gate (``gate_closing_speed``, ``gate_alpha_min``).  A row of the target's
 CBF-QP binds only if ḣ_jk = −α·H(h_jk) at its chosen speed, and |ḣ_jk| ≤ 2 d v_rel / R²
@@ -31,7 +34,7 @@ holds only for h ≤ h_max, the root of α_min·H(h) = 2 v_c √(1+h)/R.  Beyond
 label is 0 whatever the index says.  This removes the known weakness of CMS on short
 windows (:mod:`bullet_cbf.causality`: while u_j dips, *every* neighbour whose h_jk
 is smooth in time cross-maps well); on the roundabout it raised the AUC from 0.91 to
-0.98 (lag 25).  With v_c = 20 m/s, α_min = [0.1, 0.005] 1/s and R = 6 m, h_max ≈ 17.5
+0.98 (paper form, lag 25).  With v_c = 20 m/s, α_min = [0.1, 0.005] 1/s and R = 6 m, h_max ≈ 17.5
 (d ≈ 26 m).  ``gate_closing_speed = None`` (the default) disables the gate.
 
 Ground truth (the target's QP knows which constraints bind) is recorded next to the

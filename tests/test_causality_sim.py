@@ -1,11 +1,12 @@
 """The ego's CMS monitor on the simulated roundabout: layout, ROC AUC, alignment, figure.
 
-Measured (``python -m bullet_cbf.causality_eval roundabout --evaluate 20``, lag 25,
-gate h ≤ 17.5): seeds 0-19 — s5 constrained in 20/20 trials (by s4 and s6 in every
-one), AUC 0.982 over all pair-ticks, 0.969 (ring, 60 positives) and 0.959 (merging,
-1258 positives), no collision, 7 infeasible ticks; seeds 20-39 — AUC 0.984, 0.959
-(ring), 0.965 (merging).  The unaligned, ungated index scored 0.72 on both sets.
-Seeds 0-2 alone: AUC ≈ 0.98 (asserted ≥ 0.9 below).
+Measured with acceleration-level drivers (``barrier = "hocbf"``, lag 15, gate h ≤ 17.5),
+seeds 0-2: s5 constrained in 3/3 trials (by s4 and s6), AUC 0.955 over all pair-ticks,
+0.938 (ring, 19 positives) and 0.911 (merging, 75 positives), no collision, 90
+infeasible ticks (s5 56, s4 26, s6 8: the acceleration-level condition mostly acts
+through short infeasible episodes whose fallback brakes, see the README); the
+unaligned, ungated index scored 0.53.  The lag was chosen on development seeds
+1000-1005 (AUC 0.962 at 15 against 0.948 at 25).
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ def test_layout_constrains_the_target_and_the_auc_is_high(fast_trials: list[dict
     assert rep["trials_active"] == len(FAST_SEEDS)
     assert len(rep["active_trials"]) >= 2, rep["active_trials"]
     assert rep["collisions"] == 0
-    assert sum(rep["infeasible_ticks"].values()) <= 10 * len(FAST_SEEDS)
+    # the drivers' interventions: short infeasible episodes (≈ 1.5 s per trial), not standoffs
+    assert sum(rep["infeasible_ticks"].values()) <= 40 * len(FAST_SEEDS)
     # the monitor's labels rank the truly constrained pair-ticks first
     assert rep["auc"] >= 0.9, rep["auc"]
     assert rep["positives"]["merging"] > 0 and rep["auc_by_type"]["merging"] >= 0.85
@@ -52,7 +54,7 @@ def test_layout_constrains_the_target_and_the_auc_is_high(fast_trials: list[dict
 
 def test_records_are_the_aligned_and_gated_raw_index(fast_trials: list[dict]) -> None:
     tr = fast_trials[0]
-    assert tr["lag"] == 25 and math.isfinite(tr["h_max"])
+    assert tr["lag"] == 15 and math.isfinite(tr["h_max"])
     rescored = ce.rescore(tr, tr["lag"], tr["h_max"])
     per = ce._series(tr)
     for k, d in per.items():

@@ -1,43 +1,21 @@
 """Simulation-level claims about the safety controllers (``cbf_qp``, ``impact_aware``).
 
 Every claim runs the full pybullet loop (:class:`bullet_cbf.sim.Simulation`) and is
-checked on the logged rows (true x, y, speed and the commanded speed) and on
-``summary()``.  The default suite runs a reduced set of seeds; the ``slow`` tests
-run the full sets (``pytest -m slow``).
+checked on ``summary()`` (its metrics are from the true states: ``min_h`` over every
+pair and tick, collisions, deadlocks, task times; :mod:`bullet_cbf.metrics`) and on the
+logged rows.  The default suite runs a reduced set of seeds; the ``slow`` tests run
+the full sets (``pytest -m slow``).  Noise-free runs zero the scenario's sensor and
+motion noise.
 
-Barrier.  h_jk = (d_jk² − R²)/R² from the rows' true positions, R the scenario's
-default safety radius (5 m), over every pair and every tick (:mod:`bullet_cbf.cbf`).
-
-Tolerance ε of claim 1 (input-to-state safety).  The CBF-QP guarantees
-ḣ_jk + κ_j(h_jk) ≥ 0 for the *commanded* velocity s_j·t_j of car j (noise-free,
-so the other car's velocity in the row is its true one).  The physical car lags
-its command through the low-level speed loop, so the true rate is
-ḣ_jk = (commanded rate) + 2 (p_j − p_k)·(v_j − s_j t_j)/R², and where h ≤ 0
-(|p_j − p_k| ≤ R) the extra term is at least −2 e/R, e = |speed − cmd_speed|.
-With ḣ ≥ −κ(h) − 2e/R and κ odd and increasing, h cannot go below −ε with
-κ_w(ε) = 2 ē/R (comparison lemma), where
-
-* ē = the largest |speed − cmd_speed| measured on the rows of the two cars of a
-  pair while that pair is near the boundary (h ≤ ``NEAR_BAND`` = 1, i.e. centre
-  distance ≤ √2 R): only the lag there can push h below 0; no such tick ⇒ ē = 0;
-* κ_w = the weakest class-K term of the scenario (component-wise minimum of the
-  cars' α), which makes ε the largest of the per-car bounds (lenient).
-
-Because h ≥ −1 identically, ε ≥ 1 bounds nothing: then the claim holds only if h
-never went below 0 (a bound that cannot fail is not a test).  Heading/tangent
-misalignment and the 20 Hz zero-order hold are not in ε.  The lemma also needs
-h ≥ 0 at spawn and a feasible QP on every tick; neither is excused (they are what
-the scenario must provide), but both are reported (``h at spawn``, ``infeasible``).
-
-The per-seed figures are printed (``pytest -s``) and are in every failure message;
-the reasons of the strict xfails quote the figures measured when they were written.
+The safety claim is the plain one: no collision and h ≥ 0 for every pair on every
+tick, with the acceleration-level form (``barrier = "hocbf"``, the default).  The
+paper's form is pinned as a measured finding: at the paper's spawn it leaves the
+safe set (:data:`PAPER_FORM_FINDING`).
 """
 
 from __future__ import annotations
 
 import functools
-import itertools
-import math
 import re
 from dataclasses import dataclass
 from typing import Any
@@ -46,19 +24,13 @@ import numpy as np
 import pytest
 
 from bullet_cbf import scenario
-from bullet_cbf.cbf import DEFAULT_Q, kappa
 from bullet_cbf.lowlevel import LowLevelParams
 from bullet_cbf.paths import SCENARIOS_DIR
-from bullet_cbf.qp import padded_alpha
 from bullet_cbf.sim import Simulation
 from bullet_cbf.track import TRACKS
 
-NEAR_BAND = 1.0
-"""Pairs with h ≤ NEAR_BAND (centre distance ≤ √2 R) count as near the boundary [-]."""
-
 FAST_SEEDS = (0, 1, 2)
 SLOW_SEEDS = tuple(range(20))
-FAST_DEVIATION_SEEDS = tuple(range(10))
 
 ZERO_NOISE = "[noise]\nposition_std = 0.0\nspeed_std = 0.0\nheading_std = 0.0\nmotion_std = 0.0\n\n"
 
@@ -81,23 +53,11 @@ def load_scenario(name: str, zero_noise: bool) -> scenario.Scenario:
 
 @dataclass(frozen=True)
 class Trial:
-    """One finished run: rows per tick, the summary, and what the metrics need."""
+    """One finished run: rows per tick and the summary."""
 
     rows: list[list[dict[str, Any]]]
     summary: dict[str, Any]
     dt: float
-    radius: float
-    weakest_alpha: np.ndarray
-    start_h: float
-    """Smallest pairwise h at spawn [-]."""
-
-
-def _min_pair_h(pos: dict[str, tuple[float, float]], radius: float) -> float:
-    r2 = radius * radius
-    return min(
-        ((pos[a][0] - pos[b][0]) ** 2 + (pos[a][1] - pos[b][1]) ** 2 - r2) / r2
-        for a, b in itertools.combinations(pos, 2)
-    )
 
 
 @functools.cache
@@ -105,71 +65,13 @@ def run_trial(name: str, zero_noise: bool, seed: int, ego: str) -> Trial:
     """Run ``name`` for ``seed`` with the ego's controller replaced by ``ego`` (cached;
     ``"scenario"``: the scenario's own)."""
     sc = load_scenario(name, zero_noise)
-    alphas = [padded_alpha(sc.resolve(v, "alpha"), DEFAULT_Q) for v in sc.spec.vehicles]
     controllers = None if ego == "scenario" else {"ego": ego}
     with Simulation(sc, seed, controllers=controllers) as sim:
-        start = {k: (a.state.x, a.state.y) for k, a in sim.agents.items()}
         ticks = sim.run()
-        summary = sim.summary()
-        dt = sim.dt
-    radius = float(sc.spec.defaults.safety_radius)
-    return Trial(
-        rows=[t.rows for t in ticks],
-        summary=summary,
-        dt=dt,
-        radius=radius,
-        weakest_alpha=np.min(alphas, axis=0),
-        start_h=_min_pair_h(start, radius),
-    )
+        return Trial(rows=[t.rows for t in ticks], summary=sim.summary(), dt=sim.dt)
 
 
 # -- metrics ---------------------------------------------------------------------------------
-def pair_barriers(trial: Trial):
-    """Yield (t, row_a, row_b, h_ab) for every pair on every tick (true positions)."""
-    r2 = trial.radius**2
-    for rows in trial.rows:
-        for ra, rb in itertools.combinations(rows, 2):
-            d2 = (ra["x"] - rb["x"]) ** 2 + (ra["y"] - rb["y"]) ** 2
-            yield ra["t"], ra, rb, (d2 - r2) / r2
-
-
-def min_barrier(trial: Trial) -> tuple[float, str]:
-    """min over the run of h_jk, and where it happened."""
-    t, ra, rb, h = min(pair_barriers(trial), key=lambda x: x[3])
-    return h, f"{ra['vehicle']}-{rb['vehicle']} t={t:.2f}"
-
-
-def near_boundary_lag(trial: Trial) -> float:
-    """ē: max |speed − cmd_speed| of the cars of pairs with h ≤ NEAR_BAND [m/s]."""
-    lag = 0.0
-    for _, ra, rb, h in pair_barriers(trial):
-        if h <= NEAR_BAND:
-            for r in (ra, rb):
-                lag = max(lag, abs(r["speed"] - r["cmd_speed"]))
-    return lag
-
-
-def max_lag(trial: Trial) -> float:
-    """max |speed − cmd_speed| over every row of the run [m/s] (reported only)."""
-    return max(abs(r["speed"] - r["cmd_speed"]) for rows in trial.rows for r in rows)
-
-
-def issf_epsilon(lag: float, alpha: np.ndarray, radius: float) -> float:
-    """ε ≥ 0 with κ_α(ε) = 2·lag/R (see the module docstring); inf when κ ≡ 0."""
-    delta = 2.0 * lag / radius
-    if delta == 0.0:
-        return 0.0
-    if not np.any(alpha > 0):
-        return math.inf
-    lo, hi = 0.0, 1.0
-    while float(kappa(hi, alpha)) < delta:
-        hi *= 2.0
-    for _ in range(100):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if float(kappa(mid, alpha)) < delta else (lo, mid)
-    return hi
-
-
 def deviation_integral(trial: Trial, vid: str) -> float:
     """∫ |cmd_speed − nominal_speed| dt of car ``vid`` over the run [m]."""
     return trial.dt * sum(
@@ -178,11 +80,6 @@ def deviation_integral(trial: Trial, vid: str) -> float:
         for r in rows
         if r["vehicle"] == vid
     )
-
-
-def known_failure(reason: str) -> pytest.MarkDecorator:
-    """A claim measured to fail: strict xfail on the claim's assertion only (not on errors)."""
-    return pytest.mark.xfail(strict=True, raises=AssertionError, reason=reason)
 
 
 # -- claim 1: noise-free safety of the acceleration-level form on every shipped scenario -----
@@ -263,24 +160,46 @@ def test_paper_form_leaves_the_safe_set_at_the_paper_spawn():
         assert hocbf["min_h"] >= 0.0 and hocbf["collisions"] == [], (seed, hocbf["min_h"])
 
 
-# -- claim 2b: where the ego meets a car at a roundabout entry, the lookahead pays -----------
+# -- claim 2: the impact-aware ego is faster where it meets a car it can make room for -------
+RAMP_SEEDS = tuple(range(8))
 ENTRY_SEEDS = tuple(range(8))
 
 
-def test_impact_aware_ego_disturbs_the_others_less_at_a_roundabout_entry():
+def censored_task_time(trial: Trial) -> float:
+    """Task completion time, or the run's duration if the task did not finish [s]."""
+    s = trial.summary
+    task = s["completion_time"]["task"]
+    return s["duration"] if task is None else task
+
+
+def test_impact_aware_ego_is_faster_on_the_cautious_ramp():
+    """ramp_merge_cautious, seeds 0-7, scenario noise: the impact-aware ego finishes the
+    task sooner than a cbf_qp ego in total (the paper's Sec. IV-B on a small run; the
+    100-seed numbers are ``bullet-cbf reproduce efficiency``'s), with no collision."""
+    total = {"cbf_qp": 0.0, "impact_aware": 0.0}
+    lines = []
+    for seed in RAMP_SEEDS:
+        for ego in total:
+            trial = run_trial("ramp_merge_cautious", False, seed, ego)
+            assert trial.summary["collisions"] == [], (seed, ego)
+            total[ego] += censored_task_time(trial)
+            lines.append(f"seed {seed} {ego}: {censored_task_time(trial):.2f} s")
+    print("\n".join(lines), total)
+    assert total["impact_aware"] < total["cbf_qp"], (total, lines)
+
+
+@pytest.mark.slow
+def test_impact_aware_ego_resolves_the_roundabout_entry():
     """roundabout_entry (s3 reaches the ego's entry with it), seeds 0-7, scenario noise.
 
-    Σ over the seven other cars of ∫|cmd − nominal| dt is smaller with an
-    impact_aware ego than with a cbf_qp ego, and the others' QPs go infeasible less.
-    Measured when written: 469 m vs 1893 m, and 7 vs 1383 infeasible ticks of the
-    others (seeds 5 and 6: the cbf_qp ego and s3 stand off at the entry for the rest
-    of the run).  The same controller with c2 = 0 (no lookahead term) behaves like
-    cbf_qp on seeds 4-6 (others 1604 m vs 181 m with c2 = 20; 2094 vs 7 infeasible
-    ticks, all cars), so the gain is the lookahead's, not its rows against cars behind
-    (``constrain_behind = false`` gives the same 181 m).
+    With an impact_aware ego the task finishes sooner in total, no trial deadlocks more
+    often than with a cbf_qp ego, the seven other cars deviate less from their nominal
+    speed (Σ ∫|cmd − nominal| dt) and their QPs go infeasible less often.
     """
     others = [f"s{k}" for k in range(1, 8)]
     total = {"cbf_qp": 0.0, "impact_aware": 0.0}
+    time = {"cbf_qp": 0.0, "impact_aware": 0.0}
+    deadlocks = {"cbf_qp": 0, "impact_aware": 0}
     infeasible = {"cbf_qp": 0, "impact_aware": 0}
     lines = []
     for seed in ENTRY_SEEDS:
@@ -288,11 +207,17 @@ def test_impact_aware_ego_disturbs_the_others_less_at_a_roundabout_entry():
             trial = run_trial("roundabout_entry", False, seed, ego)
             dev = sum(deviation_integral(trial, v) for v in others)
             total[ego] += dev
+            time[ego] += censored_task_time(trial)
+            deadlocks[ego] += trial.summary["deadlock"]
             steps = trial.summary["infeasible_steps"]
             infeasible[ego] += sum(n for v, n in steps.items() if v != "ego")
             assert trial.summary["collisions"] == [] or ego == "cbf_qp", (seed, ego)
-            lines.append(f"seed {seed} {ego}: others {dev:.1f} m")
-    print("\n".join(lines), total, infeasible)
+            lines.append(
+                f"seed {seed} {ego}: {censored_task_time(trial):.2f} s, others {dev:.1f} m"
+            )
+    print("\n".join(lines), time, total, deadlocks, infeasible)
+    assert time["impact_aware"] < time["cbf_qp"], (time, lines)
+    assert deadlocks["impact_aware"] <= deadlocks["cbf_qp"], deadlocks
     assert total["impact_aware"] < total["cbf_qp"], (total, lines)
     assert infeasible["impact_aware"] <= infeasible["cbf_qp"], infeasible
 
