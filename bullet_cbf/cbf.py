@@ -55,7 +55,7 @@ DEFAULT_BARRIER = "hocbf"
 
 SPEED_LOOP_GAIN = 2.0
 """k_v [1/s] of the speed-loop model u̇ = k_v (s − u).  The low level
-(:mod:`bullet_cbf.lowlevel`) follows a speed step at its limits (≈ 3.1 m/s² drive,
+(:mod:`bullet_cbf.world.lowlevel`) follows a speed step at its limits (≈ 3.1 m/s² drive,
 ≈ 7.7 m/s² brake) and settles a small step within ≈ 0.2 s: after one control
 period of latency it is at least as fast as this model everywhere inside
 :func:`speed_box`, so the car does at least the acceleration the constraint asks

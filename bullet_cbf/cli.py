@@ -67,12 +67,13 @@ def run_trial(
     progress: bool,
     controller_timeout: float | None = None,
 ) -> Path:
-    """Run one scenario and write its outputs (:data:`bullet_cbf.output.RUN_FILES`) into
+    """Run one scenario and write its outputs (:data:`bullet_cbf.sim.output.RUN_FILES`) into
     ``out``, which must be new or a previous run's folder (then replaced atomically)."""
     from PIL import Image
 
-    from bullet_cbf import control, output, render, scenario, world
-    from bullet_cbf.sim import Simulation
+    from bullet_cbf import control, scenario
+    from bullet_cbf.sim import Simulation, output
+    from bullet_cbf.world import render, world
 
     try:
         sc = scenario.load(scenario_name)
@@ -372,7 +373,8 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
         "PDF. A run folder: control_deviation.png/.pdf, distance.png/.pdf, and with "
         "causality.csv causality.png/.pdf. A batch or 'reproduce efficiency' folder: "
         "completion_times.png/.pdf. A 'reproduce alpha-table' folder: alpha_errors.png/.pdf "
-        "(Fig. 2a/2b re-run a trial: python -m bullet_cbf.alpha_table figures FOLDER). "
+        "(Fig. 2a/2b re-run a trial: "
+        "python -m bullet_cbf.experiments.alpha_table.table figures FOLDER). "
         "Plotting reads only the folder's files and never runs its controllers; --video "
         "re-runs the trial (running the scenario's controllers) for a top-down GIF.",
     )
@@ -445,7 +447,7 @@ def _batch_errors() -> Iterator[None]:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> None:
-    from bullet_cbf import experiments
+    from bullet_cbf.experiments import efficiency as experiments
 
     with _batch_errors():
         trials = {} if args.trials is None else {"trials": args.trials}
@@ -462,7 +464,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
 
 
 def _cmd_plot(args: argparse.Namespace) -> None:
-    from bullet_cbf import output, plots
+    from bullet_cbf.figures import plots
+    from bullet_cbf.sim import output
 
     out = args.out if args.out is not None else args.folder / output.FIGURES
     try:
@@ -471,7 +474,7 @@ def _cmd_plot(args: argparse.Namespace) -> None:
         output.check_writable(out)
         written = plots.plot_folder(args.folder, args.out)
         if args.video:
-            from bullet_cbf import video
+            from bullet_cbf.figures import video
 
             gif = video.video_of_folder(args.folder, args.out, trial=args.trial, announce=print)
             written.append(gif)

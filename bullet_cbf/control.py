@@ -1,7 +1,7 @@
 """The Controller protocol, its parameters, and loading controllers from a spec.
 
 A controller decides, once per control tick, the desired speed along its car's
-route [m/s]; the low level (:mod:`bullet_cbf.lowlevel`) turns that into wheel
+route [m/s]; the low level (:mod:`bullet_cbf.world.lowlevel`) turns that into wheel
 torques and steering.  A spec is one of
 
 * a registered name (``nominal``, ``constant``, ``cbf_qp``, ``impact_aware``, ``idm``)
@@ -48,6 +48,11 @@ BUILTIN = {
     "idm": "idm.py:Idm",
 }
 """Registered names → files in the shipped ``controllers/`` folder."""
+
+MOVED = {"bullet_cbf.alpha_table:PaceCar": "bullet_cbf.experiments.alpha_table.trial:PaceCar"}
+"""Import strings that scenario texts stored before a class moved name, and where it is
+now: batch folders of ``reproduce alpha-table`` written before the package was split into
+subpackages keep loading."""
 
 
 class ControllerError(ValueError):
@@ -135,6 +140,7 @@ def resolve(spec: str, base: Path | None = None) -> type[Controller]:
     ``base``: the folder a relative ``file.py`` path is relative to (default: the
     current folder).
     """
+    spec = MOVED.get(spec, spec)
     if spec in BUILTIN:
         file, cls = BUILTIN[spec].split(":")
         return getattr(_load_file(CONTROLLERS_DIR / file), cls)

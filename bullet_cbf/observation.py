@@ -1,7 +1,7 @@
 """What a controller receives each control tick: its own state and estimates of others.
 
 Ground truth never appears here: ``others`` holds the observer's tracker outputs
-(:mod:`bullet_cbf.estimation`), and ``learned`` / ``causality`` hold what the ego's
+(:mod:`bullet_cbf.perception.estimation`), and ``learned`` / ``causality`` hold what the ego's
 learner publishes.  Angles in rad, positions in m (world frame, x east, y north),
 speeds in m/s.
 """

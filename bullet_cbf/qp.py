@@ -19,7 +19,7 @@ AND the returned s must satisfy every row and bound within ``tol`` (scaled by
 1 + |c_k|, [1/s]).  The second check catches solvers that report success on a
 problem they have only approximately solved.
 
-Which conic plugin (measured by :mod:`bullet_cbf.bench_qp`, CasADi 3.8): the
+Which conic plugin (measured by :mod:`bullet_cbf.bench.qp`, CasADi 3.8): the
 default is **DAQP** (dense dual active set, made for small dense QPs).  It was the
 fastest plugin and agreed with the closed form to 1e-14 on 20 000 random
 instances.  qpOASES (``solver="qpoases"``) is a little slower and, through CasADi,
@@ -66,7 +66,7 @@ SOLVER_OPTIONS: dict[str, dict] = {
         "print_info": False,
     },
 }
-"""CasADi conic plugins measured by :mod:`bullet_cbf.bench_qp` and their options."""
+"""CasADi conic plugins measured by :mod:`bullet_cbf.bench.qp` and their options."""
 
 DEFAULT_SOLVER = "daqp"
 
@@ -209,7 +209,7 @@ class SpeedQp:
 
     The conic is wrapped in a CasADi Function of ONE packed parameter vector
     [h, g, a (n), c (n), lbx, ubx]: one numpy → DM conversion per call instead of
-    seven halves the Python-side overhead (measured in :mod:`bullet_cbf.bench_qp`).
+    seven halves the Python-side overhead (measured in :mod:`bullet_cbf.bench.qp`).
     """
 
     def __init__(self, max_rows: int = 16, solver: str = DEFAULT_SOLVER, tol: float = 1e-6) -> None:

@@ -23,10 +23,11 @@ import math
 import numpy as np
 import pytest
 
-from bullet_cbf import alpha_table, cli, scenario
+from bullet_cbf import cli, scenario
 from bullet_cbf.batch import trial_seed
+from bullet_cbf.batch.store import read_rows
 from bullet_cbf.cbf import basis
-from bullet_cbf.store import read_rows
+from bullet_cbf.experiments.alpha_table import table as alpha_table
 
 TRIALS = 12
 WORKERS = 2
@@ -187,7 +188,7 @@ def test_trial_seed_and_draws_are_deterministic():
 def test_an_undefined_statistic_is_a_dash_not_zero(tmp_path):
     """With one trial (or one in the best 95 %) a std does not exist: "–", not 0.0000 and
     a "−100 %" relative error."""
-    from bullet_cbf.experiments import write_table
+    from bullet_cbf.experiments.efficiency import write_table
 
     keys = [*alpha_table.METHOD_KEYS.values(), *alpha_table.REFERENCE_KEYS]
     rows = [{"index": 0, "status": "ok"} | {f"se.{k}": 0.04 for k in keys}]
@@ -209,7 +210,7 @@ def test_the_plane_figure_keeps_every_sample_inside_and_its_legend_outside(tmp_p
     on top of the data."""
     import matplotlib.pyplot as plt
 
-    from bullet_cbf import alpha_figures
+    from bullet_cbf.experiments.alpha_table import figures as alpha_figures
 
     rng = np.random.default_rng(0)
     n = 300

@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bullet_cbf import batch, cli, experiments, scenario
+from bullet_cbf import batch, cli, scenario
 from bullet_cbf.batch import BatchError, run_batch, trial, trial_seed
+from bullet_cbf.experiments import efficiency as experiments
 from bullet_cbf.sim import Simulation
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -401,7 +402,7 @@ def test_a_corrupt_results_file_is_refused_not_guessed(tmp_path: Path) -> None:
 
 # -- reports --------------------------------------------------------------------------------
 def test_report_writer_puts_the_paper_beside_ours(tmp_path: Path) -> None:
-    from bullet_cbf.experiments import Column, Stat, write_table
+    from bullet_cbf.experiments.efficiency import Column, Stat, write_table
 
     rows = [
         {"method": "ours", "mse": Stat.of([1.0, 2.0, 3.0]), "mse_paper": (0.33, 3.13)},
@@ -423,7 +424,7 @@ def test_report_writer_puts_the_paper_beside_ours(tmp_path: Path) -> None:
 
 
 def test_report_markdown_escapes_pipes_in_headers_and_cells(tmp_path: Path) -> None:
-    from bullet_cbf.experiments import Column, write_table
+    from bullet_cbf.experiments.efficiency import Column, write_table
 
     rows = [{"a": "x|y", "b": 1.0}]
     cols = [Column("a", "|u − ū| [m/s]"), Column("b", "b")]

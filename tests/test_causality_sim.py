@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bullet_cbf import causality_eval as ce
 from bullet_cbf import cli, scenario
+from bullet_cbf.experiments import causality_eval as ce
 from bullet_cbf.observation import Estimate
-from bullet_cbf.online import LearningSpec, OnlineLearning, gate_h_max
+from bullet_cbf.sim.online import LearningSpec, OnlineLearning, gate_h_max
 
 FAST_SEEDS = (0, 1, 2)
 

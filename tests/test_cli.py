@@ -26,8 +26,9 @@ from test_scenario_cli import (
 )
 
 import bullet_cbf
-from bullet_cbf import cli, control, render
+from bullet_cbf import cli, control
 from bullet_cbf.paths import SCENARIOS_DIR
+from bullet_cbf.world import render
 
 
 def help_text(capsys: pytest.CaptureFixture[str], *argv: str) -> str:

@@ -24,10 +24,10 @@ import numpy as np
 import pytest
 
 from bullet_cbf import scenario
-from bullet_cbf.lowlevel import LowLevelParams
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.sim import Simulation
-from bullet_cbf.track import TRACKS
+from bullet_cbf.world.lowlevel import LowLevelParams
+from bullet_cbf.world.track import TRACKS
 
 FAST_SEEDS = (0, 1, 2)
 SLOW_SEEDS = tuple(range(20))

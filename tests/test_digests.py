@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from bullet_cbf import output, scenario
-from bullet_cbf.sim import Simulation
+from bullet_cbf import scenario
+from bullet_cbf.sim import Simulation, output
 
 DATA = Path(__file__).resolve().parent / "data"
 DIGESTS = DATA / "digests.json"

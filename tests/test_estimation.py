@@ -14,7 +14,7 @@ import pytest
 from pydantic import ValidationError
 from scipy.stats import chi2
 
-from bullet_cbf.estimation import (
+from bullet_cbf.perception.estimation import (
     SmoothedTrack,
     TrackerBank,
     ctrv_fx,
@@ -24,7 +24,7 @@ from bullet_cbf.estimation import (
     make_filterpy_ukf,
     state_add,
 )
-from bullet_cbf.sensing import (
+from bullet_cbf.perception.sensing import (
     DROPPED,
     NOT_SAMPLED,
     OK,

@@ -1,4 +1,4 @@
-"""Scripted events (:mod:`bullet_cbf.events`) and the Python API examples.
+"""Scripted events (:mod:`bullet_cbf.sim.events`) and the Python API examples.
 
 The physical claims run the full pybullet loop on the shipped ramp merge, edited in code
 so that the car under test is predictable: s1 (main lane) holds 20 m/s with the
@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from bullet_cbf import events, output, scenario
+from bullet_cbf import scenario
 from bullet_cbf.cbf import barrier
 from bullet_cbf.paths import SCENARIOS_DIR
-from bullet_cbf.sim import Simulation
+from bullet_cbf.sim import Simulation, events, output
 
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"

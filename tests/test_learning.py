@@ -299,7 +299,7 @@ def test_methods_share_one_signature_and_pickle():
 def test_alpha_mse_pads_a_shorter_alpha_with_zero_terms():
     """α = [γ] is [γ, 0]: an estimate of two terms against a one-term truth is compared
     term by term, never broadcast."""
-    from bullet_cbf.online import alpha_mse
+    from bullet_cbf.sim.online import alpha_mse
 
     assert alpha_mse([1.0, 0.1], np.array([1.0])) == pytest.approx(0.005)
     assert alpha_mse([2.0], np.array([1.0, 0.2])) == pytest.approx((1.0 + 0.04) / 2)

@@ -1,4 +1,4 @@
-"""Output folders lose nothing (bullet_cbf.output, and run/batch/plot --out).
+"""Output folders lose nothing (bullet_cbf.sim.output, and run/batch/plot --out).
 
 ``run`` replaces only a folder that is an earlier run's own (its summary.json and the
 files a run or ``plot`` writes); anything else, the current folder, a file, a path
@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 from test_scenario_cli import RUN_FILES, one_error, read_summary, run_cli, write_ramp
 
-from bullet_cbf import cli, output
+from bullet_cbf import cli
+from bullet_cbf.sim import output
 
 MARKER_CONTROLLER = """
 from pathlib import Path

@@ -1,6 +1,6 @@
 """The physics of the full-size car: speed holding, tracking, braking, grade, collisions.
 
-Every test builds its own :class:`bullet_cbf.world.World` (its own pybullet client)
+Every test builds its own :class:`bullet_cbf.world.world.World` (its own pybullet client)
 and closes it; the track geometry (pure numpy) is shared per module.  Cars are
 driven by the real low level (pure pursuit + speed loop) unless a test needs an
 open-loop actuation, which then calls :meth:`Car.command` directly.  Tolerances are
@@ -18,13 +18,14 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from bullet_cbf import scenario, track
-from bullet_cbf.geometry import Path
-from bullet_cbf.lowlevel import G, LowLevel, LowLevelParams
+from bullet_cbf import scenario
 from bullet_cbf.sim import Simulation
-from bullet_cbf.track import RampHighway, Roundabout, Route
-from bullet_cbf.vehicle import WHEELS, Car, CarParams, CarState
-from bullet_cbf.world import World
+from bullet_cbf.world import track
+from bullet_cbf.world.geometry import Path
+from bullet_cbf.world.lowlevel import G, LowLevel, LowLevelParams
+from bullet_cbf.world.track import RampHighway, Roundabout, Route
+from bullet_cbf.world.vehicle import WHEELS, Car, CarParams, CarState
+from bullet_cbf.world.world import World
 
 PRM = CarParams()
 LLP = LowLevelParams()

@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bullet_cbf import batch, cli, plots, scenario, video
+from bullet_cbf import batch, cli, scenario
+from bullet_cbf.figures import plots, video
+from bullet_cbf.paths import SCENARIOS_DIR
 
 DURATION = 4.0
 """Simulated time of the test run [s]."""
@@ -165,7 +167,7 @@ def _plant_evil_scenario(folder: Path, marker: Path) -> None:
     """A scenario copy in ``folder`` whose ego runs evil.py (which writes ``marker`` when
     imported), with a safety radius of 7 m."""
     (folder / "evil.py").write_text(EVIL.format(marker=str(marker)))
-    text = (scenario.SCENARIOS_DIR / "ramp_merge.toml").read_text()
+    text = (SCENARIOS_DIR / "ramp_merge.toml").read_text()
     text = text.replace('controller = "impact_aware"', 'controller = "evil.py:Evil"')
     text = text.replace("safety_radius = 6.0", "safety_radius = 7.0")
     (folder / "scenario.toml").write_text(text)
@@ -200,7 +202,7 @@ def test_plotting_a_folder_never_imports_its_controllers(
 def test_plot_of_an_alpha_table_folder_draws_the_error_distributions(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
-    from bullet_cbf.alpha_trial import METHOD_KEYS, REFERENCE_KEYS
+    from bullet_cbf.experiments.alpha_table.trial import METHOD_KEYS, REFERENCE_KEYS
 
     keys = [*METHOD_KEYS.values(), *REFERENCE_KEYS]
     rng = np.random.default_rng(3)

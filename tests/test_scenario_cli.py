@@ -32,10 +32,10 @@ import pytest
 from PIL import Image
 
 import bullet_cbf
-from bullet_cbf import cli, output, scenario
+from bullet_cbf import cli, scenario
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.scenario import ScenarioError
-from bullet_cbf.sim import Simulation
+from bullet_cbf.sim import Simulation, output
 
 SHIPPED_RAMP = SCENARIOS_DIR / "ramp_merge.toml"
 S1_START = "start = { distance_to_merge = [52.0, 60.0] }"

@@ -21,14 +21,15 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bullet_cbf import control, render
+from bullet_cbf import control
 from bullet_cbf.control import Controller, Decision
 from bullet_cbf.envs.encoding import ObservationEncoder
-from bullet_cbf.lowlevel import LowLevelParams
 from bullet_cbf.observation import Observation
+from bullet_cbf.perception.sensing import NoiseParams
 from bullet_cbf.scenario import Scenario, ScenarioError, load
-from bullet_cbf.sensing import NoiseParams
 from bullet_cbf.sim import Simulation
+from bullet_cbf.world import render
+from bullet_cbf.world.lowlevel import LowLevelParams
 
 DRIVER_SPEC = "bullet_cbf.envs.driving:AgentDriver"
 """Controller spec put in the ego's seat (it shows in ``summary()['controllers']``)."""
@@ -56,7 +57,7 @@ class AgentDriver(Controller):
 
 
 def _require_display() -> None:
-    from bullet_cbf.world import require_display
+    from bullet_cbf.world.world import require_display
 
     require_display("render_mode='human' needs it: use 'rgb_array' on a headless machine")
 

@@ -1,0 +1,40 @@
+"""Batches of seeded trials that lose nothing: running them (:mod:`.run`), where they run
+(:mod:`.backends`) and the folder on disk (:mod:`.store`).  The public names are
+importable from here (``bullet_cbf.batch.run_batch``, ``trial``, ``trial_seed``, ...)."""
+
+from bullet_cbf.batch.run import DIGITS, OUTPUTS, BatchResult, run_batch, trial, trial_seed
+from bullet_cbf.batch.store import (
+    FORMAT,
+    MANIFEST,
+    RESULTS,
+    SCENARIO_COPY,
+    BatchError,
+    ResultsStore,
+    check_identity,
+    code_sha256,
+    encode_row,
+    git_commit,
+    read_rows,
+    rows_csv,
+)
+
+__all__ = [
+    "DIGITS",
+    "FORMAT",
+    "MANIFEST",
+    "OUTPUTS",
+    "RESULTS",
+    "SCENARIO_COPY",
+    "BatchError",
+    "BatchResult",
+    "ResultsStore",
+    "check_identity",
+    "code_sha256",
+    "encode_row",
+    "git_commit",
+    "read_rows",
+    "rows_csv",
+    "run_batch",
+    "trial",
+    "trial_seed",
+]

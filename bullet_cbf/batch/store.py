@@ -1,0 +1,183 @@
+"""The batch folder on disk: ``results.jsonl`` (append-only rows), ``manifest.json``.
+
+* :class:`ResultsStore` — one JSON line per trial index, written with
+  :func:`encode_row` (sorted keys, no spaces: byte-stable), flushed and fsynced
+  per row.  On opening, a last line cut short by a kill (no newline) is dropped so
+  its trial runs again; any other unreadable line, or a second row for one index,
+  is an error (the file is never guessed at or silently repaired).
+* The manifest's provenance: :func:`git_commit`, :func:`code_sha256`, and
+  :func:`check_identity` — the refusal to mix two different batches in one folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+RESULTS = "results.jsonl"
+MANIFEST = "manifest.json"
+SCENARIO_COPY = "scenario.toml"
+FORMAT = 1
+"""Version of the batch folder layout and row schema."""
+
+
+class BatchError(ValueError):
+    """A user error in a batch request (bad option, mismatching folder): exit 2."""
+
+
+def encode_row(row: dict[str, Any]) -> str:
+    """The one JSON line of a row (sorted keys, no spaces): byte-stable."""
+    return json.dumps(row, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+# -- the results store ----------------------------------------------------------------------
+class ResultsStore:
+    """``results.jsonl``: append-only, one row per trial index, fsynced per row."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.rows: dict[int, dict[str, Any]] = {}
+        self.lines: dict[int, str] = {}
+        self._load()
+        self._fh = open(path, "a")
+
+    def _load(self) -> None:
+        if not self.path.exists():
+            return
+        data = self.path.read_bytes()
+        good = 0
+        for n, raw in enumerate(data.split(b"\n")[:-1] if data else [], start=1):
+            try:
+                row = json.loads(raw)
+                index = int(row["index"])
+            except (ValueError, KeyError, TypeError):
+                raise BatchError(
+                    f"{self.path}: line {n} is not a result row; refusing to guess "
+                    f"(move the file away to start over)"
+                ) from None
+            if index in self.rows:
+                raise BatchError(f"{self.path}: line {n}: a second row for trial {index}")
+            self.rows[index] = row
+            self.lines[index] = raw.decode()
+            good += len(raw) + 1
+        if good < len(data):  # a row cut short by a kill: drop it, the trial runs again
+            with open(self.path, "r+b") as fh:
+                fh.truncate(good)
+                fh.flush()
+                os.fsync(fh.fileno())
+
+    def append(self, row: dict[str, Any]) -> None:
+        index = int(row["index"])
+        if index in self.rows:
+            raise RuntimeError(f"trial {index} already has a row")  # a bug, not user error
+        line = encode_row(row)
+        self._fh.write(line + "\n")
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self.rows[index] = row
+        self.lines[index] = line
+
+    def drop(self, indices: Iterable[int]) -> None:
+        """Remove rows (``retry_failed``): the one rewrite, atomic."""
+        from bullet_cbf.sim.output import write_atomic
+
+        for i in list(indices):
+            self.rows.pop(i, None)
+            self.lines.pop(i, None)
+        self._fh.close()
+        write_atomic(self.path, "".join(line + "\n" for line in self.lines.values()))
+        self._fh = open(self.path, "a")
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def read_rows(folder: Path) -> list[dict[str, Any]]:
+    """Every complete row of a batch folder, sorted by trial index."""
+    path = Path(folder) / RESULTS
+    rows = []
+    for raw in path.read_text().splitlines(keepends=True):
+        if raw.endswith("\n"):
+            with contextlib.suppress(ValueError):
+                rows.append(json.loads(raw))
+    return sorted(rows, key=lambda r: r["index"])
+
+
+def rows_csv(rows: list[dict[str, Any]]) -> str:
+    """Rows as CSV sorted by index (tracebacks left out: they are in the JSONL)."""
+    import csv
+    import io
+
+    first = ["index", "trial_seed", "status"]
+    keys = sorted({k for r in rows for k in r} - set(first) - {"traceback"})
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(first + keys)
+    for r in sorted(rows, key=lambda r: r["index"]):
+        w.writerow(["" if r.get(k) is None else r.get(k) for k in first + keys])
+    return buf.getvalue()
+
+
+# -- manifest -------------------------------------------------------------------------------
+def git_commit() -> dict[str, Any] | None:
+    """The git commit of the package's checkout (None when not in one)."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit, "dirty": bool(dirty)}
+
+
+def code_sha256() -> str:
+    """sha256 over the package's and the shipped controllers' Python sources."""
+    import hashlib
+
+    from bullet_cbf.paths import CONTROLLERS_DIR
+
+    h = hashlib.sha256()
+    pkg = Path(__file__).resolve().parent
+    for path in sorted(pkg.glob("*.py")) + sorted(CONTROLLERS_DIR.glob("*.py")):
+        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def check_identity(out: Path, old: dict[str, Any], new: dict[str, Any]) -> None:
+    """Refuse (BatchError) when ``old`` (a manifest) is not the batch ``new`` describes."""
+    o = old.get("identity", {})
+    if o.get("scenario_sha256") != new["scenario_sha256"]:
+        raise BatchError(
+            f"{out}: holds a batch of scenario '{o.get('scenario')}' "
+            f"(sha256 {str(o.get('scenario_sha256'))[:12]}), not of '{new['scenario']}' "
+            f"(sha256 {new['scenario_sha256'][:12]}); refusing to mix results: use another --out"
+        )
+    flags = (
+        ("seed", "--seed"),
+        ("controllers", "--controller"),
+        ("duration", "--duration"),
+        ("controller_timeout", "--controller-timeout"),
+    )
+    for key, flag in flags:
+        if o.get(key) != new[key]:
+            raise BatchError(
+                f"{out}: holds a batch with {flag} {o.get(key)!r}, this one has {new[key]!r}; "
+                f"refusing to mix results: use another --out"
+            )

@@ -1,0 +1,495 @@
+"""Paper Table I: how well four methods learn a target driver's α, over roundabout trials.
+
+``bullet-cbf reproduce alpha-table [--trials 200] [--seed S] [--workers W] [--out DIR]``
+runs the trials through the batch machinery (:mod:`bullet_cbf.batch`: one resumable
+row per trial in ``OUT/trials/results.jsonl``) and writes ``OUT/alpha_table.{md,csv,json}``
+with the paper's columns — average MSE (all), std MSE (all), average MSE (best 95 %),
+std MSE (best 95 %) — per method, the paper's values and the relative error beside
+ours, and Fig. 2a/2b of one representative trial into ``OUT/figures``.
+The trial itself (layout, recording, estimates) is
+:mod:`bullet_cbf.experiments.alpha_table.trial`, the figures
+:mod:`bullet_cbf.experiments.alpha_table.figures`; the trial's names and
+:func:`trial_figures` are importable from here too.
+
+**The trial** (:func:`run_trial`). The shipped roundabout (``scenario.load("roundabout")``,
+its motion noise N(0, 1) m/s and sensor noise unchanged) with these changes, made in
+code (:class:`TableLayout`, :func:`table_scenario`):
+
+* the ego learns the target s5 (``[learning] target``);
+* a *pace car* drives on the ring 20 m ahead of s5 with a random stop-and-go speed
+  profile (slow phases at 2–4 m/s for 3–5 s, then the ring's limit for 2–3 s, ramped
+  at 2.5 m/s²), and s5 cruises at 8 m/s: s5 (directly, or behind a car that merged
+  in front of it) closes in, is held by its CBF, falls back, and closes in again —
+  several causal intervals per trial, whatever α is drawn.  Without it a driver with
+  α in the table's range meets only the ring's merging traffic and is constrained
+  briefly or never (a larger α lets a merging car in later): on the shipped layout as
+  of 2026-12-13, 14–62 truth-active ticks per trial and no Ours w/CMS estimate in 12
+  of 24 trials (``TableLayout(pace=None, target_nominal=None)``; with the pace car
+  every trial had one).  The ramp keeps the pace car's decelerations within what the
+  cars behind it can follow (a step from 10 to 3 m/s made s5's *actual* ḣ miss its
+  commanded one by up to 0.8 1/s).  The stop-and-go waves cause some rear-end
+  contacts between other ring cars (``collisions``; ``target_collisions`` counts the
+  target's);
+* s5's α is drawn per trial, uniform on [0.5, 2] × [0, 0.1] 1/s (h scaled by R², see
+  :mod:`bullet_cbf.cbf`), from the trial seed.
+
+**The data each method sees — the ego's only.**  The Simulation's tracker bank keeps
+its history (the bank is rebuilt with ``history`` before the first tick; same
+filters, same numbers); after the run every track of the ego is RTS-smoothed
+(:meth:`~bullet_cbf.perception.estimation.TrackerBank.smoothed`, once per unbroken segment:
+when a track is dropped and at the end).  For every pair (s5, k): h from the
+smoothed positions (the ego's own position is its odometry), ḣ by forward
+difference (aligned with the control applied at that tick,
+:func:`~bullet_cbf.learning.forward_difference_rate`), and the CMS mask from the
+ego's online monitor (``sim.online.records``' causal flag at that tick).  Then
+
+* "Ours w/CMS" — Algorithm 2 per pair on the causal samples, ᾱ = the mean of the
+  pooled D_jk (as :class:`~bullet_cbf.learning.TargetAlphaLearner`), with the
+  scenario's ``[learning]`` thresholds (those of the online learner);
+* "NBF w/CMS" — :func:`~bullet_cbf.learning.fit_nbf` on the causal samples of all pairs;
+* "Parametric-CBF", "NBF w/o CMS" — ridge / NBF on every sample of every pair.
+
+Two reference estimates are recorded beside them (rows ``online`` and ``oracle``):
+the ᾱ the ego's *online* learner had at the end of the run (filtered estimates,
+the same CMS), and Algorithm 2 on the ground-truth active mask (the target's QP
+says which rows bind; for scoring only, never seen by a learner).
+
+**No causal interval, no α.**  A method that gets no usable sample (Ours: an empty
+D) records None, never a made-up α.  The table's statistics are over the trials in
+which *all four* methods have an estimate (paired, the same trials for every
+method); the "no estimate" column counts, per method, the trials left out for it.
+
+**What the ego's controller received** is recorded per trial by a proxy around the
+ego's controller that reads each tick's ``Observation.learned[s5]`` before
+delegating: ``controller_ticks_with_alpha`` (ticks at which it had ᾱ with
+samples > 0), ``controller_first_alpha_t`` and ``controller_alpha_end.*``
+(``ImpactAware.target_alpha``, the α it used for s5 at its last decision).
+
+Units: α [1/s], squared errors [1/s²] (mean over α's two components).  The paper's
+h is in m² (its α in other units), so absolute MSEs are not comparable with its
+numbers; the ordering of the methods is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bullet_cbf.experiments.alpha_table.figures import trial_figures
+from bullet_cbf.experiments.alpha_table.trial import (
+    LAYOUT,
+    METHOD_KEYS,
+    REFERENCE_KEYS,
+    PaceCar,
+    TableLayout,
+    TrialRecorder,
+    TrialResult,
+    _load_text,
+    draw,
+    estimate_all,
+    run_trial,
+    table_scenario,
+    trial_row,
+    trial_scenario,
+)
+
+__all__ = [  # the trial's names stay importable from here (PaceCar: the scenarios' "controller")
+    "LAYOUT",
+    "METHOD_KEYS",
+    "REFERENCE_KEYS",
+    "PaceCar",
+    "TableLayout",
+    "TrialRecorder",
+    "TrialResult",
+    "batch_task",
+    "draw",
+    "estimate_all",
+    "main",
+    "representative_trial",
+    "reproduce_alpha_table",
+    "run_trial",
+    "table_rows",
+    "table_scenario",
+    "timing_share",
+    "trial_figures",
+    "trial_row",
+    "trial_scenario",
+]
+
+PAPER = {
+    "Ours w/CMS": (0.3267, 3.1323, 0.0023, 0.0041),
+    "NBF w/CMS": (0.6905, 3.7423, 0.1678, 0.1477),
+    "Parametric-CBF": (0.3692, 0.2121, 0.3454, 0.1893),
+    "NBF w/o CMS": (0.5832, 0.2754, 0.5531, 0.2481),
+}
+"""Paper Table I (200 trials, motion noise N(0, 1)): average MSE (all), std MSE (all),
+average MSE (best 95 %), std MSE (best 95 %)."""
+STATS = ("mse_all_mean", "mse_all_std", "mse_best_mean", "mse_best_std")
+BEST_FRACTION = 0.95
+
+
+# -- the batch -----------------------------------------------------------------------------
+
+
+def batch_task(spec: dict[str, Any]) -> dict[str, Any]:
+    """Worker entry point (the alpha-table counterpart of :func:`bullet_cbf.batch._task`)."""
+    import gc
+    import os
+    import resource
+
+    from bullet_cbf.batch.run import _current_rss_mb
+
+    t0 = time.perf_counter()
+    base = _load_text(spec["scenario_text"], spec["scenario_source"])
+    row, extra = trial_row(base, spec["trial_seed"], spec["duration"], spec["index"])
+    # Simulation.reset gc.freeze()s what is alive then: a frozen object that ends up in
+    # a reference cycle is never collected.  run_trial detaches the recorder (whose hook
+    # and controller proxy made sim ↔ recorder a cycle: 15 MB per 6 s trial, 1.5 GB per
+    # worker after 70 trials); as a safety net, unfreeze and collect between trials
+    # (the next reset freezes again).
+    gc.unfreeze()
+    gc.collect()
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    perf = {
+        "index": spec["index"],
+        "pid": os.getpid(),
+        "wall_s": time.perf_counter() - t0,
+        "peak_rss_mb": usage.ru_maxrss / 1024.0,
+        "rss_mb": _current_rss_mb(),
+    }
+    return {"row": row, "perf": perf | extra}
+
+
+@contextlib.contextmanager
+def _alpha_trials() -> Iterator[None]:
+    """Make the batch backends run :func:`batch_task` instead of the generic trial.
+
+    ``bullet_cbf.batch.backends`` looks up ``bullet_cbf.batch._task`` when a pool starts
+    mapping (local) or a Ray backend is made, and pickles it by its qualified name,
+    so workers import this module and run :func:`batch_task`.  Everything else of
+    :func:`~bullet_cbf.batch.run_batch` (identity, resume, fsynced rows, failures,
+    manifest, perf) is unchanged.  Not thread-safe: one batch at a time per process.
+    """
+    from bullet_cbf.batch import run as batch
+
+    saved = batch._task
+    batch._task = batch_task
+    try:
+        yield
+    finally:
+        batch._task = saved
+
+
+# -- the table -------------------------------------------------------------------------------
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    """Mean and sample std (ddof = 1) of all values and of the best (smallest) 95 %.
+
+    A statistic that is undefined (the std of one value) is None, shown as "–".
+    """
+    v = np.sort(np.asarray(values, dtype=float))
+    if v.size == 0:
+        return dict.fromkeys(STATS)
+    best = v[: max(1, math.floor(BEST_FRACTION * v.size + 1e-9))]
+
+    def sd(x: NDArray) -> float | None:
+        return float(x.std(ddof=1)) if x.size > 1 else None
+
+    return {
+        "mse_all_mean": float(v.mean()),
+        "mse_all_std": sd(v),
+        "mse_best_mean": float(best.mean()),
+        "mse_best_std": sd(best),
+    }
+
+
+def table_rows(rows: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Report rows (the four methods, then the two references) and counts.
+
+    The statistics of every row are over the *common* trials: status ok and an
+    estimate from each of the four methods.  A reference row uses the common trials
+    in which it has an estimate ("no estimate" says how many it lacks).
+    """
+    ok = [r for r in rows if r.get("status") == "ok"]
+    keys = list(METHOD_KEYS.values())
+    common = [r for r in ok if all(r.get(f"se.{k}") is not None for k in keys)]
+    out = []
+    for name, key in [*METHOD_KEYS.items(), *((v, k) for k, v in REFERENCE_KEYS.items())]:
+        se = [r[f"se.{key}"] for r in common if r.get(f"se.{key}") is not None]
+        row: dict[str, Any] = {
+            "method": name,
+            "trials": len(se),
+            "no_estimate": sum(r.get(f"se.{key}") is None for r in ok),
+            "median_se": float(np.median(se)) if se else None,
+        }
+        row |= _stats(se)
+        paper = PAPER.get(name)
+        for i, stat in enumerate(STATS):
+            row[f"paper_{stat}"] = None if paper is None else paper[i]
+            mine = row[stat]
+            row[f"rel_{stat}"] = (
+                None if paper is None or mine is None else 100.0 * (mine - paper[i]) / paper[i]
+            )
+        out.append(row)
+    counts = {
+        "rows": len(rows),
+        "failed": len(rows) - len(ok),
+        "common": len(common),
+        "no_causal_interval": sum(bool(r.get("no_causal_interval")) for r in ok),
+        "no_truth_active": sum(r.get("truth_active_samples", 0) == 0 for r in ok),
+        "controller_received_alpha": sum(r.get("controller_ticks_with_alpha", 0) > 0 for r in ok),
+        "no_estimate": {
+            name: sum(r.get(f"se.{key}") is None for r in ok)
+            for name, key in [*METHOD_KEYS.items(), *((v, k) for k, v in REFERENCE_KEYS.items())]
+        },
+    }
+    return out, counts
+
+
+def _columns() -> list[Any]:
+    from bullet_cbf.experiments.efficiency import Column
+
+    heads = {
+        "mse_all_mean": "average MSE (all) [1/s²]",
+        "mse_all_std": "std MSE (all) [1/s²]",
+        "mse_best_mean": "average MSE (best 95 %) [1/s²]",
+        "mse_best_std": "std MSE (best 95 %) [1/s²]",
+    }
+    cols = [Column("method", "method")]
+    for stat, head in heads.items():
+        cols.append(Column(stat, head, 4, paper=f"paper_{stat}"))
+        cols.append(Column(f"rel_{stat}", "rel. err. [%]", 0))
+    cols += [Column("trials", "trials"), Column("no_estimate", "no estimate")]
+    return cols
+
+
+def _notes(counts: dict[str, Any], layout: TableLayout, duration: float | None) -> list[str]:
+    (a1, b1), (a2, b2) = layout.alpha_range[:2]
+    return [
+        f"{counts['rows']} trials ({counts['failed']} failed); the statistics are over the "
+        f"{counts['common']} trials in which all four methods gave an estimate. "
+        f"'no estimate' counts, per method, the trials in which it had no usable data "
+        f"(it reports None, never a made-up α): {counts['no_causal_interval']} trials "
+        f"had no causal sample, {counts['no_truth_active']} no ground-truth active one.",
+        f"MSE: mean over α's two components of (α̂ − α)² [1/s²], one value per trial; "
+        f"'best 95 %': the floor(0.95 n) smallest; std: sample std (ddof = 1). Target "
+        f"{layout.target}, α ~ U([{a1}, {b1}] × [{a2}, {b2}]) 1/s per trial, h = "
+        f"(d² − R²)/R²; the paper's h is in m², so its absolute numbers are not comparable "
+        f"with ours, only the ordering of the methods. rel. err. = (ours − paper)/paper.",
+        "Roundabout with the paper's motion noise N(0, 1) m/s; "
+        + (
+            f"{layout.target} cruises at {layout.target_nominal} m/s behind a stop-and-go "
+            f"pace car ({layout.pace_slow[0]}–{layout.pace_slow[1]} m/s for "
+            f"{layout.pace_slow_time[0]}–{layout.pace_slow_time[1]} s, then "
+            f"{layout.pace_fast} m/s, ramped at {layout.pace_ramp} m/s²)"
+            if layout.pace is not None
+            else "the shipped layout"
+        )
+        + f"; duration {'the scenario’s' if duration is None else f'{duration} s'}.",
+        "Data: the ego's estimates only — RTS-smoothed tracks, forward-difference ḣ, the "
+        "CMS mask of the ego's online monitor. Ours w/CMS = Algorithm 2 per pair on causal "
+        "samples (pooled D); NBF w/CMS on causal samples; Parametric-CBF and NBF w/o CMS "
+        "on every sample.",
+        "References (no paper value): the ego's online ᾱ at the end of the run (filtered "
+        "estimates), and Algorithm 2 on the ground-truth active mask (the target's own QP "
+        "says which rows bind): the error that is left when the selection is perfect.",
+        f"The ego's controller had ᾱ (Observation.learned, samples > 0) during "
+        f"{counts['controller_received_alpha']} of {counts['rows'] - counts['failed']} trials.",
+    ]
+
+
+ALPHA_FORMS = ("hocbf", "paper")
+"""Barrier forms of the drivers, one table each (every car of a trial in the same form)."""
+
+
+def reproduce_alpha_table(
+    out: Path,
+    trials: int = 200,
+    seed: int = 0,
+    workers: int | None = None,
+    backend: str = "local",
+    ray_address: str | None = None,
+    duration: float | None = None,
+    retry_failed: bool = False,
+    progress: bool = True,
+    figures: bool = True,
+    forms: tuple[str, ...] = ALPHA_FORMS,
+) -> dict[str, Path]:
+    """One table per barrier form: trials in ``out/<form>/trials``, the table in
+    ``out/<form>/alpha_table.*``, and both tables in ``out/alpha_table.md``."""
+    from bullet_cbf.sim.output import write_atomic
+
+    out = Path(out)
+    paths: dict[str, Path] = {}
+    parts = []
+    for form in forms:
+        mine = _reproduce_form(
+            out / form, form, trials, seed, workers, backend, ray_address, duration,
+            retry_failed, progress, figures,
+        )  # fmt: skip
+        parts.append(mine["md"].read_text())
+        paths |= {f"{form}_{k}": v for k, v in mine.items()}
+    write_atomic(out / "alpha_table.md", "\n".join(parts))
+    return {"md": out / "alpha_table.md"} | paths
+
+
+def _reproduce_form(
+    out: Path,
+    form: str,
+    trials: int,
+    seed: int,
+    workers: int | None,
+    backend: str,
+    ray_address: str | None,
+    duration: float | None,
+    retry_failed: bool,
+    progress: bool,
+    figures: bool,
+) -> dict[str, Path]:
+    """Run (or resume) one form's trials into ``out/trials`` and write ``out/alpha_table.*``."""
+    from bullet_cbf import scenario
+    from bullet_cbf.batch import BatchError, git_commit, run_batch
+    from bullet_cbf.experiments.efficiency import write_table
+    from bullet_cbf.sim.output import versions
+
+    try:
+        base = scenario.with_barrier(table_scenario(), form)
+    except scenario.ScenarioError as exc:
+        raise BatchError(str(exc)) from None
+    with _alpha_trials():
+        res = run_batch(
+            base,
+            trials,
+            out / "trials",
+            seed=seed,
+            duration=duration,
+            workers=workers,
+            backend=backend,
+            ray_address=ray_address,
+            retry_failed=retry_failed,
+            progress=progress,
+        )
+    rows = [r for r in res.rows if r["index"] < trials]
+    report, counts = table_rows(rows)
+    meta = {
+        "experiment": "alpha-table",
+        "barrier": form,
+        "trials": trials,
+        "seed": seed,
+        "duration": duration,
+        "layout": asdict(LAYOUT),
+        "counts": counts,
+        "median_se": {r["method"]: r["median_se"] for r in report},
+        "scenario_sha256": base.sha256,
+        "versions": versions(),
+        "git": git_commit(),
+    }
+    drivers = {"hocbf": "acceleration-level", "paper": "the paper's speed-level"}.get(form, form)
+    title = (
+        f"α estimation accuracy (paper Table I), {drivers} drivers (barrier {form}): "
+        f"{trials} roundabout trials, seed {seed}"
+    )
+    paths = write_table(
+        out, "alpha_table", title, _columns(), report, _notes(counts, LAYOUT, duration), meta
+    )
+    if figures:
+        pick = representative_trial(rows)
+        if pick is not None:
+            figure_paths = trial_figures(out, pick, out / "figures")
+            paths |= {f"figure_{k}": p for k, p in enumerate(figure_paths)}
+    return paths
+
+
+def representative_trial(rows: list[dict[str, Any]]) -> int | None:
+    """The trial whose Ours w/CMS squared error is the median one (None if none has one)."""
+    ok = [r for r in rows if r.get("status") == "ok" and r.get("se.ours_cms") is not None]
+    if not ok:
+        return None
+    ok.sort(key=lambda r: (r["se.ours_cms"], r["index"]))
+    return int(ok[(len(ok) - 1) // 2]["index"])
+
+
+def timing_share(folder: Path) -> dict[str, float] | None:
+    """Share of the tick spent in learning, from ``folder/perf.json`` (this run's trials)."""
+    path = Path(folder) / "perf.json"
+    if not path.exists():
+        return None
+    perf = [p for p in json.loads(path.read_text())["trials"] if p.get("tick_s")]
+    if not perf:
+        return None
+    share = [p["learning_s"] / p["tick_s"] for p in perf]
+    ticks = sum(p["ticks"] for p in perf)
+    return {
+        "trials": len(perf),
+        "learning_share_mean": float(np.mean(share)),
+        "learning_ms_per_tick": 1e3 * sum(p["learning_s"] for p in perf) / ticks,
+        "tick_ms": 1e3 * sum(p["tick_s"] for p in perf) / ticks,
+    }
+
+
+# -- python -m bullet_cbf.experiments.alpha_table.table figures ... ----------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m bullet_cbf.experiments.alpha_table.table",
+        description="Fig. 2a/2b of alpha-table trials (each is re-run: same seed, same data).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    fig = sub.add_parser("figures", help="Fig. 2a and 2b of trials of a reproduce folder")
+    fig.add_argument(
+        "folders", nargs="*", type=Path, help="reproduce alpha-table OUT folders (or OUT/trials)"
+    )
+    fig.add_argument(
+        "--trial",
+        type=int,
+        action="append",
+        help="trial index (repeatable; default: the trial with the median Ours w/CMS error)",
+    )
+    fig.add_argument(
+        "--seed",
+        type=int,
+        action="append",
+        help="a fresh trial with this seed (no folder needed; repeatable)",
+    )
+    fig.add_argument("--duration", type=float, help="with --seed: simulated time [s]")
+    fig.add_argument("--out", type=Path, help="where to write (default: FOLDER/figures)")
+    args = parser.parse_args(argv)
+    if not args.folders and not args.seed:
+        parser.error("give a folder or --seed")
+    written: list[Path] = []
+    try:
+        for folder in args.folders:
+            from bullet_cbf.batch.store import read_rows
+
+            sub_folder = folder / "trials" if (folder / "trials").exists() else folder
+            picks = args.trial or [representative_trial(read_rows(sub_folder))]
+            for index in picks:
+                if index is None:
+                    raise FileNotFoundError(f"{folder}: no trial with an Ours w/CMS estimate")
+                written += trial_figures(folder, index, args.out or folder / "figures")
+        for seed in args.seed or []:
+            out = args.out or Path("runs") / "alpha-figures"
+            written += trial_figures(None, 0, out, seed=seed, duration=args.duration)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"alpha_table: error: {exc}", file=sys.stderr)
+        return 2
+    for p in written:
+        print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,512 @@
+"""Paper reproductions over the batch machinery, and a report writer with the paper beside us.
+
+Two parts any reproduction reuses:
+
+* :func:`run_grid` — one batch (:func:`bullet_cbf.batch.run_batch`) per scenario and
+  method into ``OUT/<scenario key>/<method>/``, all on the same batch seed, so trial
+  ``i`` of every method starts from the same positions with the same noise
+  (paired trials); one backend (process pool or Ray connection) serves them all;
+  reruns resume each batch.
+* :func:`write_table` — a table of our numbers with the paper's beside them, as
+  Markdown, CSV and JSON (:class:`Column`, :class:`Stat`).
+
+The efficiency experiment (paper Sec. IV-B): ego = ``impact_aware`` vs ego =
+``cbf_qp``, the others ``cbf_qp`` at 20 m/s nominal, on four scenarios
+(:data:`EFFICIENCY_SCENARIOS`) and in both barrier forms (every car of a trial in
+the same form, :func:`bullet_cbf.scenario.with_barrier`), into
+``OUT/<form>/<scenario>/<method>/``.  Reported per form, scenario and method: the
+task completion time (censored: an unfinished task counts as the trial's duration;
+and over the seeds where both egos finished), the paired gain with a Wilcoxon
+signed-rank test, deadlocks, collisions, min h, min TTC and the others' deviation
+(:data:`EFFICIENCY_NOTES`).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bullet_cbf.batch import BatchError, read_rows, run_batch
+from bullet_cbf.batch.backends import make_backend
+from bullet_cbf.sim.output import write_atomic
+
+EFFICIENCY_SCENARIOS: dict[str, str] = {
+    "ramp_merge_cautious": "ramp: the efficiency scenario (cautious main-lane car)",
+    "ramp_merge": "ramp: the control (assertive main-lane car)",
+    "ramp_merge_paper": "ramp: the paper's spawn, 38–46 m before the merge",
+    "roundabout_entry": "roundabout: the ego meets a circulating car at its entry",
+}
+"""Scenario → its role in the experiment (shipped scenarios, loaded by name)."""
+EFFICIENCY_FORMS = ("hocbf", "paper")
+"""Barrier forms the experiment runs (every car of a trial in the same form)."""
+EFFICIENCY_METHODS: dict[str, dict[str, str]] = {
+    "impact_aware": {"ego": "impact_aware"},
+    "cbf_qp": {"ego": "cbf_qp"},
+}
+"""Method name → controller overrides (the others keep the scenario's ``cbf_qp``)."""
+
+_PAPER_RAMP = {"impact_aware": (3.42, 1.34), "cbf_qp": (4.24, 1.54), "improvement": 19.34}
+_PAPER_ROUNDABOUT = {"impact_aware": (9.77, 3.60), "cbf_qp": (10.26, 3.83), "improvement": 4.87}
+PAPER_EFFICIENCY: dict[str, dict[str, Any]] = {
+    "ramp_merge": _PAPER_RAMP,
+    "ramp_merge_cautious": _PAPER_RAMP,
+    "ramp_merge_paper": _PAPER_RAMP,
+    "roundabout": _PAPER_ROUNDABOUT,
+    "roundabout_entry": _PAPER_ROUNDABOUT,
+}
+"""The paper's task completion times, mean ± std [s], 100 trials, and its improvement [%],
+beside each of our scenarios of that experiment (ramp or roundabout)."""
+
+
+def paper_efficiency(key: str) -> dict[str, Any]:
+    """The paper's numbers for a scenario key (``ramp_merge`` or ``hocbf/ramp_merge``)."""
+    return PAPER_EFFICIENCY.get(key.rsplit("/", 1)[-1], {})
+
+
+# -- the generic report writer --------------------------------------------------------------
+@dataclass(frozen=True)
+class Stat:
+    """A mean ± std over ``n`` values (shown as ``mean ± std``)."""
+
+    mean: float | None
+    std: float | None
+    n: int = 0
+
+    @classmethod
+    def of(cls, values: list[float]) -> Stat:
+        """Mean and sample standard deviation (ddof = 1) of the finite values."""
+        v = np.asarray([x for x in values if x is not None and math.isfinite(x)], float)
+        if v.size == 0:
+            return cls(None, None, 0)
+        return cls(float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size))
+
+
+@dataclass(frozen=True)
+class Column:
+    """One column of a report: ``row[key]``, and ``row[paper]`` beside it when given."""
+
+    key: str
+    header: str
+    """With the unit, e.g. ``completion time [s]``."""
+    digits: int = 2
+    paper: str | None = None
+    """Row key of the paper's value for this column (shown in the next column)."""
+
+
+def _fmt(value: Any, digits: int) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, Stat):
+        if value.mean is None:
+            return "–"
+        return f"{value.mean:.{digits}f} ± {value.std:.{digits}f}"
+    if isinstance(value, tuple) and len(value) == 2:
+        return f"{value[0]:.{digits}f} ± {value[1]:.{digits}f}"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def _plain(value: Any, digits: int = 6) -> Any:
+    """A JSON-able value: Stat/tuple → {mean, std[, n]}, floats rounded."""
+    if isinstance(value, Stat):
+        return {"mean": _plain(value.mean), "std": _plain(value.std), "n": value.n}
+    if isinstance(value, tuple) and len(value) == 2:
+        return {"mean": value[0], "std": value[1]}
+    if isinstance(value, float):
+        return round(value, digits) if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _plain(v, digits) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_plain(v, digits) for v in value]
+    return value
+
+
+def write_table(
+    out: Path,
+    stem: str,
+    title: str,
+    columns: list[Column],
+    rows: list[dict[str, Any]],
+    notes: list[str] = (),
+    meta: dict[str, Any] | None = None,
+) -> dict[str, Path]:
+    """Write ``stem.md``, ``stem.csv`` and ``stem.json`` into ``out``; return their paths.
+
+    Markdown shows each column with its paper column beside it ("paper"); the CSV has
+    one column per value (a :class:`Stat` becomes ``key_mean``, ``key_std``, ``key_n``);
+    the JSON holds the rows, the column headers, the notes and ``meta``.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    heads, cells = [], []
+    for c in columns:
+        heads.append(c.header)
+        if c.paper:
+            heads.append(f"{c.header.split(' [')[0]} (paper)")
+    for r in rows:
+        line = []
+        for c in columns:
+            line.append(_fmt(r.get(c.key), c.digits))
+            if c.paper:
+                line.append(_fmt(r.get(c.paper), c.digits))
+        cells.append(line)
+
+    def cell(text: str) -> str:  # a '|' inside a cell would split it
+        return str(text).replace("|", "\\|")
+
+    md = [f"# {title}", "", "| " + " | ".join(map(cell, heads)) + " |", "|" + "---|" * len(heads)]
+    md += ["| " + " | ".join(map(cell, line)) + " |" for line in cells]
+    if notes:
+        md += ["", *[f"- {n}" for n in notes]]
+    paths = {"md": out / f"{stem}.md", "csv": out / f"{stem}.csv", "json": out / f"{stem}.json"}
+    write_atomic(paths["md"], "\n".join(md) + "\n")
+
+    keys = [k for c in columns for k in (c.key, c.paper) if k]
+    flat_rows = []
+    for r in rows:
+        flat: dict[str, Any] = {}
+        for k in keys:
+            v = r.get(k)
+            if isinstance(v, Stat | tuple):
+                p = _plain(v)
+                for part, x in p.items():
+                    flat[f"{k}_{part}"] = x
+            else:
+                flat[k] = _plain(v)
+        flat_rows.append(flat)
+    # columns with a value in some row (a column empty in every row says nothing)
+    fields = [
+        k
+        for k in dict.fromkeys(k for f in flat_rows for k in f)
+        if any(f.get(k) is not None for f in flat_rows)
+    ]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fields, lineterminator="\n")
+    w.writeheader()
+    for f in flat_rows:
+        w.writerow({k: "" if f.get(k) is None else f.get(k) for k in fields})
+    write_atomic(paths["csv"], buf.getvalue())
+    doc = {
+        "title": title,
+        "columns": [{"key": c.key, "header": c.header, "paper": c.paper} for c in columns],
+        "rows": [_plain(r) for r in rows],
+        "notes": list(notes),
+        "meta": _plain(meta or {}),
+    }
+    write_atomic(paths["json"], json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    return paths
+
+
+# -- running a grid of paired batches -------------------------------------------------------
+def run_grid(
+    out: Path,
+    scenarios: dict[str, Any],
+    methods: dict[str, dict[str, str]],
+    trials: int,
+    seed: int = 0,
+    workers: int | None = None,
+    backend: str = "local",
+    ray_address: str | None = None,
+    duration: float | None = None,
+    retry_failed: bool = False,
+    progress: bool = True,
+) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """One batch per (scenario key, method) in ``out/<key>/<method>``; rows by index.
+
+    ``scenarios`` maps a key (a relative folder, e.g. ``hocbf/ramp_merge``) to a
+    loaded :class:`~bullet_cbf.scenario.Scenario`, so every method of a key runs the
+    same text.  The code cannot be pinned that way: :func:`grid_provenance` tells
+    afterwards whether all batches ran the same sources.
+    """
+    if not isinstance(trials, int) or trials < 1:
+        raise BatchError(f"--trials: must be a whole number >= 1 (got {trials})")
+    shared = make_backend(backend, workers, ray_address)
+    rows = {}
+    try:
+        for key, sc in scenarios.items():
+            for name, controllers in methods.items():
+                res = run_batch(
+                    sc,
+                    trials,
+                    out / key / name,
+                    seed=seed,
+                    controllers=controllers,
+                    duration=duration,
+                    backend=shared,
+                    retry_failed=retry_failed,
+                    progress=progress,
+                )
+                rows[key, name] = [r for r in res.rows if r["index"] < trials]
+    finally:
+        shared.close()
+    return rows
+
+
+def grid_provenance(out: Path, keys: list[tuple[str, str]]) -> tuple[dict[str, Any], list[str]]:
+    """Per batch: scenario and code sha256 and git commit; and warnings when the batches
+    of one scenario ran different scenario texts or any two batches different code."""
+    prov, warnings = {}, []
+    for sc, method in keys:
+        m = json.loads((out / sc / method / "manifest.json").read_text())
+        runs = [r for r in m.get("runs", []) if r.get("ran") != 0]  # those that made rows
+        prov[f"{sc}/{method}"] = {
+            "scenario_sha256": m["identity"]["scenario_sha256"],
+            "code_sha256": sorted({r.get("code_sha256") for r in runs} - {None}),
+            "git": [r.get("git") for r in runs],
+        }
+    for sc in dict.fromkeys(k[0] for k in keys):
+        shas = {p["scenario_sha256"] for k, p in prov.items() if k.rsplit("/", 1)[0] == sc}
+        if len(shas) > 1:
+            warnings.append(f"WARNING: the {sc} batches ran different scenario files: not paired")
+    if len({c for p in prov.values() for c in p["code_sha256"]}) > 1:
+        warnings.append(
+            "WARNING: the batches ran different source code (edited during the run); "
+            "rerun into a new folder for a clean comparison"
+        )
+    return prov, warnings
+
+
+# -- the efficiency experiment --------------------------------------------------------------
+def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
+    v = [r[key] for r in rows if r.get(key) is not None]
+    return float(np.mean(v)) if v else None
+
+
+def _min(rows: list[dict[str, Any]], key: str) -> float | None:
+    return min((r[key] for r in rows if r.get(key) is not None), default=None)
+
+
+def censored_time(row: dict[str, Any]) -> float | None:
+    """The task time, or the run's duration when the task did not finish [s]."""
+    if row.get("task_time_censored") is not None:
+        return row["task_time_censored"]
+    return row.get("task_time") if row.get("task_time") is not None else row.get("sim_time")
+
+
+def paired_stats(base: list[dict[str, Any]], other: list[dict[str, Any]]) -> dict[str, Any]:
+    """Paired comparison of ``other`` against ``base`` on the seeds both ran (same index).
+
+    Censored times (unfinished = duration): gain = T_base − T_other per seed [s] as a
+    :class:`Stat`, improvement in % of the base's censored mean, faster/slower seed
+    counts, and the two-sided Wilcoxon signed-rank p-value (scipy; zero differences
+    dropped, needs ≥ 6 non-zero pairs).  Over the seeds where both finished: the
+    two means and the improvement.
+    """
+    from scipy.stats import wilcoxon
+
+    mine = {r["index"]: r for r in other if r["status"] == "ok"}
+    pairs = [(r, mine[r["index"]]) for r in base if r["status"] == "ok" and r["index"] in mine]
+    out: dict[str, Any] = {"paired_n": len(pairs)}
+    if not pairs:
+        return out
+    a = np.array([(censored_time(b), censored_time(o)) for b, o in pairs], dtype=float)
+    diff = a[:, 0] - a[:, 1]
+    out["paired_gain"] = Stat.of(list(diff))
+    out["improvement"] = 100.0 * float(diff.mean() / a[:, 0].mean())
+    out["faster_in"] = int(np.sum(diff > 1e-9))
+    out["slower_in"] = int(np.sum(diff < -1e-9))
+    out["faster_slower"] = f"{out['faster_in']}/{out['slower_in']}"
+    nonzero = diff[np.abs(diff) > 1e-9]
+    out["wilcoxon_p"] = float(wilcoxon(nonzero).pvalue) if nonzero.size >= 6 else None
+    both = [(b["task_time"], o["task_time"]) for b, o in pairs
+            if b.get("task_time") is not None and o.get("task_time") is not None]  # fmt: skip
+    out["both_n"] = len(both)
+    if both:
+        f = np.array(both)
+        out["improvement_both"] = 100.0 * float((f[:, 0] - f[:, 1]).mean() / f[:, 0].mean())
+    return out
+
+
+def efficiency_rows(
+    grid: dict[tuple[str, str], list[dict[str, Any]]], base: str = "cbf_qp"
+) -> list[dict[str, Any]]:
+    """One report row per (scenario key, method), with the paper's numbers and paired stats."""
+    out = []
+    for (key, method), rows in grid.items():
+        ok = [r for r in rows if r["status"] == "ok"]
+        done = [r for r in ok if r["task_time"] is not None]
+        form, _, sc = key.rpartition("/")
+        paper = paper_efficiency(key)
+        ref = grid.get((key, base))
+        both = {r["index"] for r in done}  # the seeds where every method of this key finished
+        for (k, _), others in grid.items():
+            if k == key:
+                both &= {r["index"] for r in others if r.get("task_time") is not None}
+        row: dict[str, Any] = {
+            "scenario": sc,
+            "form": form or None,
+            "method": method,
+            "trials": len(rows),
+            "failed": len(rows) - len(ok),
+            "not_completed": len(ok) - len(done),
+            "task_time": Stat.of([censored_time(r) for r in ok]),
+            "task_time_paper": paper.get(method),
+            "task_time_both": Stat.of([r["task_time"] for r in done if r["index"] in both]),
+            "cmd_deviation_ego": _mean(ok, "cmd_deviation_ego"),
+            "cmd_deviation_others": _mean(ok, "cmd_deviation_others"),
+            "speed_deviation_integral_others": _mean(ok, "speed_deviation_integral_others"),
+            "min_distance": _min(ok, "min_distance"),
+            "min_h": _min(ok, "min_h"),
+            "ttc_min": _min(ok, "ttc_min"),
+            "pet_min": _min(ok, "pet_min"),
+            "collisions": sum(r["collisions"] for r in ok),
+            "trials_with_collision": sum(r["collisions"] > 0 for r in ok),
+            "collisions_trials": f"{sum(r['collisions'] for r in ok)} "
+            f"({sum(r['collisions'] > 0 for r in ok)})",
+            "emergency_brakes": sum(r["emergency_brakes"] for r in ok),
+            "infeasible_steps": sum(r["infeasible_steps"] for r in ok),
+            "unreachable_commands": sum(r.get("unreachable_commands") or 0 for r in ok),
+            "deadlocks": sum(bool(r["deadlock"]) for r in ok),
+        }
+        if method != base and ref is not None:
+            row |= paired_stats(ref, rows)
+            row["improvement_paper"] = paper.get("improvement")
+        out.append(row)
+    return out
+
+
+EFFICIENCY_COLUMNS = [
+    Column("form", "barrier"),
+    Column("scenario", "scenario"),
+    Column("method", "ego"),
+    Column("task_time", "completion time [s]", 2, paper="task_time_paper"),
+    Column("improvement", "improvement [%]", 1, paper="improvement_paper"),
+    Column("paired_gain", "paired gain [s]", 2),
+    Column("faster_slower", "faster/slower"),
+    Column("wilcoxon_p", "Wilcoxon p", 4),
+    Column("task_time_both", "both finished [s]", 2),
+    Column("improvement_both", "improvement, both finished [%]", 1),
+    Column("not_completed", "not completed"),
+    Column("deadlocks", "deadlocks"),
+    Column("collisions_trials", "collisions (trials)"),
+    Column("min_h", "min h", 3),
+    Column("ttc_min", "min TTC [s]", 2),
+    Column("cmd_deviation_others", "others' command deviation [m/s]", 2),
+    Column("emergency_brakes", "infeasibility onsets"),
+    Column("unreachable_commands", "unreachable commands"),
+]
+
+EFFICIENCY_NOTES = [
+    "completion time: the task completion time (ramp: both cars 20 m past the merge "
+    "point; roundabout_entry: the ego 20 m past its merge point), mean ± sample std "
+    "over all trials, censored: a task not finished within the scenario's duration "
+    "counts as that duration ('not completed' says how many); 'both finished': over "
+    "the seeds where both egos finished.",
+    "improvement: (T_cbf_qp − T_impact_aware) / T_cbf_qp × 100 on the paired censored "
+    "means; 'paired gain' is T_cbf_qp − T_impact_aware per seed, 'faster/slower' the "
+    "seeds where impact_aware finished first / last (the rest are ties); Wilcoxon p: "
+    "two-sided signed-rank test on the non-zero paired differences (scipy).",
+    "deadlock: for 3 s every unfinished task car commanded ≤ 0.5 m/s or had an "
+    "infeasible QP (on commanded speeds, so that motion noise cannot hide it).",
+    "min h: the smallest h = (d² − R²)/R² over every pair, tick and trial (h < 0: a car "
+    "inside another's safety disc); min TTC: SUMO's time-to-collision at constant "
+    "velocities of the car rectangles, the smallest over every pair, tick and trial.",
+    "others' command deviation: mean |commanded − nominal speed| over the task window, "
+    "averaged over the other cars, then over trials.",
+    "infeasibility onsets: CBF-QP infeasibility episodes (all cars); unreachable "
+    "commands: feasible commands further below the speed than the car can brake in "
+    "one control period, in the form's reading (bullet_cbf.cbf.unreachable).",
+    "barrier: 'hocbf' = every car enforces its row at acceleration level, 'paper' = the "
+    "paper's speed-level form (bullet_cbf.cbf); both egos in the same form as the others.",
+    "paper: Lyu et al., Sec. IV-B, 100 trials each, on their ramp and roundabout "
+    "(beside each of our ramp scenarios and roundabout_entry); its roundabout "
+    "improvement (4.87 %) does not follow from its means ((10.26 − 9.77) / 10.26 = 4.78 %).",
+]
+
+
+def efficiency_scenarios(
+    names: tuple[str, ...] | None = None, forms: tuple[str, ...] = EFFICIENCY_FORMS
+) -> dict[str, Any]:
+    """``{"<form>/<scenario>": Scenario}`` of the experiment (every car in that form)."""
+    from bullet_cbf import scenario as scenario_mod
+
+    try:
+        base = {n: scenario_mod.load(n) for n in (names or tuple(EFFICIENCY_SCENARIOS))}
+    except scenario_mod.ScenarioError as exc:
+        raise BatchError(str(exc)) from None
+    out = {}
+    for form in forms:
+        for name, sc in base.items():
+            out[f"{form}/{name}"] = scenario_mod.with_barrier(sc, form)
+    return out
+
+
+def reproduce_efficiency(
+    out: Path,
+    trials: int = 100,
+    seed: int = 0,
+    scenarios: tuple[str, ...] | None = None,
+    forms: tuple[str, ...] = EFFICIENCY_FORMS,
+    figure: bool = True,
+    **options: Any,
+) -> dict[str, Path]:
+    """Run the efficiency experiment into ``out``; write ``efficiency.{md,csv,json}`` and
+    the paper-style figure of a representative paired seed
+    (:mod:`bullet_cbf.figures.efficiency`)."""
+    from bullet_cbf.batch import git_commit
+    from bullet_cbf.sim.output import versions
+
+    keys = efficiency_scenarios(scenarios, forms)
+    grid = run_grid(out, keys, EFFICIENCY_METHODS, trials, seed, **options)
+    rows = efficiency_rows(grid)
+    provenance, warnings = grid_provenance(out, list(grid))
+    meta = {
+        "batches": provenance,
+        "experiment": "efficiency",
+        "trials": trials,
+        "seed": seed,
+        "duration": options.get("duration"),
+        "methods": EFFICIENCY_METHODS,
+        "scenarios": {k: EFFICIENCY_SCENARIOS.get(k.rsplit("/", 1)[-1], "") for k in keys},
+        "versions": versions(),
+        "git": git_commit(),
+    }
+    title = f"Task efficiency: impact-aware vs CBF-QP ego ({trials} paired trials, seed {seed})"
+    notes = [*warnings, *EFFICIENCY_NOTES]
+    paths = write_table(out, "efficiency", title, EFFICIENCY_COLUMNS, rows, notes, meta)
+    if figure:
+        from bullet_cbf.figures.efficiency import representative_figure
+
+        paths |= representative_figure(out, grid, keys, duration=options.get("duration"))
+    return paths
+
+
+def load_grid(out: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """The rows of every ``out/[<form>/]<scenario>/<method>/results.jsonl`` (for plots)."""
+    grid = {}
+    for pattern in ("*/*/results.jsonl", "*/*/*/results.jsonl"):
+        for path in sorted(Path(out).glob(pattern)):
+            key = path.parent.parent.relative_to(out).as_posix()
+            grid[key, path.parent.name] = read_rows(path.parent)
+    return grid
+
+
+EXPERIMENTS = {"efficiency": reproduce_efficiency}
+"""``bullet-cbf reproduce NAME`` → the function that runs it and writes its report."""
+
+
+def _reproduce_alpha_table(out: Path, **options: Any) -> dict[str, Path]:
+    """Paper Table I (α-estimation accuracy): see
+    :mod:`bullet_cbf.experiments.alpha_table.table`."""
+    from bullet_cbf.experiments.alpha_table.table import reproduce_alpha_table
+
+    return reproduce_alpha_table(out, **options)
+
+
+EXPERIMENTS["alpha-table"] = _reproduce_alpha_table
+
+
+def reproduce(name: str, out: Path, **options: Any) -> dict[str, Path]:
+    """Run the named paper experiment (see :data:`EXPERIMENTS`)."""
+    if name not in EXPERIMENTS:
+        raise BatchError(f"reproduce: unknown experiment '{name}' ({', '.join(EXPERIMENTS)})")
+    return EXPERIMENTS[name](Path(out), **options)

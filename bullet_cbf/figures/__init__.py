@@ -1,0 +1,1 @@
+"""Paper-style figures and videos of run, batch and reproduce folders."""

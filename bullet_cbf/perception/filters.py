@@ -1,0 +1,466 @@
+"""Filter models and their two backends, used by the trackers of
+:mod:`bullet_cbf.perception.estimation`.
+
+Models (``NoiseParams.filter``):
+
+* ``"ekf"`` (default) and ``"ukf"`` — constant turn rate and velocity (CTRV), state
+  s = [x, y, v, ψ, ω] [m, m, m/s, rad, rad/s], measurement z = [x, y, v, ψ] = s[:4].
+  A car on a 25 m ring turns at up to 0.5 rad/s; CTRV carries ω, so the turn is
+  predicted instead of being absorbed as 5–6 m/s² of unexplained acceleration.
+  Process noise: white longitudinal acceleration (``accel_std``) and white yaw
+  acceleration (``yaw_accel_std``), mapped with the heading of the prior.  The
+  extended filter linearises f over one control tick (0.05 s), where CTRV is nearly
+  linear: its errors equal the unscented filter's to 3 digits at ~half the cost.  The
+  unscented one uses Merwe points α = 1, β = 2, κ = 0 (no negative weight) and the
+  circular mean atan2(Σ w sin ψ, Σ w cos ψ).  Every heading difference (innovation,
+  residual) is wrapped to [−π, π].
+* ``"kf"`` — constant velocity, s = [x, y, vx, vy] [m, m, m/s, m/s]; z is converted to
+  [x, y, v cos ψ, v sin ψ] with R mapped through the Jacobian.  Cheaper, lags in turns.
+
+``_Ctrv`` / ``_Cv`` hold what differs between the models outside the filter equations:
+measurement preparation, the initial state of a track and the reported (x, y, vx, vy)
+with its covariance.  Measurement noise R = diag(max(σ, floor)²) with ``R_FLOOR_STD``:
+with zero sensor noise the filter then follows the measurements (gain ≈ 1) while every
+matrix it inverts stays positive definite.
+
+Two backends compute the same numbers (``_CORES`` maps (model, backend) to a core):
+``"filterpy"`` (one filterpy filter object per pair — the reference, kept so that the
+equations stay checked against a maintained library) and ``"batched"`` (the same
+equations on stacked arrays over all pairs — the default, since one tick updates every
+(observer, target) pair and per-object Python calls would dominate; its cost is numpy's
+per-call overhead, so it keeps calls few).  ``tests/test_estimation.py`` checks that the
+two agree.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import (
+    ExtendedKalmanFilter,
+    KalmanFilter,
+    MerweScaledSigmaPoints,
+    UnscentedKalmanFilter,
+)
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from bullet_cbf.perception.sensing import NoiseParams, wrap_angle
+
+Backend = Literal["batched", "filterpy"]
+
+GATE = float(chi2.ppf(0.999, 4))
+"""Mahalanobis² gate on the 4-D innovation (χ² 99.9 %) [-]."""
+R_FLOOR_STD = np.array([0.01, 0.01, 0.01, 1e-3])
+"""Floor on the measurement std of [x, y, v, ψ] [m, m, m/s, rad]."""
+INIT_YAW_RATE_STD = 0.5
+"""Prior std of ω of a new CTRV track [rad/s] (the ring's largest yaw rate)."""
+SLOW_SPEED = 0.5
+"""Below max(SLOW_SPEED, 3 σ_v) [m/s] of measured speed the measured heading — the
+course atan2(vy, vx), random for a car at rest — gets std π: it cannot gate or steer."""
+_UKF_POINTS = dict(n=5, alpha=1.0, beta=2.0, kappa=0.0)
+_EYE5 = np.eye(5)
+
+
+# --- CTRV model, shared by both backends (works on (..., 5) arrays) ---------------
+
+
+def ctrv_fx(s: NDArray, dt: float | NDArray) -> NDArray:
+    """CTRV transition over dt [s] (a scalar, or one per row of s (m, 5)): the chord of
+    the arc, written with sinc so that ω = 0 is exact."""
+    half = s[..., 4] * (0.5 * dt)
+    mid = s[..., 3] + half  # heading at mid-step: the direction of the chord
+    step = (s[..., 2] * dt) * np.sinc(half * (1.0 / np.pi))  # chord 2 (v/ω) sin(ω dt/2)
+    out = s.copy()
+    out[..., 0] += step * np.cos(mid)
+    out[..., 1] += step * np.sin(mid)
+    out[..., 3] = mid + half
+    return out
+
+
+def ctrv_jacobian(s: NDArray, dt: float | NDArray) -> NDArray:
+    """∂f/∂s of :func:`ctrv_fx` at states s (m, 5) over dt [s] (scalar or (m,)), (m, 5, 5)."""
+    v, hd = s[:, 2], 0.5 * dt
+    half = s[:, 4] * hd
+    mid = s[:, 3] + half
+    c, sn = np.cos(mid), np.sin(mid)
+    sinc = np.sinc(half * (1.0 / np.pi))
+    small = np.abs(half) < 1e-3  # d sinc/dh = (cos h − sinc h)/h cancels: use the series
+    dsinc = np.where(small, half * (half * half / 30.0 - 1.0 / 3.0),
+                     (np.cos(half) - sinc) / np.where(small, 1.0, half))  # fmt: skip
+    step = v * dt * sinc  # chord length
+    f = np.broadcast_to(_EYE5, (len(s), 5, 5)).copy()
+    f[:, 0, 2], f[:, 1, 2] = dt * sinc * c, dt * sinc * sn
+    f[:, 0, 3], f[:, 1, 3] = -step * sn, step * c
+    dchord = v * dt * hd * dsinc  # ∂chord/∂ω; the chord also turns by hd per unit ω
+    f[:, 0, 4] = dchord * c + hd * f[:, 0, 3]
+    f[:, 1, 4] = dchord * sn + hd * f[:, 1, 3]
+    f[:, 3, 4] = dt
+    return f
+
+
+def ctrv_process_noise(psi: NDArray, dt: float | NDArray, params: NoiseParams) -> NDArray:
+    """Q = G diag(σ_a², σ_ω̇²) Gᵀ for piecewise-constant accelerations over dt, (m, 5, 5).
+
+    G = [[½dt² cos ψ, ½dt² sin ψ, dt, 0, 0], [0, 0, 0, ½dt², dt]]ᵀ: the longitudinal
+    acceleration drives x, y along the heading of the prior and v; the yaw one ψ and ω.
+    """
+    h = 0.5 * dt * dt
+    g = np.stack([h * np.cos(psi), h * np.sin(psi), dt * np.ones_like(psi)], axis=1)
+    q = np.zeros((len(psi), 5, 5))
+    q[:, :3, :3] = params.accel_std**2 * (g[:, :, None] * g[:, None, :])
+    w2 = params.yaw_accel_std**2
+    q[:, 3, 3], q[:, 4, 4] = w2 * h * h, w2 * dt * dt
+    q[:, 3, 4] = q[:, 4, 3] = w2 * h * dt
+    return q
+
+
+def mean_angles(sigmas: NDArray, w: NDArray) -> NDArray:
+    """Weighted mean of sigma points (..., k, d); component 3 (heading) circularly."""
+    m = w @ sigmas
+    m[..., 3] = np.arctan2(np.sin(sigmas[..., 3]) @ w, np.cos(sigmas[..., 3]) @ w)
+    return m
+
+
+def residual(a: NDArray, b: NDArray) -> NDArray:
+    """a − b with the heading difference (component 3) wrapped to [−π, π]."""
+    d = np.subtract(a, b)
+    d[..., 3] = wrap_angle(d[..., 3])
+    return d
+
+
+def state_add(s: NDArray, ds: NDArray) -> NDArray:
+    """s + ds with the heading wrapped."""
+    out = np.add(s, ds)
+    out[..., 3] = wrap_angle(out[..., 3])
+    return out
+
+
+def make_filterpy_ukf() -> UnscentedKalmanFilter:
+    """A filterpy UKF on the CTRV model (Q and R are set per call)."""
+    return UnscentedKalmanFilter(
+        dim_x=5, dim_z=4, dt=0.05, hx=lambda s: s[:4], fx=ctrv_fx,
+        points=MerweScaledSigmaPoints(**_UKF_POINTS), x_mean_fn=mean_angles,
+        z_mean_fn=mean_angles, residual_x=residual, residual_z=residual, state_add=state_add,
+    )  # fmt: skip
+
+
+class _Ctrv:
+    """Measurement preparation, initial state and reported (x, y, vx, vy) of CTRV."""
+
+    dim = 5
+
+    def __init__(self, params: NoiseParams) -> None:
+        self.params = params
+        self.r = np.diag(np.maximum(params.measurement_std, R_FLOOR_STD) ** 2)
+        self.slow = max(SLOW_SPEED, 3.0 * params.speed_std)
+
+    def prepare(self, z: NDArray) -> tuple[NDArray, NDArray]:
+        """z in the filter's measurement space and R: z itself, one (4, 4) R unless a car
+        is slow (then R per row, see SLOW_SPEED)."""
+        slow = np.abs(z[:, 2]) < self.slow
+        if not slow.any():
+            return z, self.r
+        r = np.broadcast_to(self.r, (len(z), 4, 4)).copy()
+        r[slow, 3, 3] = np.pi**2
+        return z, r
+
+    def initial(self, z: NDArray, r: NDArray) -> tuple[NDArray, NDArray]:
+        """A track from one measurement: ω = 0 ± INIT_YAW_RATE_STD, the rest from z, R."""
+        x = np.concatenate([z, np.zeros((len(z), 1))], axis=1)
+        p = np.zeros((len(z), 5, 5))
+        p[:, :4, :4] = r
+        p[:, 4, 4] = INIT_YAW_RATE_STD**2
+        return x, p
+
+    def report(self, x: NDArray, p: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """Position (m, 2), velocity (m, 2) and the linearised covariance J P Jᵀ (m, 4, 4)."""
+        c, s, v = np.cos(x[:, 3]), np.sin(x[:, 3]), x[:, 2]
+        jac = np.zeros((len(x), 4, 5))
+        jac[:, 0, 0] = jac[:, 1, 1] = 1.0
+        jac[:, 2, 2], jac[:, 2, 3] = c, -v * s
+        jac[:, 3, 2], jac[:, 3, 3] = s, v * c
+        vel = np.stack([v * c, v * s], axis=1)
+        return x[:, :2].copy(), vel, jac @ p @ jac.transpose(0, 2, 1)
+
+    def acceleration(self, x: NDArray) -> NDArray:
+        """The model's acceleration (m, 2) [m/s²]: the turn ω × v (CTRV keeps |v| constant)."""
+        turn, yaw = x[:, 4] * x[:, 2], x[:, 3]  # ω v [m/s²], heading [rad]
+        return np.stack([-turn * np.sin(yaw), turn * np.cos(yaw)], axis=1)
+
+
+class _Cv:
+    """The same for the constant-velocity model on [x, y, vx, vy]."""
+
+    dim = 4
+
+    def __init__(self, params: NoiseParams) -> None:
+        self.params = params
+        self.d = np.maximum(params.measurement_std, R_FLOOR_STD) ** 2
+        self.slow = max(SLOW_SPEED, 3.0 * params.speed_std)
+        # z → [x, y, v cos ψ, v sin ψ]; the Jacobian's lateral column vanishes at v = 0,
+        # so a floor on the velocity block keeps R positive definite.
+        self.floor = np.diag([0.0, 0.0, R_FLOOR_STD[2] ** 2, R_FLOOR_STD[2] ** 2])
+        self._mats: dict[float, tuple[NDArray, NDArray]] = {}
+
+    def prepare(self, z: NDArray) -> tuple[NDArray, NDArray]:
+        v, c, s = z[:, 2], np.cos(z[:, 3]), np.sin(z[:, 3])
+        jac = np.zeros((len(z), 4, 4))
+        jac[:, 0, 0] = jac[:, 1, 1] = 1.0
+        jac[:, 2, 2], jac[:, 2, 3], jac[:, 3, 2], jac[:, 3, 3] = c, -v * s, s, v * c
+        zc = np.stack([z[:, 0], z[:, 1], v * c, v * s], axis=1)
+        d = np.tile(self.d, (len(z), 1))
+        d[np.abs(v) < self.slow, 3] = np.pi**2
+        return zc, (jac * d[:, None, :]) @ jac.transpose(0, 2, 1) + self.floor
+
+    def initial(self, z: NDArray, r: NDArray) -> tuple[NDArray, NDArray]:
+        return z.copy(), r.copy()
+
+    def report(self, x: NDArray, p: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        return x[:, :2].copy(), x[:, 2:].copy(), p.copy()
+
+    def acceleration(self, x: NDArray) -> NDArray:
+        """Zero (m, 2) [m/s²]: the constant-velocity model has no acceleration."""
+        return np.zeros((len(x), 2))
+
+    def matrices(self, dt: float) -> tuple[NDArray, NDArray]:
+        """F and Q over dt [s] (filterpy's discrete white-noise acceleration), cached."""
+        if dt not in self._mats:
+            f = np.eye(4)
+            f[0, 2] = f[1, 3] = dt
+            q = Q_discrete_white_noise(2, dt, self.params.accel_std**2, 2, order_by_dim=False)
+            self._mats[dt] = f, q
+        return self._mats[dt]
+
+
+# --- backends: the same filter equations, stacked or one filterpy object per pair --
+
+
+def _cholesky(m: NDArray) -> tuple[NDArray, NDArray]:
+    """Lower Cholesky factors of a stack and which ones exist (finite, positive definite)."""
+    if np.isfinite(m).all():
+        try:
+            return np.linalg.cholesky(m), np.ones(len(m), dtype=bool)
+        except np.linalg.LinAlgError:
+            pass  # rare: find the culprits one by one
+    ok = np.isfinite(m).all(axis=(1, 2))
+    chol = np.zeros_like(m)
+    for k in np.flatnonzero(ok):
+        try:
+            chol[k] = np.linalg.cholesky(m[k])
+        except np.linalg.LinAlgError:
+            ok[k] = False
+    return chol, ok
+
+
+def _require_pd(p: NDArray) -> None:
+    """Raise LinAlgError unless p is finite and positive definite (as ``_cholesky`` tests)."""
+    if not np.isfinite(p).all():
+        raise np.linalg.LinAlgError("covariance is not finite")
+    np.linalg.cholesky(p)
+
+
+def _store(core: _Batched, idx: NDArray, accept: NDArray, x: NDArray, p: NDArray) -> None:
+    """Write the posteriors of the accepted rows (gated rows keep their prior)."""
+    if not accept.all():
+        idx, x, p = idx[accept], x[accept], p[accept]
+    core.x[idx], core.p[idx] = x, p
+
+
+class _Batched:
+    """Stacked states x (n, dim) and covariances p (n, dim, dim) of all pairs."""
+
+    def __init__(self, model: _Ctrv | _Cv, n: int) -> None:
+        self.model = model
+        self.x, self.p = np.zeros((n, model.dim)), np.zeros((n, model.dim, model.dim))
+
+    def initialise(self, idx: NDArray, x: NDArray, p: NDArray) -> None:
+        self.x[idx], self.p[idx] = x, p
+
+    def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
+        """Kalman update for z = s[:4] with diagonal R, (4, 4) or per row (m, 4, 4); returns
+        the gate's verdict.
+
+        R diagonal ⇒ the joint update equals four scalar updates in sequence (no matrix
+        inverse), and Σ νⱼ²/sⱼ of the sequential innovations is exactly yᵀS⁻¹y.
+        """
+        x, p = self.x[idx], self.p[idx]
+        d2 = np.zeros(len(x))
+        for j in range(4):
+            nu = z[:, j] - x[:, j]
+            if j == 3:
+                nu = wrap_angle(nu)
+            s = p[:, j, j] + r[..., j, j]
+            k = p[:, :, j] / s[:, None]
+            x = x + k * nu[:, None]
+            p = p - (k[:, :, None] * k[:, None, :]) * s[:, None, None]
+            d2 += nu * nu / s
+        x[:, 3] = wrap_angle(x[:, 3])
+        accept = d2 <= GATE
+        _store(self, idx, accept, x, p)
+        return accept
+
+
+class _BatchedEkf(_Batched):
+    """filterpy's ExtendedKalmanFilter on stacked arrays: x ← f(x), P ← F P Fᵀ + Q."""
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        x, p = self.x[idx], self.p[idx]
+        _, ok = _cholesky(p)  # a non-positive-definite P ⇒ reset, as for the UKF
+        f = ctrv_jacobian(x, dt)
+        q = ctrv_process_noise(x[:, 3], dt, self.model.params)
+        self.x[idx], self.p[idx] = ctrv_fx(x, dt), f @ p @ f.transpose(0, 2, 1) + q
+        return ~ok
+
+
+class _BatchedUkf(_Batched):
+    """filterpy's UnscentedKalmanFilter on stacked arrays.
+
+    Predict: sigma points x ± columns of chol((λ+n)P) (the rows of filterpy's upper
+    factor), f, circular mean, + Q.  Update: h(s) = s[:4] is linear and the points are
+    symmetric about x, so the unscented update is exactly the Kalman one (ẑ = h(x),
+    S = P_zz + R, P_xz = P[:, :4]) to rounding, while the heading spread of the points
+    stays below π/2; ``test_backends_agree`` checks it against filterpy.
+    """
+
+    def __init__(self, model: _Ctrv, n: int) -> None:
+        super().__init__(model, n)
+        pts = MerweScaledSigmaPoints(**_UKF_POINTS)
+        self.wm, self.wc = pts.Wm, pts.Wc
+        self.scale = pts.alpha**2 * (pts.n + pts.kappa)  # λ + n
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        x = self.x[idx]
+        chol, ok = _cholesky(self.scale * self.p[idx])
+        xc = (x if ok.all() else np.where(ok[:, None], x, 0.0))[:, None, :]
+        sig = np.empty((len(x), 11, 5))
+        sig[:, :1] = xc
+        np.add(xc, chol.transpose(0, 2, 1), out=sig[:, 1:6])
+        np.subtract(xc, chol.transpose(0, 2, 1), out=sig[:, 6:])
+        sf = ctrv_fx(sig, dt)
+        xm = mean_angles(sf, self.wm)
+        r = residual(sf, xm[:, None, :])
+        q = ctrv_process_noise(x[:, 3], dt, self.model.params)
+        self.x[idx], self.p[idx] = xm, (r.transpose(0, 2, 1) * self.wc) @ r + q
+        return ~ok
+
+
+class _BatchedKf(_Batched):
+    """filterpy's KalmanFilter (H = I, Joseph-form update) on stacked arrays."""
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        f, q = self.model.matrices(dt)
+        _, ok = _cholesky(self.p[idx])
+        self.x[idx] = self.x[idx] @ f.T
+        self.p[idx] = f @ self.p[idx] @ f.T + q
+        return ~ok
+
+    def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
+        x, p = self.x[idx], self.p[idx]
+        y = z - x
+        si = np.linalg.inv(p + r)
+        k = p @ si
+        accept = np.einsum("mi,mij,mj->m", y, si, y) <= GATE
+        ikh = np.eye(4) - k
+        p = ikh @ p @ ikh.transpose(0, 2, 1) + k @ r @ k.transpose(0, 2, 1)
+        _store(self, idx, accept, x + (k @ y[..., None])[..., 0], p)
+        return accept
+
+
+class _Filterpy(_Batched):
+    """The reference: one filterpy object per pair, mirrored into x and p after each step."""
+
+    def __init__(self, model: _Ctrv | _Cv, n: int) -> None:
+        super().__init__(model, n)
+        self.filters = [self._make() for _ in range(n)]
+
+    def initialise(self, idx: NDArray, x: NDArray, p: NDArray) -> None:
+        super().initialise(idx, x, p)
+        for k, xk, pk in zip(idx, x, p, strict=True):
+            self.filters[k].x, self.filters[k].P = xk.copy(), pk.copy()
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        failed = np.zeros(len(idx), dtype=bool)
+        for i, k in enumerate(idx):
+            f = self.filters[k]
+            try:
+                self._predict(f, dt)
+            except (np.linalg.LinAlgError, ValueError):  # not positive definite / finite
+                failed[i] = True
+            self.x[k], self.p[k] = f.x, f.P
+        return failed
+
+    def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
+        accept = np.zeros(len(idx), dtype=bool)
+        for i, k in enumerate(idx):
+            f = self.filters[k]
+            self._update(f, z[i], np.array(r if r.ndim == 2 else r[i]))
+            accept[i] = f.y @ f.SI @ f.y <= GATE
+            if not accept[i]:  # undo: the gate needs filterpy's innovation first
+                f.x, f.P = f.x_prior.copy(), f.P_prior.copy()
+            self.x[k], self.p[k] = f.x, f.P
+        return accept
+
+
+class _FilterpyUkf(_Filterpy):
+    _make = staticmethod(make_filterpy_ukf)
+
+    def _predict(self, f: UnscentedKalmanFilter, dt: float) -> None:
+        f.Q = ctrv_process_noise(f.x[None, 3], dt, self.model.params)[0]
+        f.predict(dt=dt)  # scipy's Cholesky raises on a bad P
+
+    def _update(self, f: UnscentedKalmanFilter, z: NDArray, r: NDArray) -> None:
+        f.update(z, R=r)
+
+
+class _CtrvEkf(ExtendedKalmanFilter):
+    """filterpy's EKF with the CTRV transition (``predict_x`` is its documented hook)."""
+
+    def __init__(self) -> None:
+        super().__init__(dim_x=5, dim_z=4)
+        self.x, self.dt = np.zeros(5), 0.05
+
+    def predict_x(self, u: object = 0) -> None:
+        self.x = ctrv_fx(self.x, self.dt)
+
+
+class _FilterpyEkf(_Filterpy):
+    _make = _CtrvEkf
+    _H = np.eye(4, 5)
+
+    def _predict(self, f: _CtrvEkf, dt: float) -> None:
+        _require_pd(f.P)  # the batched backend's reset rule
+        f.dt, f.F = dt, ctrv_jacobian(f.x[None], dt)[0]
+        f.Q = ctrv_process_noise(f.x[None, 3], dt, self.model.params)[0]
+        f.predict()
+
+    def _update(self, f: _CtrvEkf, z: NDArray, r: NDArray) -> None:
+        f.update(z, lambda s: self._H, lambda s: s[:4], R=r, residual=residual)
+        f.x = state_add(f.x, 0.0)
+
+
+class _FilterpyKf(_Filterpy):
+    def _make(self) -> KalmanFilter:
+        kf = KalmanFilter(dim_x=4, dim_z=4)
+        kf.H = np.eye(4)
+        return kf
+
+    def _predict(self, f: KalmanFilter, dt: float) -> None:
+        _require_pd(f.P)
+        f_mat, q = self.model.matrices(dt)
+        f.predict(F=f_mat, Q=q)
+
+    def _update(self, f: KalmanFilter, z: NDArray, r: NDArray) -> None:
+        f.update(z, R=r)
+
+
+_CORES = {
+    ("ekf", "batched"): _BatchedEkf,
+    ("ekf", "filterpy"): _FilterpyEkf,
+    ("ukf", "batched"): _BatchedUkf,
+    ("ukf", "filterpy"): _FilterpyUkf,
+    ("kf", "batched"): _BatchedKf,
+    ("kf", "filterpy"): _FilterpyKf,
+}

@@ -1,0 +1,152 @@
+"""Low-level control: pure-pursuit path tracking, the speed loop, curvature speed limits.
+
+A controller decides a desired speed along the route; this module turns it into
+steering-hinge targets and wheel-motor commands for :class:`bullet_cbf.world.vehicle.Car`.
+
+Speed loop.  A reference speed v_ref slews towards the command at no more than
+``accel_max`` / ``decel_max``; the wheel target is the feed-forward v_ref/r plus a
+PI correction on the measured speed error (wheel slip, rolling losses); the motor
+torque limit is the torque that produces ``accel_max`` (or ``decel_max``) plus the
+grade and rolling load, so acceleration and braking are torque limited at the
+wheels, as on a real car, and the wheels never push harder than commanded.
+Pybullet's velocity motor is the inner loop at the physics rate; this loop runs at
+the control rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from bullet_cbf.world.geometry import Path
+from bullet_cbf.world.vehicle import CarParams, CarState
+
+G = 9.81
+"""Gravity [m/s²]."""
+
+
+@dataclass(frozen=True)
+class LowLevelParams:
+    """Gains and limits of the low level (units in the field docs)."""
+
+    accel_max: float = 3.0
+    """Largest commanded acceleration [m/s²]."""
+    decel_max: float = 8.0
+    """Largest commanded deceleration [m/s²] (μg ≈ 9.3; an emergency brake uses full torque).
+
+    Close to the friction limit so that the car can follow a CBF-QP speed drop; at
+    6 m/s² the lag let followers close in on a car that had stopped ahead."""
+    lat_accel_max: float = 4.0
+    """Lateral acceleration allowed in curves [m/s²]: v ≤ √(a_lat/κ)."""
+    preview_decel: float = 2.0
+    """Deceleration assumed when slowing for a curve ahead [m/s²]."""
+    lookahead_gain: float = 0.5
+    """Pure-pursuit look-ahead per speed [s]."""
+    lookahead_min: float = 5.0
+    """[m]"""
+    lookahead_max: float = 20.0
+    """[m]"""
+    steer_rate: float = 1.2
+    """Steering slew-rate limit [rad/s]."""
+    speed_ki: float = 0.5
+    """Integral gain of the speed loop [1/s]."""
+    speed_kp: float = 0.3
+    """Proportional correction added to the wheel target [-]."""
+
+
+def speed_profile(path: Path, params: LowLevelParams, v_max: float = 40.0) -> np.ndarray:
+    """Curvature-limited speed at every sample of ``path`` [m/s], with braking preview.
+
+    v_lim = √(a_lat,max/|κ|), then a backward pass makes every point reachable at
+    ``preview_decel``: v(s) ≤ √(v(s')² + 2 a (s' − s)).
+    """
+    kappa = np.abs(path.curvature)
+    # smooth the numeric curvature over ±2 m so that a single kink does not dominate
+    w = max(1, int(2.0 / path.ds))
+    kernel = np.ones(2 * w + 1) / (2 * w + 1)
+    kappa = np.convolve(np.pad(kappa, w, mode="edge"), kernel, mode="valid")
+    v = np.minimum(v_max, np.sqrt(params.lat_accel_max / np.maximum(kappa, 1e-9)))
+    out = v.copy()
+    two_a_ds = 2 * params.preview_decel * path.ds
+    for i in range(len(out) - 2, -1, -1):
+        out[i] = min(out[i], math.sqrt(out[i + 1] ** 2 + two_a_ds))
+    return out
+
+
+class LowLevel:
+    """Path tracking and speed loop of one car (state kept between ticks)."""
+
+    def __init__(
+        self, path: Path, car: CarParams, params: LowLevelParams, dt: float, v0: float
+    ) -> None:
+        self.path = path
+        self.car = car
+        self.params = params
+        self.dt = dt
+        self.profile = speed_profile(path, params).tolist()
+        self.v_ref = v0
+        self.integral = 0.0
+        self.steer = 0.0
+
+    def speed_limit(self, s: float) -> float:
+        """Curvature speed limit at arc length s, including the preview [m/s]."""
+        i = min(max(int(s / self.path.ds), 0), len(self.profile) - 1)
+        return self.profile[i]
+
+    def steering(self, st: CarState, s: float) -> float:
+        """Pure pursuit from the rear axle to a point ``L_d`` ahead on the path [rad]."""
+        prm, car = self.params, self.car
+        ld = min(
+            max(prm.lookahead_gain * abs(st.speed) + prm.lookahead_min, 0.0), prm.lookahead_max
+        )
+        tx, ty, _ = self.path.position(s + ld)
+        cy, sy = math.cos(st.yaw), math.sin(st.yaw)
+        rx = st.x - cy * car.wheelbase / 2
+        ry = st.y - sy * car.wheelbase / 2
+        dx, dy = tx - rx, ty - ry
+        alpha = math.atan2(-sy * dx + cy * dy, cy * dx + sy * dy)
+        dist = math.hypot(dx, dy)
+        delta = math.atan2(2 * car.wheelbase * math.sin(alpha), dist)
+        delta = min(max(delta, -car.steer_max), car.steer_max)
+        step = prm.steer_rate * self.dt
+        self.steer += min(max(delta - self.steer, -step), step)
+        return self.steer
+
+    def ackermann(self, delta: float) -> tuple[float, float]:
+        """Left and right hinge angles for a bicycle-model angle δ [rad]."""
+        if abs(delta) < 1e-6:
+            return 0.0, 0.0
+        wb, half = self.car.wheelbase, self.car.track / 2
+        radius = wb / math.tan(delta)
+        return math.atan(wb / (radius - half)), math.atan(wb / (radius + half))
+
+    def wheel_command(
+        self, st: CarState, v_cmd: float, grade: float, emergency: bool
+    ) -> tuple[float, float, bool]:
+        """(wheel target ω [rad/s], per-wheel torque limit [N·m], braking?) for one tick."""
+        car, prm, dt = self.car, self.params, self.dt
+        if emergency:
+            self.v_ref = max(st.speed, 0.0)
+            self.integral = 0.0
+            return 0.0, car.brake_torque, True
+        v_cmd = max(v_cmd, 0.0)
+        # reference slews at the acceleration limits
+        dv = v_cmd - self.v_ref
+        self.v_ref += min(max(dv, -prm.decel_max * dt), prm.accel_max * dt)
+        # keep the reference near the real speed (no wind-up after a blocked start)
+        self.v_ref = min(max(self.v_ref, st.speed - prm.decel_max * 0.3), st.speed + 1.5)
+        err = self.v_ref - st.speed
+        self.integral = min(max(self.integral + prm.speed_ki * err * dt, -1.0), 1.0)
+        v_wheel = max(self.v_ref + prm.speed_kp * err + self.integral, 0.0)
+        omega = v_wheel / car.wheel_radius
+        load = G * (grade + car.rolling_resistance)
+        braking = v_wheel < st.speed - 0.05 and self.v_ref < st.speed
+        if braking:
+            force = car.mass * max(prm.decel_max - load, 0.5)
+            torque = min(force * car.wheel_radius / 4, car.brake_torque)
+        else:
+            force = car.mass * (prm.accel_max + max(load, 0.0)) * 1.2
+            torque = min(force * car.wheel_radius / 2, car.drive_torque)
+        return omega, torque, braking
