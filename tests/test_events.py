@@ -25,6 +25,7 @@ from pydantic import ValidationError
 from bullet_cbf import scenario
 from bullet_cbf.cbf import barrier
 from bullet_cbf.paths import SCENARIOS_DIR
+from bullet_cbf.scenario.events import EventSpec
 from bullet_cbf.sim import Simulation, events, output
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -261,7 +262,7 @@ def test_events_fire_once_unless_repeat():
     """A CMS index that goes 0.2, 0.8, 0.9, 0.1, 0.7: once by default, at every rising
     crossing of 0.5 with ``repeat = true``."""
     specs = [
-        events.EventSpec.model_validate(
+        EventSpec.model_validate(
             {
                 "name": name,
                 "repeat": repeat,

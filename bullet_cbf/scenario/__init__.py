@@ -1,41 +1,37 @@
-"""Scenarios: the schema of a scenario file, loading it, and validating it with errors that
-name the file and the field.  The public names are importable from here
-(``bullet_cbf.scenario.load``, ``loads``, ``from_dict``, ``with_barrier``, ...)."""
+"""Scenarios: the schema of a scenario file (:mod:`.spec`, :mod:`.events`), loading it
+(:mod:`.load`) and validating it, once, at load (:mod:`.validation`, :mod:`.checks`),
+with errors that name the file and the field.  The public names are importable from
+here (``bullet_cbf.scenario.load``, ``loads``, ``from_dict``, ``with_barrier``, ...)."""
 
+from bullet_cbf.scenario.checks import basis_terms, check_controller, check_seconds
 from bullet_cbf.scenario.load import (
-    MAX_DURATION,
-    Barrier,
-    Defaults,
-    PhysicsSpec,
-    PosFloat,
     Scenario,
-    ScenarioError,
-    ScenarioSpec,
-    StartSpec,
-    TrackSpec,
-    VehicleSpec,
-    basis_terms,
-    check_controller,
-    check_seconds,
-    controller_class,
     decode,
     find,
     from_dict,
     is_shipped,
     load,
     loads,
-    one_line,
     shipped_names,
-    validate_strict,
     with_barrier,
 )
+from bullet_cbf.scenario.spec import (
+    MAX_DURATION,
+    Defaults,
+    LearningSpec,
+    PhysicsSpec,
+    ScenarioSpec,
+    StartSpec,
+    TrackSpec,
+    VehicleSpec,
+)
+from bullet_cbf.scenario.validation import ScenarioError, one_line, validate_strict
 
 __all__ = [
     "MAX_DURATION",
-    "Barrier",
     "Defaults",
+    "LearningSpec",
     "PhysicsSpec",
-    "PosFloat",
     "Scenario",
     "ScenarioError",
     "ScenarioSpec",
@@ -45,7 +41,6 @@ __all__ = [
     "basis_terms",
     "check_controller",
     "check_seconds",
-    "controller_class",
     "decode",
     "find",
     "from_dict",

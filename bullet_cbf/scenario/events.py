@@ -44,21 +44,19 @@ Actions:
   motion noise become; the trackers keep their tuning (an unmodelled burst);
 * ``end_trial`` — optional ``reason``: the trial ends after this tick.
 
-:class:`EventSpec` validates one entry on its own; :func:`check_events` does the checks
-that need the whole scenario (vehicle ids, routes, learning target, controller params).
-The engine that runs the events is :mod:`bullet_cbf.sim.events` (which re-exports these
-names).  This module must not import :mod:`bullet_cbf.sim` or, at import time,
-:mod:`bullet_cbf.scenario.load` (which imports it).
+:class:`EventSpec` validates one entry on its own; the checks that need the whole
+scenario (vehicle ids, routes, learning target, controller parameters) are
+:func:`bullet_cbf.scenario.checks.check_events`, and the engine that runs the events is
+:mod:`bullet_cbf.sim.events`.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
-    ConfigDict,
     Field,
     TypeAdapter,
     ValidationError,
@@ -67,28 +65,20 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails
 
-from bullet_cbf.perception.sensing import NoiseParams
-
-if TYPE_CHECKING:
-    from bullet_cbf.scenario.load import Scenario
-
-
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-
+from bullet_cbf.scenario.validation import Model
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
 
 
 # -- triggers ------------------------------------------------------------------------------
-class TimeTrigger(_Model):
+class TimeTrigger(Model):
     type: Literal["time"]
     at: NonNeg
     """Fire at the first tick with t ≥ at [s]."""
 
 
-class NearPointTrigger(_Model):
+class NearPointTrigger(Model):
     type: Literal["near_point"]
     vehicle: str
     point: tuple[float, float]
@@ -97,21 +87,21 @@ class NearPointTrigger(_Model):
     """[m]"""
 
 
-class NearMergeTrigger(_Model):
+class NearMergeTrigger(Model):
     type: Literal["near_merge"]
     vehicle: str
     distance: float
     """Fire when distance_to_merge ≤ distance [m] (negative: that far past the merge)."""
 
 
-class PassesTrigger(_Model):
+class PassesTrigger(Model):
     type: Literal["passes"]
     vehicle: str
     route_s: NonNeg
     """Fire when the car's arc length along its route ≥ route_s [m]."""
 
 
-class _Threshold(_Model):
+class _Threshold(Model):
     above: float | None = None
     """Fire when the value ≥ above."""
     below: float | None = None
@@ -144,7 +134,7 @@ class BarrierTrigger(_Threshold):
 
 
 # -- actions -------------------------------------------------------------------------------
-class SetSpeed(_Model):
+class SetSpeed(Model):
     type: Literal["set_speed"]
     vehicle: str
     speed: Annotated[float, Field(ge=0, le=40)]
@@ -155,7 +145,7 @@ class SetSpeed(_Model):
     """Cap by the curvature speed limit."""
 
 
-class Brake(_Model):
+class Brake(Model):
     type: Literal["brake"]
     vehicle: str
     deceleration: Annotated[float, Field(gt=0, le=100)]
@@ -164,12 +154,12 @@ class Brake(_Model):
     """[s]; None: stay stopped until a ``release``."""
 
 
-class Release(_Model):
+class Release(Model):
     type: Literal["release"]
     vehicle: str
 
 
-class SetController(_Model):
+class SetController(Model):
     type: Literal["set_controller"]
     vehicle: str
     controller: str
@@ -177,7 +167,7 @@ class SetController(_Model):
     params: dict[str, Any] = Field(default_factory=dict)
 
 
-class SetAlpha(_Model):
+class SetAlpha(Model):
     type: Literal["set_alpha"]
     vehicle: str
     alpha: Annotated[tuple[NonNeg, ...], Field(min_length=1)]
@@ -188,7 +178,7 @@ NOISE_FIELDS = ("position_std", "speed_std", "heading_std", "dropout", "range", 
 """The :class:`~bullet_cbf.perception.sensing.NoiseParams` fields a ``noise`` action may change."""
 
 
-class NoiseBurst(_Model):
+class NoiseBurst(Model):
     type: Literal["noise"]
     duration: PosFloat | None = None
     """[s]; None: the rest of the trial."""
@@ -203,12 +193,12 @@ class NoiseBurst(_Model):
         return {k: getattr(self, k) for k in NOISE_FIELDS if getattr(self, k) is not None}
 
 
-class EndTrial(_Model):
+class EndTrial(Model):
     type: Literal["end_trial"]
     reason: str = ""
 
 
-TRIGGERS: dict[str, type[_Model]] = {
+TRIGGERS: dict[str, type[Model]] = {
     m.model_fields["type"].annotation.__args__[0]: m
     for m in (
         TimeTrigger,
@@ -219,7 +209,7 @@ TRIGGERS: dict[str, type[_Model]] = {
         BarrierTrigger,
     )
 }
-ACTIONS: dict[str, type[_Model]] = {
+ACTIONS: dict[str, type[Model]] = {
     m.model_fields["type"].annotation.__args__[0]: m
     for m in (SetSpeed, Brake, Release, SetController, SetAlpha, NoiseBurst, EndTrial)
 }
@@ -234,7 +224,7 @@ def _tuples(value: Any) -> Any:
     return value
 
 
-def _tagged(kind: str, models: dict[str, type[_Model]]) -> WrapValidator:
+def _tagged(kind: str, models: dict[str, type[Model]]) -> WrapValidator:
     """Dispatch on ``type`` with a clear unknown-type error and field errors located at
     ``…action.deceleration`` (pydantic would put the tag in the path: ``action.brake.…``)."""
 
@@ -277,10 +267,12 @@ Action = Annotated[
     Field(discriminator="type"),
     _tagged("action", ACTIONS),
 ]
-_ACTION = TypeAdapter(Action)
+ACTION = TypeAdapter(Action)
+"""Validates one action given as a dict (``ACTION.validate_python``): the Python API's
+``sim.scripts.apply(sim, {...})``."""
 
 
-class EventSpec(_Model):
+class EventSpec(Model):
     """One ``[[events]]`` entry: when ``trigger`` holds, do ``action``."""
 
     name: Annotated[str, Field(min_length=1)] | None = None
@@ -289,102 +281,3 @@ class EventSpec(_Model):
     action: Action
     repeat: bool = False
     """Fire again each time the condition holds after having been false."""
-
-
-# -- load-time checks ------------------------------------------------------------------------
-def check_events(sc: Scenario) -> None:
-    """Cross-field checks of ``sc.spec.events``; raises ScenarioError naming the field."""
-    from bullet_cbf.scenario.load import ScenarioError, basis_terms, check_controller
-
-    src, spec = sc.source, sc.spec
-    ids = set(sc.vehicle_ids)
-    names: dict[str, int] = {}
-    # every controller (and its q) a car may have during the trial: for the α checks
-    bases: dict[str, list[tuple[str, str, int | None]]] = {}
-
-    for i, ev in enumerate(spec.events):
-        where = f"{src}: events[{i}]"
-
-        def need(vid: str, field: str, where: str = where) -> None:
-            if vid not in ids:
-                raise ScenarioError(
-                    f"{where}.{field}: no vehicle '{vid}' (vehicles: {', '.join(sc.vehicle_ids)})"
-                )
-
-        name = ev.name or f"events[{i}]"
-        if name in names:
-            raise ScenarioError(
-                f"{where}.name: duplicate name '{name}' (also events[{names[name]}])"
-            )
-        names[name] = i
-        tr, ac = ev.trigger, ev.action
-        if isinstance(tr, NearPointTrigger | NearMergeTrigger | PassesTrigger):
-            need(tr.vehicle, "trigger.vehicle")
-            route = sc.track.route(sc.vehicle(tr.vehicle).route)
-            if isinstance(tr, NearMergeTrigger) and route.merge_s is None:
-                raise ScenarioError(
-                    f"{where}.trigger.vehicle: route '{route.name}' of '{tr.vehicle}' "
-                    "has no merge point"
-                )
-            if isinstance(tr, PassesTrigger) and tr.route_s > route.length:
-                raise ScenarioError(
-                    f"{where}.trigger.route_s: {tr.route_s} m is beyond the end of route "
-                    f"'{route.name}' ({route.length:.1f} m long)"
-                )
-        elif isinstance(tr, CmsTrigger):
-            need(tr.target, "trigger.target")
-            need(tr.neighbour, "trigger.neighbour")
-            if spec.learning.target != tr.target:
-                raise ScenarioError(
-                    f"{where}.trigger.target: CMS indices exist only for the learning target "
-                    f"(learning.target = {spec.learning.target!r})"
-                )
-            if tr.neighbour == tr.target:
-                raise ScenarioError(f"{where}.trigger.neighbour: must differ from the target")
-        elif isinstance(tr, BarrierTrigger):
-            for k, vid in enumerate(tr.vehicles):
-                need(vid, f"trigger.vehicles[{k}]")
-            if tr.vehicles[0] == tr.vehicles[1]:
-                raise ScenarioError(f"{where}.trigger.vehicles: two different cars needed")
-        if hasattr(ac, "vehicle"):
-            need(ac.vehicle, "action.vehicle")
-        if isinstance(ac, SetController):
-            params = check_controller(
-                ac.controller, ac.params, f"{where}.action", sc.controller_base(), build=True
-            )
-            q = basis_terms(params)
-            alpha = sc.resolve(sc.vehicle(ac.vehicle), "alpha")
-            if q is not None and len(alpha) > q:
-                raise ScenarioError(
-                    f"{where}.action.controller: {ac.controller} has q = {q}, but "
-                    f"{ac.vehicle}'s α has {len(alpha)} terms"
-                )
-            bases.setdefault(ac.vehicle, []).append((f"events[{i}]", ac.controller, q))
-        elif isinstance(ac, NoiseBurst):
-            if not ac.changes():
-                raise ScenarioError(f"{where}.action: a noise action changes nothing")
-            try:
-                NoiseParams.model_validate({**spec.noise, **ac.changes()})
-            except ValidationError as exc:  # pragma: no cover - fields are bounded above
-                raise ScenarioError(f"{where}.action: {exc.errors()[0]['msg']}") from None
-    _check_alpha_events(sc, bases)
-
-
-def _check_alpha_events(sc: Scenario, bases: dict[str, list[tuple[str, str, int | None]]]) -> None:
-    """A ``set_alpha`` must fit the basis (q) of every controller its car may have."""
-    from bullet_cbf.scenario.load import ScenarioError, basis_terms, check_controller
-
-    for i, ev in enumerate(sc.spec.events):
-        ac = ev.action
-        if not isinstance(ac, SetAlpha):
-            continue
-        v = sc.vehicle(ac.vehicle)
-        spec = sc.resolve(v, "controller")
-        first = basis_terms(check_controller(spec, v.params, "", sc.controller_base(v.id)))
-        k = sc.vehicle_ids.index(v.id)
-        for where, name, q in [(f"vehicles[{k}]", spec, first), *bases.get(v.id, [])]:
-            if q is not None and len(ac.alpha) > q:
-                raise ScenarioError(
-                    f"{sc.source}: events[{i}].action.alpha: {len(ac.alpha)} terms, but "
-                    f"{v.id}'s controller {name} ({where}) has q = {q}"
-                )

@@ -1,8 +1,7 @@
 """Scripted events: the engine that runs a scenario's ``[[events]]`` inside one trial.
 
 The file format, the triggers and the actions (with what each does) are described and
-validated in :mod:`bullet_cbf.scenario.events`; its names (``EventSpec``, ``check_events``,
-the trigger and action models) are re-exported here.
+validated at load in :mod:`bullet_cbf.scenario.events`.
 
 Timing.  Triggers are checked on the state at reset and after every tick (time t);
 an event whose condition holds at t fires at t, before the controllers decide at t,
@@ -26,11 +25,7 @@ from bullet_cbf import control
 from bullet_cbf.cbf import barrier
 from bullet_cbf.perception.sensing import NoiseParams
 from bullet_cbf.scenario.events import (
-    _ACTION,
-    ACTIONS,
-    NOISE_FIELDS,
-    TRIGGERS,
-    Action,
+    ACTION,
     BarrierTrigger,
     Brake,
     CmsTrigger,
@@ -39,52 +34,18 @@ from bullet_cbf.scenario.events import (
     NearMergeTrigger,
     NearPointTrigger,
     NoiseBurst,
-    NonNeg,
     PassesTrigger,
-    PosFloat,
     Release,
     SetAlpha,
     SetController,
     SetSpeed,
     TimeTrigger,
-    Trigger,
-    check_events,
 )
 from bullet_cbf.world.lowlevel import G
 from bullet_cbf.world.track import ROAD_FRICTION
 
 if TYPE_CHECKING:
     from bullet_cbf.sim.simulation import Agent, Simulation
-
-__all__ = [
-    "ACTIONS",
-    "BRAKE_HEADROOM",
-    "EPS_T",
-    "NOISE_FIELDS",
-    "TRIGGERS",
-    "Action",
-    "BarrierTrigger",
-    "Brake",
-    "CmsTrigger",
-    "EndTrial",
-    "EventEngine",
-    "EventSpec",
-    "NearMergeTrigger",
-    "NearPointTrigger",
-    "NoiseBurst",
-    "NonNeg",
-    "Override",
-    "PassesTrigger",
-    "PosFloat",
-    "Release",
-    "SetAlpha",
-    "SetController",
-    "SetSpeed",
-    "TimeTrigger",
-    "Trigger",
-    "check_events",
-    "friction_decel",
-]
 
 EPS_T = 1e-9
 """Tolerance on times compared with tick times [s]."""
@@ -224,7 +185,7 @@ class EventEngine:
         ``sim.scripts.apply(sim, {"type": "brake", "vehicle": "s1", "deceleration": 8})``.
         """
         if isinstance(action, dict):
-            action = _ACTION.validate_python(action)
+            action = ACTION.validate_python(action)
         vid = getattr(action, "vehicle", None)
         if vid is not None and vid not in sim.agents:
             raise KeyError(f"no vehicle '{vid}' (vehicles: {', '.join(sim.ids)})")

@@ -53,7 +53,7 @@ from bullet_cbf.causality import CausalityMonitor
 from bullet_cbf.cbf import barrier, kappa
 from bullet_cbf.learning import TargetAlphaLearner
 from bullet_cbf.observation import Estimate, LearnedAlpha
-from bullet_cbf.scenario.load import LearningSpec
+from bullet_cbf.scenario.spec import LearningSpec
 
 
 def gate_h_max(closing_speed: float | None, alpha_min: Any, radius: float) -> float:
