@@ -447,7 +447,7 @@ def _batch_errors() -> Iterator[None]:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> None:
-    from bullet_cbf.experiments import efficiency as experiments
+    from bullet_cbf import experiments
 
     with _batch_errors():
         trials = {} if args.trials is None else {"trials": args.trials}

@@ -188,7 +188,7 @@ def test_trial_seed_and_draws_are_deterministic():
 def test_an_undefined_statistic_is_a_dash_not_zero(tmp_path):
     """With one trial (or one in the best 95 %) a std does not exist: "–", not 0.0000 and
     a "−100 %" relative error."""
-    from bullet_cbf.experiments.efficiency import write_table
+    from bullet_cbf.experiments.report import write_table
 
     keys = [*alpha_table.METHOD_KEYS.values(), *alpha_table.REFERENCE_KEYS]
     rows = [{"index": 0, "status": "ok"} | {f"se.{k}": 0.04 for k in keys}]

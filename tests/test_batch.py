@@ -402,7 +402,7 @@ def test_a_corrupt_results_file_is_refused_not_guessed(tmp_path: Path) -> None:
 
 # -- reports --------------------------------------------------------------------------------
 def test_report_writer_puts_the_paper_beside_ours(tmp_path: Path) -> None:
-    from bullet_cbf.experiments.efficiency import Column, Stat, write_table
+    from bullet_cbf.experiments.report import Column, Stat, write_table
 
     rows = [
         {"method": "ours", "mse": Stat.of([1.0, 2.0, 3.0]), "mse_paper": (0.33, 3.13)},
@@ -424,7 +424,7 @@ def test_report_writer_puts_the_paper_beside_ours(tmp_path: Path) -> None:
 
 
 def test_report_markdown_escapes_pipes_in_headers_and_cells(tmp_path: Path) -> None:
-    from bullet_cbf.experiments.efficiency import Column, write_table
+    from bullet_cbf.experiments.report import Column, write_table
 
     rows = [{"a": "x|y", "b": 1.0}]
     cols = [Column("a", "|u − ū| [m/s]"), Column("b", "b")]

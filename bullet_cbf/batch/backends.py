@@ -1,9 +1,10 @@
 """Where batch trials run: a local process pool (default) or a Ray cluster.
 
-A backend takes picklable trial specs and yields each trial's result
-(``{"row": ..., "perf": ...}``, see :func:`bullet_cbf.batch.run._task`) as it finishes,
-in completion order.  Both call the same worker function on the same specs, so the
-rows are the same whichever backend runs them.
+A backend takes a task (a module-level function, picklable by name: by default
+:func:`bullet_cbf.batch.run.run_task`) and picklable trial specs, and yields each
+trial's result (``{"row": ..., "perf": ...}``) as it finishes, in completion order.
+Both call the same task on the same specs, so the rows are the same whichever backend
+runs them.
 
 * :class:`LocalBackend` — ``concurrent.futures.ProcessPoolExecutor`` with the
   ``spawn`` start method: every worker is a fresh interpreter with its own pybullet
@@ -25,12 +26,16 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import resource
 import socket
 import sys
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol
+
+from bullet_cbf.batch.store import BatchError
 
 MAX_POOL_BREAKS = 3
 """Pool rebuilds before the remaining trials run one process each."""
@@ -41,20 +46,23 @@ CONNECT_TIMEOUT = 3.0
 WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 """Environment of every worker: single-threaded BLAS (trials are the parallelism)."""
 
+Task = Callable[[dict[str, Any]], dict[str, Any]]
+"""A worker entry point: one trial spec → ``{"row": ..., "perf": ...}``."""
+
 
 class Backend(Protocol):
     name: str
     workers: int
 
-    def map_unordered(self, specs: list[dict[str, Any]]) -> Iterator[dict[str, Any]]: ...
+    def map_unordered(
+        self, specs: list[dict[str, Any]], task: Task
+    ) -> Iterator[dict[str, Any]]: ...
 
     def close(self) -> None: ...
 
 
 def make_backend(kind: str, workers: int | None = None, address: str | None = None) -> Backend:
     """A backend by name: ``"local"`` or ``"ray"`` (``address`` only for Ray)."""
-    from bullet_cbf.batch.run import BatchError
-
     if workers is not None and workers < 1:
         raise BatchError(f"--workers: must be >= 1 (got {workers})")
     if kind == "local":
@@ -66,16 +74,43 @@ def make_backend(kind: str, workers: int | None = None, address: str | None = No
     raise BatchError(f"--backend: unknown backend '{kind}' (local, ray)")
 
 
+def failed_row(index: int, seed: int, error: str, traceback: str = "") -> dict[str, Any]:
+    """The row of a trial that did not finish: it raised, or its worker died."""
+    return {
+        "index": int(index),
+        "trial_seed": int(seed),
+        "status": "failed",
+        "error": error,
+        "traceback": traceback,
+    }
+
+
 def died(spec: dict[str, Any], why: str) -> dict[str, Any]:
     """The result of a trial whose worker died: a failed row."""
-    row = {
-        "index": spec["index"],
-        "trial_seed": spec["trial_seed"],
-        "status": "failed",
-        "error": why,
-        "traceback": "",
-    }
+    row = failed_row(spec["index"], spec["trial_seed"], why)
     return {"row": row, "perf": {"index": spec["index"], "pid": None, "wall_s": 0.0}}
+
+
+def worker_perf(index: int, t0: float) -> dict[str, Any]:
+    """A worker's (non-row) perf data for trial ``index`` begun at ``perf_counter()`` t0:
+    wall time [s] and memory [MB]."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return {
+        "index": index,
+        "pid": os.getpid(),
+        "wall_s": time.perf_counter() - t0,
+        "peak_rss_mb": usage.ru_maxrss / 1024.0,  # ru_maxrss is in KiB on Linux
+        "rss_mb": _current_rss_mb(),
+    }
+
+
+def _current_rss_mb() -> float | None:
+    try:
+        with open("/proc/self/statm") as fh:
+            pages = int(fh.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError):
+        return None
 
 
 @contextlib.contextmanager
@@ -133,9 +168,7 @@ class LocalBackend:
                 proc.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
 
-    def map_unordered(self, specs: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
-        from bullet_cbf.batch.run import _task
-
+    def map_unordered(self, specs: list[dict[str, Any]], task: Task) -> Iterator[dict[str, Any]]:
         pending = {s["index"]: s for s in specs}
         breaks = 0
         with _worker_env():
@@ -143,7 +176,7 @@ class LocalBackend:
                 while pending and breaks <= MAX_POOL_BREAKS:
                     pool = self._get_pool()
                     futures: dict[Future, int] = {
-                        pool.submit(_task, s): i for i, s in pending.items()
+                        pool.submit(task, s): i for i, s in pending.items()
                     }
                     try:
                         while futures:
@@ -164,7 +197,7 @@ class LocalBackend:
                 for i, spec in list(pending.items()):  # isolation: one process per trial
                     pool = self._get_pool(1)
                     try:
-                        result = pool.submit(_task, spec).result()
+                        result = pool.submit(task, spec).result()
                     except BrokenProcessPool:
                         result = died(spec, "WorkerDied: the worker process died in this trial")
                         self._discard_pool()
@@ -184,8 +217,6 @@ class LocalBackend:
 
 def _check_reachable(address: str) -> None:
     """Fail fast (BatchError) when ``host:port`` does not accept a TCP connection."""
-    from bullet_cbf.batch.run import BatchError
-
     target = address.removeprefix("ray://")
     host, sep, port = target.rpartition(":")
     if not sep or not port.isdigit():
@@ -206,8 +237,6 @@ class RayBackend:
     name = "ray"
 
     def __init__(self, workers: int | None = None, address: str | None = None) -> None:
-        from bullet_cbf.batch.run import BatchError
-
         if address not in (None, "", "local", "auto"):
             _check_reachable(address)  # first: seconds, not Ray's minute of retries
         try:
@@ -241,19 +270,20 @@ class RayBackend:
             ) from None
         cpus = int(ray.cluster_resources().get("CPU", 1))
         self.workers = workers or max(cpus, 1)
-        from bullet_cbf.batch.run import _task
+        self._remotes: dict[Task, Any] = {}
 
-        self._remote = ray.remote(num_cpus=1, max_retries=2)(_task)
-
-    def map_unordered(self, specs: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+    def map_unordered(self, specs: list[dict[str, Any]], task: Task) -> Iterator[dict[str, Any]]:
         ray = self._ray
+        if task not in self._remotes:
+            self._remotes[task] = ray.remote(num_cpus=1, max_retries=2)(task)
+        remote = self._remotes[task]
         queue = list(reversed(specs))
         inflight: dict[Any, dict[str, Any]] = {}
         try:
             while queue or inflight:
                 while queue and len(inflight) < self.workers:
                     spec = queue.pop()
-                    inflight[self._remote.remote(spec)] = spec
+                    inflight[remote.remote(spec)] = spec
                 ready, _ = ray.wait(list(inflight), num_returns=1)
                 spec = inflight.pop(ready[0])
                 try:

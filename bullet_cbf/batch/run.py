@@ -42,7 +42,6 @@ import datetime
 import fcntl
 import json
 import math
-import os
 import sys
 import time
 import traceback
@@ -52,7 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from bullet_cbf import metrics
-from bullet_cbf.batch.backends import Backend, make_backend
+from bullet_cbf.batch.backends import Backend, Task, failed_row, make_backend, worker_perf
 from bullet_cbf.batch.store import (  # noqa: F401 (re-exported: the batch folder's names)
     FORMAT,
     MANIFEST,
@@ -140,11 +139,7 @@ def trial(
     except Exception as exc:
         if not catch:
             raise
-        return head | {
-            "status": "failed",
-            "error": f"{type(exc).__name__}: {exc}",
-            "traceback": traceback.format_exc(),
-        }
+        return failed_row(index, seed, f"{type(exc).__name__}: {exc}", traceback.format_exc())
 
 
 def _run_trial(
@@ -224,10 +219,9 @@ def _run_trial(
     return row
 
 
-def _task(spec: dict[str, Any]) -> dict[str, Any]:
-    """Worker entry point: one trial from a picklable spec, plus its (non-row) perf data."""
-    import resource
-
+def run_task(spec: dict[str, Any]) -> dict[str, Any]:
+    """The default worker entry point (:func:`run_batch`'s ``task``): one trial from a
+    picklable spec, plus its (non-row) perf data."""
     t0 = time.perf_counter()
     row = trial(
         {
@@ -241,26 +235,7 @@ def _task(spec: dict[str, Any]) -> dict[str, Any]:
         index=spec["index"],
         controller_timeout=spec.get("controller_timeout"),
     )
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return {
-        "row": row,
-        "perf": {
-            "index": spec["index"],
-            "pid": os.getpid(),
-            "wall_s": time.perf_counter() - t0,
-            "peak_rss_mb": usage.ru_maxrss / 1024.0,  # ru_maxrss is in KiB on Linux
-            "rss_mb": _current_rss_mb(),
-        },
-    }
-
-
-def _current_rss_mb() -> float | None:
-    try:
-        with open("/proc/self/statm") as fh:
-            pages = int(fh.read().split()[1])
-        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except (OSError, ValueError):
-        return None
+    return {"row": row, "perf": worker_perf(spec["index"], t0)}
 
 
 # -- running a batch ------------------------------------------------------------------------
@@ -295,6 +270,7 @@ def run_batch(
     progress: bool = True,
     on_row: Callable[[dict[str, Any]], None] | None = None,
     controller_timeout: float | None = None,
+    task: Task = run_task,
 ) -> BatchResult:
     """Run (or finish) a batch into ``out``; see the module docstring for the rules.
 
@@ -303,6 +279,8 @@ def run_batch(
     ``backend`` is ``"local"``, ``"ray"`` or a :class:`Backend` already made by
     :func:`make_backend` (to share one pool or Ray connection across batches).
     ``controller_timeout``: each controller call's budget [s] (default: the scenario's).
+    ``task``: the worker entry point that turns a trial spec into its row and perf data
+    (default :func:`run_task`; a module-level function, which workers import by name).
     Raises :class:`BatchError` for user errors (exit 2 in the CLI).
     """
     from bullet_cbf import control
@@ -434,7 +412,7 @@ def run_batch(
             for i in todo
         ]
         t0 = time.perf_counter()
-        perf = _drive(backend, specs, store, trials, sc.spec.name, progress, on_row)
+        perf = _drive(backend, task, specs, store, trials, sc.spec.name, progress, on_row)
         wall = time.perf_counter() - t0
         run["ran"] = len(specs)
         save_manifest()
@@ -454,6 +432,7 @@ def run_batch(
 
 def _drive(
     backend: Backend,
+    task: Task,
     specs: list[dict[str, Any]],
     store: ResultsStore,
     total: int,
@@ -476,7 +455,7 @@ def _drive(
         smoothing=0.1,
     ) as bar:
         failed = sum(r.get("status") != "ok" for r in store.rows.values())
-        for result in backend.map_unordered(specs):
+        for result in backend.map_unordered(specs, task):
             store.append(result["row"])
             perf.append(result["perf"])
             failed += result["row"]["status"] != "ok"

@@ -68,10 +68,10 @@ def record(scenario: Any, seed: int, method: str, controllers: dict[str, str],
 
 def representative_figure(
     out: Path, grid: dict[tuple[str, str], list[dict[str, Any]]], scenarios: dict[str, Any],
-    duration: float | None = None,
+    methods: dict[str, dict[str, str]], duration: float | None = None,
 ) -> dict[str, Path]:  # fmt: skip
-    """Re-run the representative seed with both egos; write the CSV and the figure."""
-    from bullet_cbf.experiments.efficiency import EFFICIENCY_METHODS
+    """Re-run the representative seed with both egos (``methods``: method name →
+    controller overrides, ``cbf_qp`` and ``impact_aware``); write the CSV and the figure."""
     from bullet_cbf.sim.output import rows_csv, write_atomic
 
     key = FIGURE_KEY if (FIGURE_KEY, "cbf_qp") in grid else next(iter(scenarios))
@@ -81,7 +81,7 @@ def representative_figure(
     if row is None:
         return {}
     rows = []
-    for method, controllers in EFFICIENCY_METHODS.items():
+    for method, controllers in methods.items():
         rows += record(scenarios[key], row["trial_seed"], method, controllers, duration)
     folder = out / "figures"
     folder.mkdir(parents=True, exist_ok=True)
@@ -100,7 +100,7 @@ def _read(path: Path) -> list[dict[str, Any]]:
 def draw(path: Path, folder: Path, title: str = "") -> list[Path]:
     """Fig. 3 from a ``representative_seed.csv``: speeds, the others' command deviation,
     and the distance to the ego with R_safe (both egos, on the same seed)."""
-    from bullet_cbf.figures.plots import METHOD_COLOURS, STYLE, plt, save_figure
+    from bullet_cbf.figures.style import METHOD_COLOURS, STYLE, plt, save_figure
 
     data = _read(path)
     methods = list(dict.fromkeys(r["method"] for r in data))

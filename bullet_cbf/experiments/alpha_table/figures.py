@@ -120,9 +120,9 @@ def write_trace(res: TrialResult, path: Path) -> Path:
 
 
 def _style() -> dict[str, Any]:
-    """:data:`bullet_cbf.figures.plots.STYLE` with every spine kept (Fig. 2a's left panel is
+    """:data:`bullet_cbf.figures.style.STYLE` with every spine kept (Fig. 2a's left panel is
     3-D)."""
-    from bullet_cbf.figures.plots import STYLE
+    from bullet_cbf.figures.style import STYLE
 
     return {k: v for k, v in STYLE.items() if not k.startswith("axes.spines.")}
 
@@ -356,7 +356,7 @@ def plot_errors(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     from matplotlib.lines import Line2D
 
     from bullet_cbf.experiments.alpha_table.trial import METHOD_KEYS, REFERENCE_KEYS
-    from bullet_cbf.figures.plots import STYLE, save_figure
+    from bullet_cbf.figures.style import STYLE, save_figure
 
     ok = [r for r in rows if r.get("status") == "ok"]
     methods = [*METHOD_KEYS.items(), *((v, k) for k, v in REFERENCE_KEYS.items())]

@@ -73,12 +73,10 @@ numbers; the ordering of the methods is.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import sys
 import time
-from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -143,12 +141,11 @@ BEST_FRACTION = 0.95
 
 
 def batch_task(spec: dict[str, Any]) -> dict[str, Any]:
-    """Worker entry point (the alpha-table counterpart of :func:`bullet_cbf.batch._task`)."""
+    """Worker entry point of the alpha-table batch (``run_batch(task=batch_task)``; the
+    counterpart of :func:`bullet_cbf.batch.run.run_task`)."""
     import gc
-    import os
-    import resource
 
-    from bullet_cbf.batch.run import _current_rss_mb
+    from bullet_cbf.batch.backends import worker_perf
 
     t0 = time.perf_counter()
     base = _load_text(spec["scenario_text"], spec["scenario_source"])
@@ -160,35 +157,7 @@ def batch_task(spec: dict[str, Any]) -> dict[str, Any]:
     # (the next reset freezes again).
     gc.unfreeze()
     gc.collect()
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    perf = {
-        "index": spec["index"],
-        "pid": os.getpid(),
-        "wall_s": time.perf_counter() - t0,
-        "peak_rss_mb": usage.ru_maxrss / 1024.0,
-        "rss_mb": _current_rss_mb(),
-    }
-    return {"row": row, "perf": perf | extra}
-
-
-@contextlib.contextmanager
-def _alpha_trials() -> Iterator[None]:
-    """Make the batch backends run :func:`batch_task` instead of the generic trial.
-
-    ``bullet_cbf.batch.backends`` looks up ``bullet_cbf.batch._task`` when a pool starts
-    mapping (local) or a Ray backend is made, and pickles it by its qualified name,
-    so workers import this module and run :func:`batch_task`.  Everything else of
-    :func:`~bullet_cbf.batch.run_batch` (identity, resume, fsynced rows, failures,
-    manifest, perf) is unchanged.  Not thread-safe: one batch at a time per process.
-    """
-    from bullet_cbf.batch import run as batch
-
-    saved = batch._task
-    batch._task = batch_task
-    try:
-        yield
-    finally:
-        batch._task = saved
+    return {"row": row, "perf": worker_perf(spec["index"], t0) | extra}
 
 
 # -- the table -------------------------------------------------------------------------------
@@ -259,7 +228,7 @@ def table_rows(rows: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], dict[s
 
 
 def _columns() -> list[Any]:
-    from bullet_cbf.experiments.efficiency import Column
+    from bullet_cbf.experiments.report import Column
 
     heads = {
         "mse_all_mean": "average MSE (all) [1/s²]",
@@ -361,26 +330,26 @@ def _reproduce_form(
     """Run (or resume) one form's trials into ``out/trials`` and write ``out/alpha_table.*``."""
     from bullet_cbf import scenario
     from bullet_cbf.batch import BatchError, git_commit, run_batch
-    from bullet_cbf.experiments.efficiency import write_table
+    from bullet_cbf.experiments.report import write_table
     from bullet_cbf.sim.output import versions
 
     try:
         base = scenario.with_barrier(table_scenario(), form)
     except scenario.ScenarioError as exc:
         raise BatchError(str(exc)) from None
-    with _alpha_trials():
-        res = run_batch(
-            base,
-            trials,
-            out / "trials",
-            seed=seed,
-            duration=duration,
-            workers=workers,
-            backend=backend,
-            ray_address=ray_address,
-            retry_failed=retry_failed,
-            progress=progress,
-        )
+    res = run_batch(
+        base,
+        trials,
+        out / "trials",
+        seed=seed,
+        duration=duration,
+        workers=workers,
+        backend=backend,
+        ray_address=ray_address,
+        retry_failed=retry_failed,
+        progress=progress,
+        task=batch_task,
+    )
     rows = [r for r in res.rows if r["index"] < trials]
     report, counts = table_rows(rows)
     meta = {

@@ -1,0 +1,165 @@
+"""The package's import graph has no cycle.
+
+Parsed, not imported: every ``import`` and ``from … import`` statement of every module
+of ``bullet_cbf``, at module level *and* inside functions (a lazy import that closes a
+loop is still a loop: it only moves the failure to the first call), counts as an edge;
+imports under ``if TYPE_CHECKING:`` do not (they never run).  ``from a.b import c`` is an
+edge to the module ``a.b.c`` when there is one, else to ``a.b``.
+
+A package's ``__init__`` importing its own modules (to re-export their public names) is
+not an edge: Python runs a package's ``__init__`` before any of its modules, so the
+hazard is the other direction, a module importing the facade of the package it lives
+in, which :func:`test_no_module_imports_its_own_package` forbids.  The root package is
+the exception there: its ``__init__`` imports only ``bullet_cbf.envs``, which imports
+nothing of the simulator at import time, so ``from bullet_cbf import import_pybullet``
+always finds the root complete.
+"""
+
+from __future__ import annotations
+
+import ast
+from collections import deque
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parent.parent / "bullet_cbf"
+
+
+def modules() -> dict[str, Path]:
+    """Dotted module name → file, for every module of the package."""
+    out = {}
+    for f in sorted(PACKAGE.rglob("*.py")):
+        parts = f.relative_to(PACKAGE.parent).with_suffix("").parts
+        out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
+    return out
+
+
+def _type_checking(node: ast.If) -> bool:
+    return "TYPE_CHECKING" in ast.unparse(node.test)
+
+
+def imports(name: str, path: Path, known: dict[str, Path]) -> set[str]:
+    """The modules of the package that module ``name`` imports (see the module doc)."""
+    package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+    found: set[str] = set()
+
+    def visit(node: ast.AST) -> None:
+        if isinstance(node, ast.If) and _type_checking(node):
+            for child in node.orelse:
+                visit(child)
+            return
+        if isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else []
+            module = ".".join(base + ([node.module] if node.module else []))
+            for alias in node.names:
+                sub = f"{module}.{alias.name}"
+                found.add(sub if sub in known else module)
+        elif isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(ast.parse(path.read_text()))
+    own = name + "." if path.name == "__init__.py" else None
+    return {m for m in found if m in known and m != name and not (own and m.startswith(own))}
+
+
+def graph() -> dict[str, set[str]]:
+    known = modules()
+    return {name: imports(name, path, known) for name, path in known.items()}
+
+
+def cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """One cycle through each strongly connected component that has one (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def connect(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(edges[v]):
+            if w not in index:
+                connect(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(_cycle_in(sorted(component), edges))
+
+    for v in sorted(edges):
+        if v not in index:
+            connect(v)
+    return found
+
+
+def _cycle_in(component: list[str], edges: dict[str, set[str]]) -> list[str]:
+    """The shortest cycle through the first module of a strongly connected component."""
+    start, inside = component[0], set(component)
+    parent: dict[str, str | None] = {start: None}
+    queue = deque([start])
+    while queue:
+        v = queue.popleft()
+        for w in sorted(edges[v] & inside):
+            if w == start:
+                path = [v]
+                while parent[path[-1]] is not None:
+                    path.append(parent[path[-1]])
+                return [*reversed(path), start]
+            if w not in parent:
+                parent[w] = v
+                queue.append(w)
+    raise AssertionError(f"no cycle in {component}")  # pragma: no cover
+
+
+def test_the_parser_sees_lazy_imports_and_skips_type_checking_ones(tmp_path: Path) -> None:
+    known = {"pkg.a": Path(), "pkg.b": Path(), "pkg.c": Path(), "pkg.d": Path()}
+    path = tmp_path / "a.py"
+    path.write_text(
+        "from typing import TYPE_CHECKING\n"
+        "if TYPE_CHECKING:\n    from pkg import b\nelse:\n    import pkg.d\n"
+        "def f():\n    from pkg.c import x\n"
+    )
+    assert imports("pkg.a", path, known) == {"pkg.c", "pkg.d"}
+
+
+def test_cycles_are_found() -> None:
+    edges = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert cycles(edges) == [["a", "b", "c", "a"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycle_between_modules_of_the_package() -> None:
+    assert cycles(graph()) == []
+
+
+def test_no_module_imports_its_own_package() -> None:
+    edges = graph()
+    wrong = [
+        f"{m} imports {p}"
+        for m, targets in edges.items()
+        for p in targets
+        if p != "bullet_cbf" and m.startswith(p + ".")
+    ]
+    assert wrong == []
+
+
+def test_every_module_imports() -> None:
+    """Every module of the package imports, in a fresh interpreter (no module looks
+    complete because this process imported its dependencies already)."""
+    import subprocess
+    import sys
+
+    code = "import importlib, sys\nfor m in sys.argv[1:]:\n    importlib.import_module(m)\n"
+    names = sorted(modules())
+    done = subprocess.run(
+        [sys.executable, "-c", code, *names], capture_output=True, text=True, check=False
+    )
+    assert done.returncode == 0, done.stderr
