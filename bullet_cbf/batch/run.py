@@ -170,8 +170,7 @@ def _run_trial(
         duration=duration,
         controller_timeout=controller_timeout,
     ) as sim:
-        while not sim.step().done:  # Simulation.run without keeping the ticks (flat memory)
-            pass
+        sim.run(keep=False)
         summary = sim.summary()
     ids = list(summary["completion_time"])[:-1]  # every vehicle, then "task"
     task_time = summary["completion_time"]["task"]

@@ -177,8 +177,7 @@ def figure_snapshot(
 
     sc = scenario if isinstance(scenario, scenario_mod.Scenario) else scenario_mod.load(scenario)
     with Simulation(sc, seed=seed) as sim:
-        while sim.t < t - 1e-9 and not sim.step().done:
-            pass
+        sim.run(keep=False, until=t)
         target = sim.online.target if sim.online is not None else None
         cx, cy = sim.scenario.track.centre
         render.colour_cars(sim.world, sim.ids[0], target)

@@ -41,13 +41,13 @@ def pick_seed(base: list[dict[str, Any]], other: list[dict[str, Any]]) -> dict[s
 def record(scenario: Any, seed: int, method: str, controllers: dict[str, str],
            duration: float | None) -> list[dict[str, Any]]:  # fmt: skip
     """Rows of ``COLUMNS`` for one run of ``scenario`` with ``controllers``."""
-    from bullet_cbf.sim import Simulation
+    from bullet_cbf.sim import Simulation, Tick
 
     out = []
     with Simulation(scenario, seed=seed, controllers=controllers, duration=duration) as sim:
         ego = sim.observer
-        while True:
-            tick = sim.step()
+
+        def rows_of(tick: Tick) -> None:
             rows = {r["vehicle"]: r for r in tick.rows}
             e = np.array([rows[ego]["x"], rows[ego]["y"]])
             for v, r in rows.items():
@@ -57,8 +57,8 @@ def record(scenario: Any, seed: int, method: str, controllers: dict[str, str],
                     "cmd_speed": r["cmd_speed"], "nominal_speed": r["nominal_speed"],
                     "distance_to_ego": None if v == ego else dist,
                 })  # fmt: skip
-            if tick.done:
-                break
+
+        sim.run(rows_of, keep=False)
         radius = sim.agents[ego].radius
         task = sim.summary()["completion_time"]["task"]
     for row in out:

@@ -116,6 +116,13 @@ class TrackerBank:
         self._t: float | None = None
         self._history: deque | None = deque(maxlen=history) if history > 0 else None
 
+    def keep_history(self, ticks: int) -> None:
+        """From now on keep the last ``ticks`` ticks of filter states (for :meth:`smoothed`);
+        before the first update only (a history must start with the tracks)."""
+        if self._t is not None:
+            raise RuntimeError("keep_history: the bank has been updated already")
+        self._history = deque(maxlen=ticks) if ticks > 0 else None
+
     def _start(self, idx: NDArray, z: NDArray, r: NDArray, t: float) -> None:
         """(Re-)initialise tracks idx from measurements z (model space) with noise r."""
         if idx.size == 0:

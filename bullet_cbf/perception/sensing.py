@@ -143,9 +143,12 @@ class Sensor:
         self._std = params.measurement_std
         self._last_sample: int | None = None
 
-    def reset(self) -> None:
-        """Forget the sample clock (the next call samples)."""
-        self._last_sample = None
+    def set_params(self, params: NoiseParams) -> None:
+        """Measure with ``params`` from now on (a scripted noise burst).  The random stream
+        draws the same numbers whatever the values, so the rest of the trial's draws do
+        not shift."""
+        self.params = params
+        self._std = params.measurement_std
 
     def _is_sample_tick(self, t: float) -> bool:
         # The sample index floor(t·rate) changes exactly on the sensor's grid; the

@@ -143,7 +143,7 @@ def check_scenario(sc: Scenario) -> None:
         raise ScenarioError(f"{src}: learning.target: the observer cannot learn about itself")
     _check_learning_alpha(sc)
     try:
-        noise = validate_strict(NoiseParams, spec.noise)
+        noise = sc.noise
     except ValidationError as exc:
         loc, msg = first_error(exc)
         raise ScenarioError(f"{src}: noise.{field_path(loc)}: {msg}") from None

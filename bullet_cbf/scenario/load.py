@@ -8,6 +8,7 @@ message names the file and the field, e.g.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import tomllib
@@ -18,6 +19,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from bullet_cbf.paths import SCENARIOS_DIR
+from bullet_cbf.perception.sensing import NoiseParams
 from bullet_cbf.scenario.checks import check_scenario
 from bullet_cbf.scenario.spec import ScenarioSpec, VehicleSpec
 from bullet_cbf.scenario.validation import ScenarioError, field_path, first_error, validate_strict
@@ -47,6 +49,12 @@ class Scenario:
         their relative controller paths resolve against the current folder."""
         self.track = spec.track.build()
         self.vehicle_ids = [v.id for v in spec.vehicles]
+
+    @functools.cached_property
+    def noise(self) -> NoiseParams:
+        """The ``[noise]`` section, typed: validated (strictly) once, by the load-time checks
+        (:func:`~bullet_cbf.scenario.checks.check_scenario`), which read it first."""
+        return validate_strict(NoiseParams, self.spec.noise)
 
     def vehicle(self, vid: str) -> VehicleSpec:
         for v in self.spec.vehicles:

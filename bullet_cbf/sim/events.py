@@ -136,7 +136,7 @@ class EventEngine:
     def undo(self, sim: Simulation) -> None:
         """Restore what outlives the trial's objects (the noise) before a reset."""
         if self.base_noise is not None:
-            self._set_noise(sim, self.base_noise)
+            sim.set_noise(self.base_noise)
         self._bursts.clear()
         self.base_noise = None
 
@@ -281,19 +281,10 @@ class EventEngine:
         """sim.noise = the base noise with every running burst applied, in firing order."""
         assert self.base_noise is not None
         if not self._bursts:
-            self._set_noise(sim, self.base_noise)
+            sim.set_noise(self.base_noise)
             self.base_noise = None
             return
         merged = self.base_noise.model_dump()
         for _, _, changes in self._bursts:
             merged.update(changes)
-        self._set_noise(sim, NoiseParams.model_validate(merged))
-
-    @staticmethod
-    def _set_noise(sim: Simulation, noise: NoiseParams) -> None:
-        # Sensing reads these every sample and the motion noise reads sim.noise every tick;
-        # the random streams draw the same numbers whatever the values
-        # (bullet_cbf.perception.sensing).
-        sim.noise = noise
-        sim.sensor.params = noise
-        sim.sensor._std = noise.measurement_std
+        sim.set_noise(NoiseParams.model_validate(merged))

@@ -147,7 +147,7 @@ class Simulation:
         )
         """Wall-time budget of one controller call [s] (see :func:`control.time_budget`)."""
         self.lowlevel_params = lowlevel or LowLevelParams()
-        self.noise = NoiseParams.model_validate(scenario.spec.noise)
+        self.noise = scenario.noise
         self.hooks: list[Hook] = []
         self.scripts: EventEngine | None = None
         self.world: World | None = None
@@ -162,9 +162,7 @@ class Simulation:
         sc, spec = self.scenario, self.scenario.spec
         self.seed = int(seed)
         phys = spec.physics
-        control_rate = phys.control_rate
-        if abs(control_rate / self.noise.rate - round(control_rate / self.noise.rate)) > 1e-9:
-            raise ScenarioError(f"{sc.source}: noise.rate: must divide the control rate")
+        control_rate = phys.control_rate  # the noise rate divides it (checked at load)
         self.dt = 1.0 / control_rate
         self.world = World(sc.track, phys.rate, control_rate, phys.solver_iterations, self.gui)
         starts = sc.starts(self.seed)
@@ -248,6 +246,19 @@ class Simulation:
         # garbage collector's scans (they cost ~60 µs per tick in the trackers).
         gc.collect()
         gc.freeze()
+
+    def set_noise(self, noise: NoiseParams) -> None:
+        """Sense and perturb with ``noise`` from the next tick on (a scripted noise burst);
+        the trackers keep their tuning.  The random streams draw the same numbers whatever
+        the values (:mod:`bullet_cbf.perception.sensing`)."""
+        self.noise = noise
+        self.sensor.set_params(noise)
+
+    def keep_track_history(self) -> None:
+        """Keep every tick's tracker states for the whole trial, so that the tracks can be
+        RTS-smoothed afterwards (:meth:`~bullet_cbf.perception.estimation.TrackerBank.smoothed`);
+        before the first tick only."""
+        self.trackers.keep_history(round(self.duration / self.dt) + 2)
 
     def close(self) -> None:
         if self.world is not None:
@@ -502,22 +513,39 @@ class Simulation:
         return row
 
     # -- whole runs ----------------------------------------------------------------------
-    def run(self, progress: bool = False) -> list[Tick]:
-        """Step until the duration; return every tick (see :mod:`bullet_cbf.sim.output`)."""
-        n = round(self.duration / self.dt)
-        ticks = []
+    def run(
+        self,
+        on_tick: Callable[[Tick], None] | None = None,
+        keep: bool = True,
+        until: float | None = None,
+        progress: bool = False,
+    ) -> list[Tick]:
+        """Step until the trial ends (``tick.done``: the duration, an ``end_trial`` event
+        or :meth:`stop`); the one run-to-end loop of the package.
+
+        ``on_tick(tick)`` is called after every tick; ``keep``: return every tick (see
+        :mod:`bullet_cbf.sim.output`), else none (memory flat over long runs);
+        ``until``: stop earlier, at the first tick with t ≥ until [s] (no tick when the
+        simulation is there already).
+        """
+        end = math.inf if until is None else until - 1e-9
+        ticks: list[Tick] = []
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=n, unit="tick", desc=self.scenario.spec.name, leave=False)
-        for _ in range(n):
+            total = math.ceil(self.duration / self.dt - 1e-9)
+            bar = tqdm(total=total, unit="tick", desc=self.scenario.spec.name, leave=False)
+        done = self.stop_reason is not None or self.t >= self.duration - 1e-9
+        while not done and self.t < end:
             tick = self.step()
-            ticks.append(tick)
+            done = tick.done
+            if keep:
+                ticks.append(tick)
+            if on_tick is not None:
+                on_tick(tick)
             if bar is not None:
                 bar.update(1)
-            if tick.done:
-                break
         if bar is not None:
             bar.close()
         return ticks

@@ -34,8 +34,8 @@ code (:class:`TableLayout`, :func:`table_scenario`):
   :mod:`bullet_cbf.cbf`), from the trial seed.
 
 **The data each method sees — the ego's only.**  The Simulation's tracker bank keeps
-its history (the bank is rebuilt with ``history`` before the first tick; same
-filters, same numbers); after the run every track of the ego is RTS-smoothed
+its history (:meth:`~bullet_cbf.sim.Simulation.keep_track_history`, before the
+first tick); after the run every track of the ego is RTS-smoothed
 (:meth:`~bullet_cbf.perception.estimation.TrackerBank.smoothed`, once per unbroken segment:
 when a track is dropped and at the end).  For every pair (s5, k): h from the
 smoothed positions (the ego's own position is its odometry), ḣ by forward
@@ -150,12 +150,9 @@ def batch_task(spec: dict[str, Any]) -> dict[str, Any]:
     t0 = time.perf_counter()
     base = _load_text(spec["scenario_text"], spec["scenario_source"])
     row, extra = trial_row(base, spec["trial_seed"], spec["duration"], spec["index"])
-    # Simulation.reset gc.freeze()s what is alive then: a frozen object that ends up in
-    # a reference cycle is never collected.  run_trial detaches the recorder (whose hook
-    # and controller proxy made sim ↔ recorder a cycle: 15 MB per 6 s trial, 1.5 GB per
-    # worker after 70 trials); as a safety net, unfreeze and collect between trials
-    # (the next reset freezes again).
-    gc.unfreeze()
+    # run_trial detaches the recorder (whose hook and controller proxy made sim ↔ recorder
+    # a cycle: 15 MB per 6 s trial, 1.5 GB per worker after 70 trials) and the closed
+    # Simulation unfroze its objects; as a safety net, collect between trials.
     gc.collect()
     return {"row": row, "perf": worker_perf(spec["index"], t0) | extra}
 

@@ -22,7 +22,6 @@ from bullet_cbf import learning
 from bullet_cbf.cbf import barrier
 from bullet_cbf.control import Controller, Params
 from bullet_cbf.observation import Observation
-from bullet_cbf.perception.estimation import TrackerBank
 
 # -- the layout ------------------------------------------------------------------------------
 
@@ -220,9 +219,7 @@ class TrialRecorder:
             raise ValueError(f"the scenario's [learning] target must be '{self.target}'")
         self.observer = sim.observer
         self.others = [v for v in sim.ids if v != self.observer]
-        # the same bank the Simulation built (same filters, same numbers), with history
-        n = round(sim.duration / sim.dt) + 2
-        sim.trackers = TrackerBank(sim.noise, sim.ids, sim.ids, history=n)
+        sim.keep_track_history()
         ego = sim.agents[self.observer]
         ego.controller = _ReceivedProxy(ego.controller, self)
         sim.hooks.append(self._hook)
@@ -387,8 +384,7 @@ def run_trial(
     sc, alpha = trial_scenario(base, seed, layout)
     with Simulation(sc, seed=seed, duration=duration) as sim:
         rec = TrialRecorder(sim, layout.target)
-        while not sim.step().done:
-            pass
+        sim.run(keep=False)
         rec.finish()
         series = rec.pair_series()
         params = {
