@@ -155,12 +155,8 @@ def _run_trial(
     if isinstance(scenario, scenario_mod.Scenario):
         sc = scenario
     elif isinstance(scenario, dict):  # {"text", "source"}: how batches ship it to workers
-        text, source = scenario["text"], scenario["source"]
         base = Path(scenario["base_dir"]) if scenario.get("base_dir") else None
-        if text.lstrip().startswith("{"):  # built with scenario.from_dict (JSON text)
-            sc = scenario_mod.from_dict(json.loads(text), source, text, base)
-        else:
-            sc = scenario_mod.loads(text, source, base)
+        sc = scenario_mod.from_text(scenario["text"], scenario["source"], base)
     else:
         sc = scenario_mod.load(scenario)
     with Simulation(

@@ -43,13 +43,14 @@ def _time_backend(params: NoiseParams, backend: str, ticks: int, seed: int) -> d
     sensor = Sensor(params, np.random.default_rng(seed))
     bank = TrackerBank(params, names, names, backend=backend)
     sense_us, track_us = [], []
+    estimates: dict = {}
     for k in range(ticks):
         t = k * DT
         states = _ring_states(t)
         t0 = time.perf_counter()
         m = sensor.measure(t, states)
         t1 = time.perf_counter()
-        bank.update(t, m)
+        estimates = bank.update(t, m)
         t2 = time.perf_counter()
         sense_us.append((t1 - t0) * 1e6)
         track_us.append((t2 - t1) * 1e6)
@@ -58,7 +59,7 @@ def _time_backend(params: NoiseParams, backend: str, ticks: int, seed: int) -> d
         "sensor_us": float(np.median(sense_us[warm:])),
         "tracker_us": float(np.median(track_us[warm:])),
         "total_us": float(np.median(np.add(sense_us, track_us)[warm:])),
-        "tracks": sum(len(v) for v in bank._estimates().values()),
+        "tracks": sum(len(v) for v in estimates.values()),
     }
 
 

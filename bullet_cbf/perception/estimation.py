@@ -23,15 +23,14 @@ from numpy.typing import NDArray
 
 from bullet_cbf.observation import Estimate
 from bullet_cbf.perception.filters import (
-    _CORES,
-    _EYE5,
+    CORES,
     GATE,
     INIT_YAW_RATE_STD,
     R_FLOOR_STD,
     SLOW_SPEED,
     Backend,
-    _Ctrv,
-    _Cv,
+    CtrvModel,
+    CvModel,
     ctrv_fx,
     ctrv_jacobian,
     ctrv_process_noise,
@@ -106,8 +105,8 @@ class TrackerBank:
         self._names = [(self.observers[i], self.targets[j]) for i, j in pairs]
         self._pair = {name: k for k, name in enumerate(self._names)}
         n = len(pairs)
-        self.model = _Cv(params) if params.filter == "kf" else _Ctrv(params)
-        self.core = _CORES[(params.filter, backend)](self.model, n)
+        self.model = CvModel(params) if params.filter == "kf" else CtrvModel(params)
+        self.core = CORES[(params.filter, backend)](self.model, n)
         self.live = np.zeros(n, dtype=bool)
         self.last = np.full(n, -np.inf)  # time of the last accepted measurement [s]
         self.gated_run = np.zeros(n, dtype=int)
@@ -254,11 +253,11 @@ def smooth(params: NoiseParams, t: NDArray, x: NDArray, p: NDArray) -> SmoothedT
     t, x, p = np.asarray(t, float), np.asarray(x, float), np.asarray(p, float)
     dts = np.diff(t)
     if params.filter == "kf":
-        model = _Cv(params)
+        model = CvModel(params)
         fs, qs = zip(*(model.matrices(dt) for dt in np.append(dts, dts[-1])), strict=True)
         xs, ps, _, _ = linear_rts_smoother(x, p, fs, qs)
     else:
-        model = _Ctrv(params)
+        model = CtrvModel(params)
         x = x.copy()
         x[:, 3] = np.unwrap(x[:, 3])
         f = ctrv_jacobian(x[:-1], dts)
@@ -266,7 +265,7 @@ def smooth(params: NoiseParams, t: NDArray, x: NDArray, p: NDArray) -> SmoothedT
         c = np.zeros_like(x)
         for k in range(len(t) - 1):
             c[k + 1] = fx[k] - f[k] @ (x[k] - c[k])
-        fs = np.concatenate([f, _EYE5[None]])
+        fs = np.concatenate([f, np.eye(5)[None]])
         qs = np.concatenate([ctrv_process_noise(x[:-1, 3], dts, params), np.zeros((1, 5, 5))])
         xs, ps, _, _ = linear_rts_smoother(x - c, p, fs, qs)
         xs = state_add(xs, c)

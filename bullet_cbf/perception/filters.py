@@ -17,13 +17,13 @@ Models (``NoiseParams.filter``):
 * ``"kf"`` — constant velocity, s = [x, y, vx, vy] [m, m, m/s, m/s]; z is converted to
   [x, y, v cos ψ, v sin ψ] with R mapped through the Jacobian.  Cheaper, lags in turns.
 
-``_Ctrv`` / ``_Cv`` hold what differs between the models outside the filter equations:
+``CtrvModel`` / ``CvModel`` hold what differs between the models outside the filter equations:
 measurement preparation, the initial state of a track and the reported (x, y, vx, vy)
 with its covariance.  Measurement noise R = diag(max(σ, floor)²) with ``R_FLOOR_STD``:
 with zero sensor noise the filter then follows the measurements (gain ≈ 1) while every
 matrix it inverts stays positive definite.
 
-Two backends compute the same numbers (``_CORES`` maps (model, backend) to a core):
+Two backends compute the same numbers (``CORES`` maps (model, backend) to a core):
 ``"filterpy"`` (one filterpy filter object per pair — the reference, kept so that the
 equations stay checked against a maintained library) and ``"batched"`` (the same
 equations on stacked arrays over all pairs — the default, since one tick updates every
@@ -147,7 +147,7 @@ def make_filterpy_ukf() -> UnscentedKalmanFilter:
     )  # fmt: skip
 
 
-class _Ctrv:
+class CtrvModel:
     """Measurement preparation, initial state and reported (x, y, vx, vy) of CTRV."""
 
     dim = 5
@@ -191,7 +191,7 @@ class _Ctrv:
         return np.stack([-turn * np.sin(yaw), turn * np.cos(yaw)], axis=1)
 
 
-class _Cv:
+class CvModel:
     """The same for the constant-velocity model on [x, y, vx, vy]."""
 
     dim = 4
@@ -272,7 +272,7 @@ def _store(core: _Batched, idx: NDArray, accept: NDArray, x: NDArray, p: NDArray
 class _Batched:
     """Stacked states x (n, dim) and covariances p (n, dim, dim) of all pairs."""
 
-    def __init__(self, model: _Ctrv | _Cv, n: int) -> None:
+    def __init__(self, model: CtrvModel | CvModel, n: int) -> None:
         self.model = model
         self.x, self.p = np.zeros((n, model.dim)), np.zeros((n, model.dim, model.dim))
 
@@ -325,7 +325,7 @@ class _BatchedUkf(_Batched):
     stays below π/2; ``test_backends_agree`` checks it against filterpy.
     """
 
-    def __init__(self, model: _Ctrv, n: int) -> None:
+    def __init__(self, model: CtrvModel, n: int) -> None:
         super().__init__(model, n)
         pts = MerweScaledSigmaPoints(**_UKF_POINTS)
         self.wm, self.wc = pts.Wm, pts.Wc
@@ -372,7 +372,7 @@ class _BatchedKf(_Batched):
 class _Filterpy(_Batched):
     """The reference: one filterpy object per pair, mirrored into x and p after each step."""
 
-    def __init__(self, model: _Ctrv | _Cv, n: int) -> None:
+    def __init__(self, model: CtrvModel | CvModel, n: int) -> None:
         super().__init__(model, n)
         self.filters = [self._make() for _ in range(n)]
 
@@ -456,7 +456,7 @@ class _FilterpyKf(_Filterpy):
         f.update(z, R=r)
 
 
-_CORES = {
+CORES = {
     ("ekf", "batched"): _BatchedEkf,
     ("ekf", "filterpy"): _FilterpyEkf,
     ("ukf", "batched"): _BatchedUkf,

@@ -187,6 +187,15 @@ def loads(text: str, source: str = "<string>", base_dir: Path | None = None) -> 
     return from_dict(data, source, text, base_dir)
 
 
+def from_text(text: str, source: str, base_dir: Path | None = None) -> Scenario:
+    """A scenario from the text a batch folder stores (``scenario.toml``) or a worker is
+    sent: TOML, or the JSON text of a scenario built with :func:`from_dict` (as
+    :func:`with_barrier` makes)."""
+    if text.lstrip().startswith("{"):
+        return from_dict(json.loads(text), source, text, base_dir)
+    return loads(text, source, base_dir)
+
+
 def from_dict(
     data: dict, source: str = "<dict>", text: str | None = None, base_dir: Path | None = None
 ) -> Scenario:

@@ -16,7 +16,6 @@ from numpy.typing import NDArray
 from bullet_cbf.cbf import basis
 from bullet_cbf.experiments.alpha_table.trial import (
     TrialResult,
-    _load_text,
     run_trial,
     table_scenario,
 )
@@ -29,6 +28,7 @@ H_MAX = 4.0
 def _trial_from_folder(folder: Path, index: int) -> tuple[Any, int, float | None]:
     """The base scenario, trial seed and duration of trial ``index`` of a batch folder."""
     from bullet_cbf.batch import trial_seed
+    from bullet_cbf.scenario import from_text
 
     folder = Path(folder)
     if (folder / "trials" / "manifest.json").exists():
@@ -38,7 +38,7 @@ def _trial_from_folder(folder: Path, index: int) -> tuple[Any, int, float | None
         raise FileNotFoundError(f"{folder}: no manifest.json (not an alpha-table folder)")
     manifest = json.loads(manifest_path.read_text())
     ident = manifest["identity"]
-    base = _load_text((folder / "scenario.toml").read_text(), manifest["scenario_source"])
+    base = from_text((folder / "scenario.toml").read_text(), manifest["scenario_source"])
     return base, trial_seed(ident["seed"], index), ident["duration"]
 
 

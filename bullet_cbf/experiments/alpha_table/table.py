@@ -93,7 +93,6 @@ from bullet_cbf.experiments.alpha_table.trial import (
     TableLayout,
     TrialRecorder,
     TrialResult,
-    _load_text,
     draw,
     estimate_all,
     run_trial,
@@ -146,9 +145,10 @@ def batch_task(spec: dict[str, Any]) -> dict[str, Any]:
     import gc
 
     from bullet_cbf.batch.backends import worker_perf
+    from bullet_cbf.scenario import from_text
 
     t0 = time.perf_counter()
-    base = _load_text(spec["scenario_text"], spec["scenario_source"])
+    base = from_text(spec["scenario_text"], spec["scenario_source"])
     row, extra = trial_row(base, spec["trial_seed"], spec["duration"], spec["index"])
     # run_trial detaches the recorder (whose hook and controller proxy made sim ↔ recorder
     # a cycle: 15 MB per 6 s trial, 1.5 GB per worker after 70 trials) and the closed

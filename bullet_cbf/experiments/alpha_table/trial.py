@@ -448,14 +448,6 @@ def trial_row(
         res = run_trial(base, seed, duration)
         return head | {"status": "ok"} | res.row, res.perf
     except Exception as exc:
-        return head | {
-            "status": "failed",
-            "error": f"{type(exc).__name__}: {exc}",
-            "traceback": traceback.format_exc(),
-        }, {}
+        from bullet_cbf.batch.backends import failed_row
 
-
-def _load_text(text: str, source: str) -> Any:
-    from bullet_cbf import scenario
-
-    return scenario.from_dict(json.loads(text), source, text)
+        return failed_row(index, seed, f"{type(exc).__name__}: {exc}", traceback.format_exc()), {}
