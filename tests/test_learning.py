@@ -304,3 +304,13 @@ def test_alpha_mse_pads_a_shorter_alpha_with_zero_terms():
     assert alpha_mse([1.0, 0.1], np.array([1.0])) == pytest.approx(0.005)
     assert alpha_mse([2.0], np.array([1.0, 0.2])) == pytest.approx((1.0 + 0.04) / 2)
     assert math.isnan(alpha_mse(None, np.array([1.0])))
+
+
+def test_the_scenario_learning_section_defaults_are_the_learners() -> None:
+    """``[learning]`` restates Algorithm 2's defaults (the scenario schema does not import
+    the learner): they must be the same numbers."""
+    from bullet_cbf.scenario import LearningSpec
+
+    spec, defaults = LearningSpec(), LearningDefaults()
+    for name in ("ridge", "delta_c", "delta_f", "delta_rmse"):
+        assert getattr(spec, name) == getattr(defaults, name), name

@@ -254,6 +254,13 @@ BAD_FILES = {
         "vehicles[0].params",
         ["prior_alpha has 3 terms, more than q = 2"],
     ),
+    # the learner's rule δ_f ≤ δ_c, at load (not when the learner is built at reset)
+    "learning_gates_out_of_order": (
+        'target = "s1"\n',
+        'target = "s1"\ndelta_f = 2.0\n',
+        "learning",
+        ["delta_f (2.0) must be ≤ delta_c (1.0)"],
+    ),
     "set_alpha_longer_than_q": (
         'target = "s1"\n',
         'target = "s1"\n\n[[events]]\ntrigger = { type = "time", at = 1.0 }\n'

@@ -114,7 +114,11 @@ class VehicleSpec(Model):
 
 
 class LearningSpec(Model):
-    """The scenario's ``[learning]`` section (all optional; see bullet_cbf.sim.online)."""
+    """The scenario's ``[learning]`` section (all optional; see bullet_cbf.sim.online).
+
+    The Algorithm 2 defaults (``ridge``, ``delta_*``) are those of
+    :class:`bullet_cbf.learning.LearningDefaults` (a test keeps them equal: this module
+    does not import the learner and its solvers)."""
 
     target: str | None = None
     """Vehicle whose α the ego learns (None: no online learning)."""
@@ -142,6 +146,13 @@ class LearningSpec(Model):
     """Interaction gate: |f̂| ≤ δ_f counts as f̂ ≈ 0 [1/s]."""
     delta_rmse: Annotated[float, Field(gt=0)] = 0.02
     """Temporal-consistency gate δ_rmse [1/s]."""
+
+    @model_validator(mode="after")
+    def _gates(self) -> LearningSpec:
+        # the learner's own rule (bullet_cbf.learning.LearningDefaults), checked at load
+        if self.delta_f > self.delta_c:
+            raise ValueError(f"delta_f ({self.delta_f}) must be ≤ delta_c ({self.delta_c})")
+        return self
 
 
 class Defaults(Model):
