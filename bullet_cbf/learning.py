@@ -455,10 +455,16 @@ def fit_algorithm2(
 
 
 def mse(alpha_hat: ArrayLike | None, alpha_true: ArrayLike) -> float:
-    """Mean over components of (α̂ − α)² [1/s²]; NaN when there is no estimate."""
+    """Mean over components of (α̂ − α)² [1/s²]; NaN when there is no estimate.
+
+    A shorter α has zero higher-order terms (α = [γ] is [γ, 0]): both are compared as
+    vectors of the longer length.
+    """
     if alpha_hat is None:
         return math.nan
-    err = np.asarray(alpha_hat, dtype=float) - np.asarray(alpha_true, dtype=float)
+    est, tru = np.asarray(alpha_hat, dtype=float), np.asarray(alpha_true, dtype=float)
+    n = max(est.size, tru.size)
+    err = np.pad(est, (0, n - est.size)) - np.pad(tru, (0, n - tru.size))
     return float(np.mean(err**2))
 
 

@@ -36,6 +36,7 @@ import contextlib
 import io
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 import casadi as ca
 import numpy as np
@@ -68,7 +69,10 @@ SOLVER_OPTIONS: dict[str, dict] = {
 }
 """CasADi conic plugins measured by :mod:`bullet_cbf.bench.qp` and their options."""
 
-DEFAULT_SOLVER = "daqp"
+Solver = Literal["daqp", "qpoases", "osqp", "qrqp"]
+"""A conic plugin of :data:`SOLVER_OPTIONS`: the type of a controller's ``solver`` parameter."""
+
+DEFAULT_SOLVER: Solver = "daqp"
 
 _DAQP_EXIT = {
     1: "optimal",

@@ -29,14 +29,13 @@ an emergency brake (the paper's fallback).
 
 from __future__ import annotations
 
-from typing import Literal
-
 from pydantic import Field
 
 from bullet_cbf.cbf import DEFAULT_Q
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.observation import Observation
 from bullet_cbf.qp import (
+    Solver,
     SpeedQp,
     active_ids,
     command_bounds,
@@ -51,9 +50,7 @@ class CbfQpParams(Params):
     """Parameters of :class:`CbfQp`."""
 
     q: int = Field(DEFAULT_Q, ge=1, le=6, description="Terms of the basis H = [h, h³, …] [-]")
-    solver: Literal["daqp", "qpoases", "osqp", "qrqp"] = Field(
-        "daqp", description="CasADi conic plugin of the QP (see bullet_cbf.qp)"
-    )
+    solver: Solver = Field("daqp", description="CasADi conic plugin of the QP (see bullet_cbf.qp)")
     active_tol: float = Field(
         1e-6,
         gt=0.0,

@@ -83,6 +83,7 @@ from bullet_cbf.cbf import (
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.observation import Observation
 from bullet_cbf.qp import (
+    Solver,
     SpeedQp,
     active_ids,
     behind,
@@ -122,9 +123,7 @@ class ImpactAwareParams(Params):
     min_target_speed: float = Field(
         0.5, ge=0.0, description="Below this the target's heading is unknown [m/s]"
     )
-    solver: Literal["daqp", "qpoases", "osqp", "qrqp"] = Field(
-        "daqp", description="CasADi conic plugin of the QP (see bullet_cbf.qp)"
-    )
+    solver: Solver = Field("daqp", description="CasADi conic plugin of the QP (see bullet_cbf.qp)")
     active_tol: float = Field(
         1e-6, gt=0.0, description="Row active when margin ≤ active_tol·(1 + |c_k|) [1/s]"
     )

@@ -296,14 +296,14 @@ def test_methods_share_one_signature_and_pickle():
         fit_nbf(h, h_dot[:-1])
 
 
-def test_alpha_mse_pads_a_shorter_alpha_with_zero_terms():
+def test_mse_pads_a_shorter_alpha_with_zero_terms():
     """α = [γ] is [γ, 0]: an estimate of two terms against a one-term truth is compared
     term by term, never broadcast."""
-    from bullet_cbf.sim.online import alpha_mse
+    from bullet_cbf.learning import mse
 
-    assert alpha_mse([1.0, 0.1], np.array([1.0])) == pytest.approx(0.005)
-    assert alpha_mse([2.0], np.array([1.0, 0.2])) == pytest.approx((1.0 + 0.04) / 2)
-    assert math.isnan(alpha_mse(None, np.array([1.0])))
+    assert mse([1.0, 0.1], np.array([1.0])) == pytest.approx(0.005)
+    assert mse([2.0], np.array([1.0, 0.2])) == pytest.approx((1.0 + 0.04) / 2)
+    assert math.isnan(mse(None, np.array([1.0])))
 
 
 def test_the_scenario_learning_section_defaults_are_the_learners() -> None:

@@ -261,17 +261,3 @@ class OnlineLearning:
                 if v
             },
         }
-
-
-def alpha_mse(estimate: list[float] | None, truth: np.ndarray) -> float:
-    """Mean squared error of an α estimate [1/s²] (NaN when there is none).
-
-    A shorter α has zero higher-order terms (α = [γ] is [γ, 0]): both are compared as
-    vectors of the longer length.
-    """
-    if estimate is None:
-        return math.nan
-    est, tru = np.asarray(estimate, dtype=float), np.asarray(truth, dtype=float)
-    n = max(est.size, tru.size)
-    est, tru = np.pad(est, (0, n - est.size)), np.pad(tru, (0, n - tru.size))
-    return float(np.mean((est - tru) ** 2))

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from bullet_cbf import control
+from bullet_cbf import control, learning
 from bullet_cbf.cbf import unreachable
 from bullet_cbf.metrics import TrialMetrics
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
@@ -36,7 +36,7 @@ from bullet_cbf.perception.estimation import TrackerBank
 from bullet_cbf.perception.sensing import NoiseParams, Sensor
 from bullet_cbf.scenario import Scenario, ScenarioError, VehicleSpec, check_seconds
 from bullet_cbf.sim.events import EventEngine, Override
-from bullet_cbf.sim.online import OnlineLearning, alpha_mse
+from bullet_cbf.sim.online import OnlineLearning
 from bullet_cbf.world.geometry import PathSample
 from bullet_cbf.world.lowlevel import LowLevel, LowLevelParams
 from bullet_cbf.world.track import ROUTE_END_MARGIN, Route
@@ -595,5 +595,5 @@ class Simulation:
         out = self.online.summary()
         truth = self.agents[self.online.target].alpha
         out["alpha_true"] = [float(x) for x in truth]
-        out["alpha_mse"] = alpha_mse(out["alpha_estimate"], truth)
+        out["alpha_mse"] = learning.mse(out["alpha_estimate"], truth)
         return out
