@@ -519,3 +519,21 @@ def test_reproduce_efficiency_end_to_end(
     md = (out / "efficiency.md").read_text()
     assert "completion time (paper)" in md and "3.42 ± 1.34" in md and md in stdout
     assert (out / "efficiency.csv").read_text().count("\n") == len(keys) + 1
+
+
+def test_the_code_hash_covers_every_subpackage(tmp_path: Path) -> None:
+    """A change in a subpackage (``envs/``, ``sim/``, ...) changes the batch's code hash."""
+    from bullet_cbf.batch import code_sha256
+
+    pkg, ctl = tmp_path / "pkg", tmp_path / "controllers"
+    (pkg / "sub").mkdir(parents=True)
+    ctl.mkdir()
+    (pkg / "a.py").write_text("x = 1\n")
+    (pkg / "sub" / "b.py").write_text("y = 1\n")
+    before = code_sha256(pkg, ctl)
+    (pkg / "sub" / "b.py").write_text("y = 2\n")
+    assert code_sha256(pkg, ctl) != before
+    (pkg / "sub" / "b.py").write_text("y = 1\n")
+    assert code_sha256(pkg, ctl) == before
+    (pkg / "sub" / "b.py").rename(pkg / "b.py")  # the same text in another module
+    assert code_sha256(pkg, ctl) != before

@@ -41,7 +41,6 @@ from __future__ import annotations
 import datetime
 import fcntl
 import json
-import math
 import sys
 import time
 import traceback
@@ -52,7 +51,7 @@ from typing import Any
 
 from bullet_cbf import metrics
 from bullet_cbf.batch.backends import Backend, Task, failed_row, make_backend, worker_perf
-from bullet_cbf.batch.store import (  # noqa: F401 (re-exported: the batch folder's names)
+from bullet_cbf.batch.store import (
     FORMAT,
     MANIFEST,
     RESULTS,
@@ -61,9 +60,8 @@ from bullet_cbf.batch.store import (  # noqa: F401 (re-exported: the batch folde
     ResultsStore,
     check_identity,
     code_sha256,
-    encode_row,
     git_commit,
-    read_rows,
+    rounded,
     rows_csv,
 )
 from bullet_cbf.scenario import Scenario
@@ -84,9 +82,7 @@ def trial_seed(batch_seed: int, index: int) -> int:
 
 
 def _r(x: float | None) -> float | None:
-    if x is None or not math.isfinite(x):
-        return None
-    return round(float(x), DIGITS) + 0.0  # + 0.0 turns -0.0 into 0.0
+    return rounded(x, DIGITS)
 
 
 def trial(

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import subprocess
 from collections.abc import Iterable
@@ -28,6 +29,13 @@ FORMAT = 1
 
 class BatchError(ValueError):
     """A user error in a batch request (bad option, mismatching folder): exit 2."""
+
+
+def rounded(x: float | None, digits: int) -> float | None:
+    """A number of a row: rounded to ``digits`` places, -0.0 as 0.0, None if not finite."""
+    if x is None or not math.isfinite(x):
+        return None
+    return round(float(x), digits) + 0.0
 
 
 def encode_row(row: dict[str, Any]) -> str:
@@ -147,16 +155,21 @@ def git_commit() -> dict[str, Any] | None:
     return {"commit": commit, "dirty": bool(dirty)}
 
 
-def code_sha256() -> str:
-    """sha256 over the package's and the shipped controllers' Python sources."""
+def code_sha256(package: Path | None = None, controllers: Path | None = None) -> str:
+    """sha256 over the Python sources of the package, every subpackage included, and of
+    the shipped controllers (default: this installation's); each file is hashed with its
+    path relative to its root."""
     import hashlib
 
     from bullet_cbf.paths import CONTROLLERS_DIR
 
+    package = Path(__file__).resolve().parent.parent if package is None else package
+    controllers = CONTROLLERS_DIR if controllers is None else controllers
     h = hashlib.sha256()
-    pkg = Path(__file__).resolve().parent
-    for path in sorted(pkg.glob("*.py")) + sorted(CONTROLLERS_DIR.glob("*.py")):
-        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    for root in (package, controllers):
+        for path in sorted(root.rglob("*.py")):
+            name = path.relative_to(root).as_posix()
+            h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
     return h.hexdigest()
 
 

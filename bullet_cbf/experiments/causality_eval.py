@@ -49,6 +49,7 @@ import numpy as np
 from bullet_cbf import scenario as scenario_mod
 from bullet_cbf.causality import roc_auc
 from bullet_cbf.figures.causality import figure_cms, figure_snapshot
+from bullet_cbf.sim.output import jsonable
 
 __all__ = [
     "PAIR_TYPES",
@@ -337,16 +338,6 @@ def _variants(trials: list[dict[str, Any]], types_a: np.ndarray, truth_a: np.nda
 # -- command line ---------------------------------------------------------------------------
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return None if not math.isfinite(obj) else round(obj, 6)
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    return obj
-
-
 def main(argv: list[str] | None = None) -> int:
     """``python -m bullet_cbf.experiments.causality_eval RUN_DIR [--out PNG]`` writes
     RUN_DIR/cms.png; ``python -m bullet_cbf.experiments.causality_eval SCENARIO --evaluate N
@@ -367,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
             seeds = range(args.first_seed, args.first_seed + args.evaluate)
             rep = evaluate(args.path, seeds, workers=args.workers)
             rep.pop("per_trial")
-            print(json.dumps(_jsonable(rep), indent=1))
+            print(json.dumps(jsonable(rep), indent=1))
             return 0
         run = Path(args.path)
         out = Path(args.out) if args.out else run / "cms.png"

@@ -81,18 +81,20 @@ def learning_csv(rows: list[dict[str, Any]]) -> str:
     return rows_csv(rows, list(rows[0])) if rows else ""
 
 
-def _round(obj: Any) -> Any:
+def jsonable(obj: Any, digits: int = 6) -> Any:
+    """``obj`` for a JSON document: floats rounded to ``digits`` (NaN and inf → null),
+    keys as strings, tuples as lists."""
     if isinstance(obj, float):
-        return round(obj, 6) if math.isfinite(obj) else None
+        return round(obj, digits) if math.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {k: _round(v) for k, v in obj.items()}
+        return {str(k): jsonable(v, digits) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_round(v) for v in obj]
+        return [jsonable(v, digits) for v in obj]
     return obj
 
 
 def summary_json(summary: dict) -> str:
-    return json.dumps(_round(summary), indent=2, sort_keys=True) + "\n"
+    return json.dumps(jsonable(summary), indent=2, sort_keys=True) + "\n"
 
 
 def versions() -> dict[str, str]:

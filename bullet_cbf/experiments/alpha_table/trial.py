@@ -9,7 +9,6 @@ line); Fig. 2a/2b: :mod:`bullet_cbf.experiments.alpha_table.figures`.
 from __future__ import annotations
 
 import json
-import math
 import traceback
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -354,9 +353,9 @@ def estimate_all(
 
 
 def _r(x: float | None, digits: int = 8) -> float | None:
-    if x is None or not math.isfinite(x):
-        return None
-    return round(float(x), digits) + 0.0
+    from bullet_cbf.batch.store import rounded
+
+    return rounded(x, digits)
 
 
 def _intervals(mask: NDArray) -> int:
