@@ -49,7 +49,6 @@ are needed to attribute a dip to one neighbour.
 from __future__ import annotations
 
 import numbers
-from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
@@ -381,8 +380,6 @@ class CausalityMonitor:
         self._index = dict.fromkeys(self.neighbours, 0.0)
         self._open: dict[str, list[float] | None] = dict.fromkeys(self.neighbours)
         self._closed: dict[str, list[tuple[float, float]]] = {k: [] for k in self.neighbours}
-        self.history: deque[tuple[float, dict[str, float]]] = deque(maxlen=100_000)
-        """(t, indices) of recent ticks, for plots and logs."""
 
     def update(
         self, t: float, u_target: float | None, h_by_neighbour: Mapping[str, float | None]
@@ -408,7 +405,6 @@ class CausalityMonitor:
         self._index = dict(zip(self.neighbours, scores.tolist(), strict=True))
         for k, r in self._index.items():
             self._track(k, r > self.threshold, float(t))
-        self.history.append((float(t), self._index))
         return dict(self._index)
 
     def _track(self, k: str, on: bool, t: float) -> None:

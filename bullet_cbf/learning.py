@@ -208,10 +208,6 @@ class SequentialAlphaEstimator:
         self._dataset: list[NDArray] = []
         self.counts = GateCounts()
 
-    def end_interval(self) -> None:
-        """Close the current causal run: the next causal sample starts from A = B = 0."""
-        self._in_run = False
-
     def update(self, h: float, h_dot: float, causal: bool = True) -> AlphaUpdate:
         """One sample: h [-], ḣ [1/s] aligned with the control applied at this tick (see
         :func:`forward_difference_rate`), and whether CMS marks this tick causal."""
@@ -301,10 +297,6 @@ class TargetAlphaLearner:
     def update(self, neighbour: Hashable, h: float, h_dot: float, causal: bool) -> AlphaUpdate:
         """Feed pair (target, neighbour) one sample (see SequentialAlphaEstimator.update)."""
         return self.estimator(neighbour).update(h, h_dot, causal)
-
-    @property
-    def estimators(self) -> dict[Hashable, SequentialAlphaEstimator]:
-        return dict(self._estimators)
 
     @property
     def dataset(self) -> list[NDArray]:

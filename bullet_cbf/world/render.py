@@ -10,7 +10,6 @@ scale (for small frames, where the rendered bodies are only a few pixels).
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
@@ -193,8 +192,3 @@ def snapshot_image(
     entries = legend_entries(ego, target, others=len(world.cars) > 1 + (target is not None))
     annotate(img, half, entries, t, note)
     return np.asarray(img)
-
-
-def snapshot(world: World, path: Path, ego: str, target: str | None = None) -> None:
-    """Save :func:`snapshot_image` as a PNG."""
-    Image.fromarray(snapshot_image(world, ego, target)).save(path)
