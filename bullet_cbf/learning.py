@@ -48,7 +48,7 @@ class LearningDefaults:
     """Ridge weight r [-] in Σ(ḣ + α·H)² + r|α|²; it decides where A is nearly rank one
     (a run's first samples). Bias ≈ −r·A⁻¹α: noise-free MSE ~2e-5 (6e-7 at r = 1e-3),
     but at σ = 0.1–0.2 1/s 0.6–0.7× the median and ≤ 0.5× the mean MSE of r = 1e-3
-    (fewer wild early-run estimates); r = 1e-6 explodes (DESIGN.md)."""
+    (fewer wild early-run estimates); r = 1e-6 explodes."""
     delta_c: float = 1.0
     """Constraint-satisfaction gate [1/s]: |f̂| > δ_c resets the sums. ≥ 5σ, so one
     noisy sample does not cut a good run; catches mislabels (f ≫ 0) and outliers."""
@@ -467,9 +467,10 @@ def forward_difference_rate(h_series: ArrayLike, dt: float) -> NDArray:
     shapes h over [t, t+1]: the rate that obeys ḣ = −α·H(h(t)) is the forward
     difference. A causal filter's velocity at t (or a backward difference) describes
     [t−1, t], i.e. the previous control; with that one-tick misalignment even
-    correctly labelled active samples gave MSE 5.6 in the kinematic experiment, 0.08
-    aligned (DESIGN.md). So the learner runs one tick behind. The last entry is NaN
-    (its future is unknown); every learner here skips non-finite samples.
+    correctly labelled active samples gave MSE 5.6 in the kinematic prototype that
+    preceded this simulator, 0.08 aligned. So the learner runs one tick behind. The
+    last entry is NaN (its future is unknown); every learner here skips non-finite
+    samples.
     """
     if not dt > 0.0:
         raise ValueError(f"dt must be > 0 [s], got {dt}")

@@ -17,7 +17,8 @@ same ψ_ik = ḣ_ik + α·H(h_ik) enforced at acceleration level,
 
 Where the acceleration limits live: NOT in this QP.  Per-tick bounds
 s ∈ s_prev ± a_max·dt made the QP infeasible on most ticks near a merge in the
-kinematic prototype (DESIGN.md: thousands of emergency-brake ticks, deadlock),
+kinematic prototype that preceded this simulator (thousands of emergency-brake
+ticks, deadlock),
 whereas the paper treats infeasibility as a rare, noise-driven event.  The low
 level already limits what the car can do (≈3 m/s² drive, ≈6–8 m/s² braking), so
 the QP states only what is safe to *want*; the speed range is its only bound, and

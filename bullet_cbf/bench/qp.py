@@ -34,8 +34,8 @@ from bullet_cbf.qp import DEFAULT_SOLVER, SOLVER_OPTIONS, SpeedQp, solve_closed_
 
 NEIGHBOURS = 7
 """Cars in sensing range per instance (the paper's roundabout: 7 agents + ego)."""
-RADIUS = 5.0
-"""R_safe [m]."""
+RADIUS = 6.0
+"""R_safe [m] (the shipped scenarios')."""
 
 
 def random_observation(

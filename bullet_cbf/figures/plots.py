@@ -92,7 +92,9 @@ def safety_radius(folder: Path, summary: dict[str, Any], ego: str) -> tuple[floa
         radius = _radius_in_toml(path, ego)
         if radius is not None:
             return radius, path.name
-    return 5.0, "assumed"
+    from bullet_cbf.scenario import Defaults
+
+    return Defaults().safety_radius, "assumed"
 
 
 def _is_number(x: Any) -> bool:

@@ -9,10 +9,11 @@ Every control tick, from the observer's (the ego's) *estimates* only:
   *later*, at s + lag (see "Alignment" below), times the proximity gate of tick s;
 * one tick behind the labelled tick, the sample (h_jk(s−1), ḣ_jk(s−1)) with the forward
   difference ḣ(s−1) = (h(s) − h(s−1))/dt — aligned with the control the target
-  applied after s−1 (DESIGN.md: a causal rate describes the interval *before* t, which
-  biased α badly) — goes into Algorithm 2 (:class:`~bullet_cbf.learning.TargetAlphaLearner`)
-  marked causal when the label of s−1 exceeded the threshold ε_R; the learner thus
-  runs ``lag`` + 1 ticks behind the present (the paper separates learning from control);
+  applied after s−1 (a causal rate describes the interval *before* t, which biased α
+  badly: :func:`bullet_cbf.learning.forward_difference_rate`) — goes into Algorithm 2
+  (:class:`~bullet_cbf.learning.TargetAlphaLearner`) marked causal when the label of
+  s−1 exceeded the threshold ε_R; the learner thus runs ``lag`` + 1 ticks behind the
+  present (the paper separates learning from control);
 * ᾱ_j and the *current* indices (window ending now, gated by the current h) are
   published into the ego's observation.
 
