@@ -10,6 +10,7 @@ scale (for small frames, where the rendered bodies are only a few pixels).
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from pathlib import Path
 
 import numpy as np
@@ -33,9 +34,11 @@ def car_rgba(name: str, ego: str, target: str | None = None) -> tuple[float, ...
     return EGO_RGBA if name == ego else TARGET_RGBA if name == target else OTHER_RGBA
 
 
-def colour_cars(world: World, ego: str, target: str | None = None) -> None:
+def colour_cars(world: World, ego: str | Collection[str], target: str | None = None) -> None:
+    """Paint the cars: ``ego`` (one id, or several: every car a policy drives) blue."""
+    egos = {ego} if isinstance(ego, str) else set(ego)
     for name, car in world.cars.items():
-        rgba = car_rgba(name, ego, target)
+        rgba = car_rgba(name, name if name in egos else "", target)
         p.changeVisualShape(car.body, -1, rgbaColor=list(rgba), physicsClientId=world.client)
 
 

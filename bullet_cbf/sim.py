@@ -283,6 +283,13 @@ class Simulation:
             rows.append([st.x, st.y, math.hypot(st.vx, st.vy), math.atan2(st.vy, st.vx)])
         return np.array(rows)
 
+    def observation(self, vehicle: str) -> Observation:
+        """What ``vehicle``'s controller would be handed now: its odometry (the state
+        read at the end of the last tick) and its own trackers' latest estimates
+        (updated at the start of that tick, so one control period older once a tick
+        has run); never ground truth of the others."""
+        return self._observation(self.agents[vehicle])
+
     def _observation(self, a: Agent) -> Observation:
         st = a.state
         q, limit = a.sample, a.limit

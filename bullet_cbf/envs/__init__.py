@@ -38,7 +38,24 @@ ENV_IDS: dict[str, dict[str, Any]] = {
 }
 """Registered ids → their default constructor kwargs."""
 
-__all__ = ["ENV_IDS", "CbfSafetyFilter", "ScenarioEnv", "register_envs"]
+__all__ = [
+    "ENV_IDS",
+    "CbfCertifier",
+    "CbfSafetyFilter",
+    "ParallelScenarioEnv",
+    "ScenarioEnv",
+    "parallel_env",
+    "register_envs",
+]
+
+_LAZY = {
+    "ScenarioEnv": "bullet_cbf.envs.driving",
+    "CbfSafetyFilter": "bullet_cbf.envs.safety",
+    "CbfCertifier": "bullet_cbf.envs.safety",
+    "ParallelScenarioEnv": "bullet_cbf.envs.multi",
+    "parallel_env": "bullet_cbf.envs.multi",
+}
+"""Public names → their modules, imported on first use."""
 
 
 def register_envs() -> None:
@@ -51,15 +68,11 @@ def register_envs() -> None:
 
 
 def __getattr__(name: str) -> Any:
-    # Lazy: `import bullet_cbf` must not pull in pybullet and CasADi.
-    if name == "ScenarioEnv":
-        from bullet_cbf.envs.driving import ScenarioEnv
+    # Lazy: `import bullet_cbf` must not pull in pybullet and CasADi (nor pettingzoo).
+    if name in _LAZY:
+        import importlib
 
-        return ScenarioEnv
-    if name == "CbfSafetyFilter":
-        from bullet_cbf.envs.safety import CbfSafetyFilter
-
-        return CbfSafetyFilter
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

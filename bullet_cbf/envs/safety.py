@@ -1,33 +1,57 @@
 """CbfSafetyFilter: every action goes through the ego's CBF-QP before it is applied.
 
-For the agent's desired speed a [m/s] the filter applies
+For the agent's desired speed a [m/s] the filter solves
 
     s* = argmin_s (s − a)²
-         s.t.  ḣ_ik(s) + α_i·H(h_ik) ≥ 0   for every neighbour k the ego estimates
-               0 ≤ s ≤ speed_max
+         s.t.  row_k(s) ≥ 0   for every neighbour k the ego estimates (not behind)
+               s in the command bounds
 
 — the problem of the ``cbf_qp`` driver (``controllers/cbf_qp.py``) with a in place
 of its nominal speed, solved by that very controller (built once, re-solved each
-tick; CasADi DAQP, :class:`bullet_cbf.qp.SpeedQp`).  α_i [1/s] and R_safe [m] are
-the ego's own from the scenario unless ``alpha`` / ``safety_radius`` are given.
+tick; CasADi DAQP).  The rows are the ego's barrier form (``barrier``, default the
+ego's own from the scenario, ``hocbf`` on the shipped ones: ψ̇ + βψ + γψ³ ≥ 0 with
+ψ = ḣ + α·H(h), :mod:`bullet_cbf.cbf`); α [1/s] and R_safe [m] are the ego's own
+unless ``alpha`` / ``safety_radius`` are given.  For ``hocbf`` the command bounds
+include the box of commands the speed-loop model can follow, [u − 3.5, u + 1.5] m/s
+around the ego's speed u (:func:`bullet_cbf.qp.command_bounds`).
 
-Where and on what it runs: inside the control tick, on the
+**What is applied, and what "modified" means.**  The filter changes an action only
+when a CBF row demands it:
+
+* ``reason = None`` — the request, projected onto the command box, satisfies every
+  row: the request itself is applied, unchanged (``modified`` False, ``delta`` 0).
+  A request beyond the box is *not* cut to it: to the low level the two are the
+  same command (its speed reference moves by ≤ 0.15 m/s up / 0.4 m/s down per tick
+  and stays within [u − 2.4, u + 1.5] m/s, so a command past an end of the box and
+  that end give the same wheel commands; ``tests/test_envs_safety.py`` checks it),
+  and passing it keeps a filtered car identical to an unfiltered one wherever the
+  filter does not intervene (the motion noise included).
+* ``"clipped"`` — the QP is feasible and a CBF row binds: s* is applied, the
+  nearest command that satisfies every row (``active`` names the binding
+  neighbours).
+* ``"infeasible_brake"`` — no command satisfies every row and the conflict is with
+  cars ahead: emergency brake (command 0, full brake torque), as the ``cbf_qp``
+  driver and the paper do.
+* ``"infeasible_least_violation"`` — no command satisfies every row and braking
+  would make it worse (the unmet rows bound s from below): the least-violating
+  command (:func:`bullet_cbf.qp.fallback`).
+
+``modified`` is True exactly when the applied command differs from the request
+(|s − a| > ``tol``); ``reason`` is None then.  An infeasible tick on which the agent
+already asked for 0 is not a modification, but ``infeasible`` and
+``emergency_brake`` say what happened.
+
+Where it runs: inside the control tick, on the
 :class:`~bullet_cbf.observation.Observation` the simulation hands the ego's
-controller — the ego's odometry and its trackers' estimates of the others at
-this tick, never ground truth; the same information, at the same moment, on
-which a ``cbf_qp`` ego would decide.  (The env's observation vector is not used:
-its neighbour estimates are a tick older than the decision.)
+controller — the ego's odometry and its trackers' estimates of the others at this
+tick, never ground truth.  (The env's observation vector is not used: its
+neighbour estimates are a tick older than the decision.)
 
-Infeasible QP (no speed satisfies every row): as the ``cbf_qp`` driver and the
-paper, the ego emergency-brakes (full brake torque).  Measured on the ramp, this
-fallback collided less than applying the least-violating speed.
-
-``info["safety_filter"]`` on every step: ``modified`` (|s* − a| > ``tol`` or
-infeasible), ``delta`` = s* − a [m/s] (−a when braking), ``infeasible``,
-``requested`` = a and ``speed`` = s* [m/s], ``n_constraints`` and ``active`` (the
-';'-joined ids of the binding neighbours).  On a tick where a scripted event's
-``set_controller`` has taken the ego's seat the filter does not run (``requested``
-and ``speed`` are None).
+``info["safety_filter"]`` on every step: ``modified``, ``reason``, ``delta`` = s − a
+[m/s], ``infeasible``, ``emergency_brake``, ``requested`` = a and ``speed`` = s
+[m/s], ``n_constraints`` and ``active`` (the ';'-joined ids of the binding
+neighbours).  On a tick where a scripted event's ``set_controller`` has taken the
+ego's seat the filter does not run (``requested`` and ``speed`` are None).
 """
 
 from __future__ import annotations
@@ -40,18 +64,116 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from bullet_cbf import control
-from bullet_cbf.cbf import DEFAULT_Q
-from bullet_cbf.control import Decision
-from bullet_cbf.envs.driving import ScenarioEnv
+from bullet_cbf.cbf import BARRIERS, DEFAULT_Q
 from bullet_cbf.observation import Observation
+from bullet_cbf.qp import command_bounds
+
+REASONS = ("clipped", "infeasible_brake", "infeasible_least_violation")
+"""Why the filter changed an action (``info["safety_filter"]["reason"]``)."""
+
+IDLE_REPORT: dict[str, Any] = {
+    "modified": False,
+    "reason": None,
+    "delta": 0.0,
+    "infeasible": False,
+    "emergency_brake": False,
+    "requested": None,
+    "speed": None,
+    "n_constraints": 0,
+    "active": "",
+}
+"""The report of a tick on which the filter did not run (a scripted driver had the seat)."""
+
+
+class CbfCertifier:
+    """The filter itself: ``certify_action(obs, speed) -> (speed applied, report)``.
+
+    A pure function of one car's observation and its desired speed [m/s]; used by
+    :class:`CbfSafetyFilter` and by the multi-agent env's ``safety_filter``.
+    """
+
+    def __init__(
+        self,
+        *,
+        alpha: ArrayLike | None = None,
+        safety_radius: float | None = None,
+        barrier: str | None = None,
+        q: int = DEFAULT_Q,
+        solver: str = "daqp",
+        tol: float = 1e-6,
+    ) -> None:
+        self.alpha = None if alpha is None else np.asarray(alpha, dtype=float)
+        """α used in the rows [1/s] (None: the car's own from the scenario)."""
+        if self.alpha is not None and (self.alpha.ndim != 1 or np.any(self.alpha < 0)):
+            raise ValueError("alpha: must be a list of values >= 0 [1/s]")
+        if safety_radius is not None and not safety_radius > 0:
+            raise ValueError("safety_radius: must be > 0 [m]")
+        if barrier is not None and barrier not in BARRIERS:
+            raise ValueError(f"barrier: {barrier!r} is not one of {', '.join(BARRIERS)}")
+        self.safety_radius = safety_radius
+        self.barrier = barrier
+        """Barrier form of the rows (None: the car's own, ``obs.barrier``)."""
+        self.tol = float(tol)
+        """Smallest |s − a| reported as a modification [m/s]."""
+        self.qp = control.create("cbf_qp", {"q": q, "solver": solver})
+
+    def certify_action(self, obs: Observation, speed: float) -> tuple[float, dict[str, Any]]:
+        """(command applied [m/s], report) for a desired ``speed`` given the car's ``obs``."""
+        speed = float(speed)
+        changes: dict[str, Any] = {"nominal_speed": speed}
+        if self.alpha is not None:
+            changes["alpha"] = self.alpha
+        if self.safety_radius is not None:
+            changes["safety_radius"] = float(self.safety_radius)
+        if self.barrier is not None:
+            changes["barrier"] = self.barrier
+        posed = dataclasses.replace(obs, **changes)
+        decision = self.qp.act(posed)
+        infeasible = bool(decision.infeasible)
+        brake = infeasible and decision.emergency_brake is not False
+        if infeasible:
+            applied = 0.0 if brake else float(decision.speed)
+            reason = "infeasible_brake" if brake else "infeasible_least_violation"
+        else:
+            lo, hi = command_bounds(posed)
+            boxed = min(max(speed, lo), hi)
+            passes = abs(float(decision.speed) - boxed) <= self.tol
+            applied = speed if passes else float(decision.speed)
+            reason = None if passes else "clipped"
+        delta = applied - speed
+        modified = abs(delta) > self.tol
+        if not modified:  # the QP's round-off must not leak into an untouched action
+            applied, delta, reason = speed, 0.0, None
+        return applied, {
+            "modified": modified,
+            "reason": reason,
+            "delta": delta,
+            "infeasible": infeasible,
+            "emergency_brake": brake,
+            "requested": speed,
+            "speed": applied,
+            "n_constraints": int(decision.info.get("n_constraints", 0)),
+            "active": str(decision.info.get("active", "")),
+        }
+
+
+def report_decision(report: dict[str, Any]) -> control.Decision:
+    """The :class:`~bullet_cbf.control.Decision` a certifier's report stands for."""
+    info = {"nominal_speed": report["requested"], "active": report["active"]}
+    return control.Decision(
+        report["speed"],
+        infeasible=report["infeasible"],
+        emergency_brake=report["emergency_brake"],
+        info=info,
+    )
 
 
 class CbfSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter a policy's actions on a bullet_cbf env through the ego's CBF-QP.
 
-    ``certify_action(obs, speed)`` is the filter itself (a pure function of the
-    ego's observation and a desired speed); the wrapper installs it in the
-    env's ego driver so that it runs inside the tick, and reports each step.
+    ``certify_action(obs, speed)`` is the filter itself (:class:`CbfCertifier`); the
+    wrapper installs it in the env's ego seat so that it runs inside the tick, and
+    reports each step in ``info["safety_filter"]``.
     """
 
     def __init__(
@@ -60,15 +182,19 @@ class CbfSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         *,
         alpha: ArrayLike | None = None,
         safety_radius: float | None = None,
+        barrier: str | None = None,
         q: int = DEFAULT_Q,
         solver: str = "daqp",
         tol: float = 1e-6,
     ) -> None:
+        from bullet_cbf.envs.driving import ScenarioEnv
+
         # Recorded so that env.spec can rebuild the wrapped env (gymnasium.make(spec)).
         gym.utils.RecordConstructorArgs.__init__(
             self,
             alpha=None if alpha is None else [float(x) for x in np.ravel(alpha)],
             safety_radius=safety_radius,
+            barrier=barrier,
             q=q,
             solver=solver,
             tol=tol,
@@ -77,76 +203,33 @@ class CbfSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         base = env.unwrapped
         if not isinstance(base, ScenarioEnv):
             raise TypeError(f"CbfSafetyFilter needs a bullet_cbf env, got {type(base).__name__}")
-        if base.speed_filter is not None:
+        if base.seat.speed_filter is not None:
             raise ValueError("this env already has a safety filter")
-        self.alpha = None if alpha is None else np.asarray(alpha, dtype=float)
-        """α used in the ego's rows [1/s] (None: the ego's own from the scenario)."""
-        if self.alpha is not None and (self.alpha.ndim != 1 or np.any(self.alpha < 0)):
-            raise ValueError("alpha: must be a list of values >= 0 [1/s]")
-        if safety_radius is not None and not safety_radius > 0:
-            raise ValueError("safety_radius: must be > 0 [m]")
-        self.safety_radius = safety_radius
-        self.tol = float(tol)
-        """Smallest |s* − a| reported as a modification [m/s]."""
-        self.qp = control.create("cbf_qp", {"q": q, "solver": solver})
+        self.certifier = CbfCertifier(
+            alpha=alpha, safety_radius=safety_radius, barrier=barrier, q=q, solver=solver, tol=tol
+        )
+        self.alpha, self.safety_radius, self.tol = alpha, safety_radius, self.certifier.tol
         self._base = base
-        self._report: dict[str, Any] | None = None
-        base.speed_filter = self._filter
+        base.seat.speed_filter = self._filter
 
     def certify_action(self, obs: Observation, speed: float) -> tuple[float, dict[str, Any]]:
-        """(safe speed s* [m/s], report) for a desired ``speed`` given the ego's ``obs``."""
-        changes: dict[str, Any] = {"nominal_speed": float(speed)}
-        if self.alpha is not None:
-            changes["alpha"] = self.alpha
-        if self.safety_radius is not None:
-            changes["safety_radius"] = float(self.safety_radius)
-        decision = self.qp.act(dataclasses.replace(obs, **changes))
-        infeasible = bool(decision.infeasible)
-        safe = 0.0 if infeasible else float(decision.speed)
-        delta = safe - float(speed)
-        modified = infeasible or abs(delta) > self.tol
-        if not modified:  # the QP's round-off must not leak into an untouched action
-            safe, delta = float(speed), 0.0
-        return safe, {
-            "modified": modified,
-            "delta": delta,
-            "infeasible": infeasible,
-            "requested": float(speed),
-            "speed": safe,
-            "n_constraints": int(decision.info.get("n_constraints", 0)),
-            "active": str(decision.info.get("active", "")),
-        }
+        """(command applied [m/s], report) for a desired ``speed`` given the ego's ``obs``."""
+        return self.certifier.certify_action(obs, speed)
 
-    def _filter(self, obs: Observation, speed: float) -> Decision:
-        safe, report = self.certify_action(obs, speed)
-        self._report = report
-        info = {"nominal_speed": float(speed), "active": report["active"]}
-        return Decision(safe, infeasible=report["infeasible"], info=info)
+    def _filter(self, obs: Observation, speed: float) -> tuple[float, dict[str, Any]]:
+        return self.certify_action(obs, speed)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        if self._base.speed_filter is None:  # re-armed after close()
-            self._base.speed_filter = self._filter
-        self._report = None
+        if self._base.seat.speed_filter is None:  # re-armed after close()
+            self._base.seat.speed_filter = self._filter
         return self.env.reset(**kwargs)
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        self._report = None
         obs, reward, terminated, truncated, info = self.env.step(action)
-        report = self._report
-        if report is None:  # a scripted event replaced the ego's driver this tick
-            report = {
-                "modified": False,
-                "delta": 0.0,
-                "infeasible": False,
-                "requested": None,
-                "speed": None,
-                "n_constraints": 0,
-                "active": "",
-            }
-        info["safety_filter"] = dict(report)
+        info["safety_filter"] = dict(self._base.seat.filter_report or IDLE_REPORT)
         return obs, reward, terminated, truncated, info
 
     def close(self) -> None:
-        if self._base.speed_filter == self._filter:
-            self._base.speed_filter = None
+        if self._base.seat.speed_filter == self._filter:
+            self._base.seat.speed_filter = None
         super().close()
