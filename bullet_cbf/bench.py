@@ -55,7 +55,7 @@ def _loop(controllers: str | None, seconds: float, learning: bool = True) -> dic
 
 def bench(quick: bool = False) -> dict[str, Any]:
     """Measure everything; ``quick`` shortens each measurement."""
-    from bullet_cbf import bench_batch, bench_causality, bench_estimation, bench_qp
+    from bullet_cbf import bench_batch, bench_causality, bench_envs, bench_estimation, bench_qp
 
     seconds = 5.0 if quick else 20.0
     out: dict[str, Any] = {
@@ -74,4 +74,6 @@ def bench(quick: bool = False) -> dict[str, Any]:
     # start-up (≈ 2 s: a spawned interpreter imports pybullet and CasADi) a small part
     # of the wall time, as it is in a batch of hundreds.
     out["batch"] = bench_batch.bench(trials=4 if quick else 16, scenario="roundabout")
+    # Env steps/s with random actions (one env, and AsyncVectorEnv with 2 workers).
+    out["envs"] = bench_envs.bench(quick)
     return out
