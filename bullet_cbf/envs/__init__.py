@@ -18,9 +18,14 @@ the simulator is imported when an environment is made):
     obs, info = env.reset(seed=3)
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
 
-The action, observation layout, reward and termination are documented on
-:class:`bullet_cbf.envs.driving.ScenarioEnv`; the safety filter on
-:class:`bullet_cbf.envs.safety.CbfSafetyFilter`.
+The modules: :mod:`~bullet_cbf.envs.driving` (``ScenarioEnv``, the agent drives the
+ego), :mod:`~bullet_cbf.envs.multi` (``ParallelScenarioEnv``, a PettingZoo env in which
+any set of cars are agents; needs ``pettingzoo``), :mod:`~bullet_cbf.envs.seats` (the
+action, reward, termination and info of a driven car), :mod:`~bullet_cbf.envs.encoding`
+(the observation vector, its features and ranges), :mod:`~bullet_cbf.envs.config`
+(``config=`` and ``reset(options=...)`` as scenario fields),
+:mod:`~bullet_cbf.envs.safety` (the CBF safety filter) and
+:mod:`~bullet_cbf.envs.driven` (what the two envs share).
 """
 
 from __future__ import annotations

@@ -13,6 +13,7 @@ import json
 import math
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -74,6 +75,72 @@ def _keep_seats(config: Mapping[str, Any] | None, driven: Sequence[str], source:
                 )
 
 
+@dataclass(frozen=True)
+class EnvOptions:
+    """The keyword arguments both environments take (validated here, once)."""
+
+    config: Mapping[str, Any] | None = None
+    """Scenario fields merged into the scenario (:mod:`bullet_cbf.envs.config`)."""
+    render_mode: str | None = None
+    """None, ``"rgb_array"`` or ``"human"`` (the pybullet GUI: needs a display)."""
+    action: Literal["speed", "accel"] = "speed"
+    """What the action means (:mod:`bullet_cbf.envs.seats`)."""
+    neighbours: int | None = None
+    """Neighbour slots K of the observation (default: every other car)."""
+    normalize: bool = True
+    """Observation entries scaled into [−1, 1] (False: raw units)."""
+    controllers: Mapping[str, str] | None = None
+    """Other cars' controllers, {id: spec} (as ``--controller``)."""
+    duration: float | None = None
+    """Episode length [s] (default: the scenario's)."""
+    merge_clip: float = 100.0
+    """Distance to the merge point is clipped to ±merge_clip (and divided by it) [m]."""
+    progress_weight: float = 1.0
+    comfort_weight: float = 0.1
+    deviation_weight: float = 0.1
+    collision_penalty: float = 100.0
+    off_road_penalty: float = 100.0
+    goal_reward: float = 0.0
+    render_size: int = 400
+    """Width and height of an ``rgb_array`` frame [px]."""
+    render_half_width: float = 40.0
+    """Half the width of an ``rgb_array`` frame at road level [m]."""
+
+    def __post_init__(self) -> None:
+        check_render_mode(self.render_mode)
+        if not self.render_half_width > 0 or self.render_size < 16:
+            raise ValueError("render_half_width > 0 and render_size >= 16 required")
+        d = self.duration
+        if d is not None and not (math.isfinite(d) and d > 0):
+            raise ValueError(f"duration: must be a positive number of seconds (got {d})")
+        if not (math.isfinite(self.merge_clip) and self.merge_clip > 0):
+            raise ValueError(f"merge_clip: must be a positive number of metres ({self.merge_clip})")
+        self.weights()  # the reward weights are checked here too
+
+    def weights(self) -> RewardWeights:
+        return RewardWeights(
+            self.progress_weight,
+            self.comfort_weight,
+            self.deviation_weight,
+            self.collision_penalty,
+            self.off_road_penalty,
+            self.goal_reward,
+        )
+
+    def kwargs(self) -> dict[str, Any]:
+        """As keyword arguments (what ``env.spec`` records)."""
+        return asdict(self)
+
+
+def env_options(env: str, options: Mapping[str, Any]) -> EnvOptions:
+    """``options`` as :class:`EnvOptions`; an unknown one is a TypeError naming it."""
+    unknown = sorted(set(options) - set(EnvOptions.__dataclass_fields__))
+    if unknown:
+        known = ", ".join(EnvOptions.__dataclass_fields__)
+        raise TypeError(f"{env}: unknown option {unknown[0]!r} (options: {known})")
+    return EnvOptions(**options)
+
+
 class DrivenScenario:
     """The scenario, its simulation and the seats of the cars that policies drive.
 
@@ -85,17 +152,9 @@ class DrivenScenario:
         self,
         scenario: str | Path | Scenario | None,
         vehicles: Sequence[str] | Literal["all"] | None,
-        *,
-        config: Mapping[str, Any] | None = None,
-        controllers: Mapping[str, str] | None = None,
-        duration: float | None = None,
-        action: str = "speed",
-        neighbours: int | None = None,
-        normalize: bool = True,
-        merge_clip: float = 100.0,
-        weights: RewardWeights | None = None,
-        gui: bool = False,
+        options: EnvOptions,
     ) -> None:
+        config, controllers = options.config, options.controllers
         sc = apply_config(load_scenario(scenario), config, "config")
         observer = sc.spec.learning.observer or sc.vehicle_ids[0]
         if vehicles is None:
@@ -122,29 +181,26 @@ class DrivenScenario:
         for spec in overrides.values():
             control.resolve(spec)  # a bad spec fails here, not at the first reset
         _keep_seats(config, driven, f"{sc.source} + config")
-        if duration is not None and not (math.isfinite(duration) and duration > 0):
-            raise ValueError(f"duration: must be a positive number of seconds (got {duration})")
-        if merge_clip <= 0 or not math.isfinite(merge_clip):
-            raise ValueError(f"merge_clip: must be a positive number of metres (got {merge_clip})")
         self.vehicles = driven
         """Ids of the driven cars, in order."""
         self.observer = observer
         self.overrides = overrides
-        self.duration = duration
-        self.gui = gui
+        self.options = options
+        self.duration = options.duration
+        self.gui = options.render_mode == "human"
         self._encoding = {
-            "neighbours": neighbours,
-            "normalize": normalize,
-            "merge_clip": merge_clip,
+            "neighbours": options.neighbours,
+            "normalize": options.normalize,
+            "merge_clip": options.merge_clip,
         }
-        self.weights = weights or RewardWeights()
+        self.weights = options.weights()
         self.original = sc
         """The configured scenario, before the seats are taken (its own controllers)."""
         self.scenario = self._seated(sc)
         self.encoders = self._encoders(sc)
         self.speed_max = float(sc.spec.defaults.speed_max)
         self.seats = {
-            v: Seat(v, action=action, speed_max=self.speed_max, weights=self.weights)
+            v: Seat(v, action=options.action, speed_max=self.speed_max, weights=self.weights)
             for v in driven
         }
         self.sim: Simulation | None = None

@@ -10,9 +10,8 @@ and the metrics are the simulation's.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -20,8 +19,8 @@ from gymnasium.envs.registration import EnvSpec
 from numpy.typing import NDArray
 
 from bullet_cbf.envs.config import reset_config
-from bullet_cbf.envs.driven import DrivenScenario, check_render_mode, render_modes
-from bullet_cbf.envs.seats import DRIVER_SPEC, AgentDriver, RewardWeights
+from bullet_cbf.envs.driven import DrivenScenario, env_options, render_modes
+from bullet_cbf.envs.seats import DRIVER_SPEC, AgentDriver
 from bullet_cbf.scenario import Scenario
 
 __all__ = ["DRIVER_SPEC", "AgentDriver", "ScenarioEnv"]
@@ -70,51 +69,13 @@ class ScenarioEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
 
-    def __init__(
-        self,
-        scenario: str | Path | Scenario | None = None,
-        *,
-        config: Mapping[str, Any] | None = None,
-        render_mode: str | None = None,
-        action: Literal["speed", "accel"] = "speed",
-        neighbours: int | None = None,
-        normalize: bool = True,
-        controllers: dict[str, str] | None = None,
-        duration: float | None = None,
-        merge_clip: float = 100.0,
-        progress_weight: float = 1.0,
-        comfort_weight: float = 0.1,
-        deviation_weight: float = 0.1,
-        collision_penalty: float = 100.0,
-        off_road_penalty: float = 100.0,
-        goal_reward: float = 0.0,
-        render_size: int = 400,
-        render_half_width: float = 40.0,
-    ) -> None:
-        check_render_mode(render_mode)
-        if not render_half_width > 0 or render_size < 16:
-            raise ValueError("render_half_width > 0 and render_size >= 16 required")
-        weights = RewardWeights(
-            progress_weight,
-            comfort_weight,
-            deviation_weight,
-            collision_penalty,
-            off_road_penalty,
-            goal_reward,
-        )
-        self.driven = DrivenScenario(
-            scenario,
-            None,
-            config=config,
-            controllers=controllers,
-            duration=duration,
-            action=action,
-            neighbours=neighbours,
-            normalize=normalize,
-            merge_clip=merge_clip,
-            weights=weights,
-            gui=render_mode == "human",
-        )
+    def __init__(self, scenario: str | Path | Scenario | None = None, **options: Any) -> None:
+        """``scenario``: a file, a shipped name or a Scenario; ``options``: the fields of
+        :class:`~bullet_cbf.envs.driven.EnvOptions` (``config``, ``render_mode``,
+        ``action``, ``neighbours``, ``normalize``, ``controllers``, ``duration``,
+        ``merge_clip``, the reward weights, ``render_size``, ``render_half_width``)."""
+        opts = env_options(type(self).__name__, options)
+        self.driven = DrivenScenario(scenario, None, opts)
         d = self.driven
         self.ego = d.observer
         """Id of the car the agent drives."""
@@ -127,38 +88,22 @@ class ScenarioEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.feature_names = list(self.encoder.names)
         self.observation_space = self.encoder.space()
         self.action_space = self.seat.action_space
-        self.action_mode = action
+        self.action_mode = opts.action
         self.speed_max = d.speed_max
         self.accel_range = self.seat.accel_range
-        self.weights = weights
-        self.render_mode = render_mode
-        self.render_size = int(render_size)
-        self.render_half_width = float(render_half_width)
+        self.weights = d.weights
+        self.render_mode = opts.render_mode
+        self.render_size = int(opts.render_size)
+        self.render_half_width = float(opts.render_half_width)
         rate = d.original.spec.physics.control_rate
         self.metadata = {"render_modes": render_modes(), "render_fps": rate}
         # A spec even when constructed directly (gymnasium.make replaces it with its
         # own): gymnasium's checker remakes the env from it in every render mode.
+        kwargs = {k: v for k, v in opts.kwargs().items() if k != "render_mode"}
         self.spec = EnvSpec(
             "bullet_cbf/Scenario-v0",
             entry_point="bullet_cbf.envs.driving:ScenarioEnv",
-            kwargs={
-                "scenario": scenario,
-                "config": config,
-                "action": action,
-                "neighbours": neighbours,
-                "normalize": normalize,
-                "controllers": controllers,
-                "duration": duration,
-                "merge_clip": merge_clip,
-                "progress_weight": progress_weight,
-                "comfort_weight": comfort_weight,
-                "deviation_weight": deviation_weight,
-                "collision_penalty": collision_penalty,
-                "off_road_penalty": off_road_penalty,
-                "goal_reward": goal_reward,
-                "render_size": render_size,
-                "render_half_width": render_half_width,
-            },
+            kwargs={"scenario": scenario, **kwargs},
         )
 
     @property

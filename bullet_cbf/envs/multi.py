@@ -41,7 +41,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -57,9 +57,8 @@ except ImportError as exc:  # pragma: no cover - the extra is missing
     ) from exc
 
 from bullet_cbf.envs.config import reset_config
-from bullet_cbf.envs.driven import DrivenScenario, check_render_mode, render_modes
+from bullet_cbf.envs.driven import DrivenScenario, env_options, render_modes
 from bullet_cbf.envs.safety import IDLE_REPORT, CbfCertifier
-from bullet_cbf.envs.seats import RewardWeights
 from bullet_cbf.scenario import Scenario
 
 
@@ -78,56 +77,25 @@ class ParallelScenarioEnv(ParallelEnv):
         scenario: str | Path | Scenario | None = None,
         *,
         agents: Sequence[str] | None = None,
-        config: Mapping[str, Any] | None = None,
-        render_mode: str | None = None,
-        action: Literal["speed", "accel"] = "speed",
-        neighbours: int | None = None,
-        normalize: bool = True,
-        controllers: dict[str, str] | None = None,
-        duration: float | None = None,
-        merge_clip: float = 100.0,
         safety_filter: bool | Mapping[str, Any] = False,
-        progress_weight: float = 1.0,
-        comfort_weight: float = 0.1,
-        deviation_weight: float = 0.1,
-        collision_penalty: float = 100.0,
-        off_road_penalty: float = 100.0,
-        goal_reward: float = 0.0,
-        render_size: int = 400,
-        render_half_width: float = 60.0,
+        **options: Any,
     ) -> None:
-        check_render_mode(render_mode)
-        if not render_half_width > 0 or render_size < 16:
-            raise ValueError("render_half_width > 0 and render_size >= 16 required")
-        weights = RewardWeights(
-            progress_weight,
-            comfort_weight,
-            deviation_weight,
-            collision_penalty,
-            off_road_penalty,
-            goal_reward,
-        )
-        self.driven = DrivenScenario(
-            scenario,
-            "all" if agents is None else agents,
-            config=config,
-            controllers=controllers,
-            duration=duration,
-            action=action,
-            neighbours=neighbours,
-            normalize=normalize,
-            merge_clip=merge_clip,
-            weights=weights,
-            gui=render_mode == "human",
-        )
+        """``agents``: the driven cars (default: every car); ``safety_filter``: True or
+        :class:`~bullet_cbf.envs.safety.CbfCertifier` options; ``options``: the fields
+        of :class:`~bullet_cbf.envs.driven.EnvOptions`, as for the gymnasium env
+        (``render_half_width`` defaults to 60 m here: the frame shows every agent)."""
+        options.setdefault("render_half_width", 60.0)
+        opts = env_options(type(self).__name__, options)
+        self.driven = DrivenScenario(scenario, "all" if agents is None else agents, opts)
+        render_mode = opts.render_mode
         d = self.driven
         self.possible_agents: list[str] = list(d.vehicles)
         self.agents: list[str] = []
         self.observation_spaces = {a: d.encoders[a].space() for a in self.possible_agents}
         self.action_spaces = {a: d.seats[a].action_space for a in self.possible_agents}
         self.render_mode = render_mode
-        self.render_size = int(render_size)
-        self.render_half_width = float(render_half_width)
+        self.render_size = int(opts.render_size)
+        self.render_half_width = float(opts.render_half_width)
         rate = d.original.spec.physics.control_rate
         self.metadata = {**type(self).metadata, "render_modes": render_modes(), "render_fps": rate}
         self.certifiers: dict[str, CbfCertifier] = {}

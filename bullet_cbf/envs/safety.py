@@ -176,39 +176,23 @@ class CbfSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     reports each step in ``info["safety_filter"]``.
     """
 
-    def __init__(
-        self,
-        env: gym.Env,
-        *,
-        alpha: ArrayLike | None = None,
-        safety_radius: float | None = None,
-        barrier: str | None = None,
-        q: int = DEFAULT_Q,
-        solver: str = "daqp",
-        tol: float = 1e-6,
-    ) -> None:
+    def __init__(self, env: gym.Env, **options: Any) -> None:
+        """``options``: those of :class:`CbfCertifier` (``alpha``, ``safety_radius``,
+        ``barrier``, ``q``, ``solver``, ``tol``)."""
         from bullet_cbf.envs.driving import ScenarioEnv
 
+        self.certifier = CbfCertifier(**options)
         # Recorded so that env.spec can rebuild the wrapped env (gymnasium.make(spec)).
-        gym.utils.RecordConstructorArgs.__init__(
-            self,
-            alpha=None if alpha is None else [float(x) for x in np.ravel(alpha)],
-            safety_radius=safety_radius,
-            barrier=barrier,
-            q=q,
-            solver=solver,
-            tol=tol,
-        )
+        if options.get("alpha") is not None:
+            options["alpha"] = [float(x) for x in np.ravel(options["alpha"])]
+        gym.utils.RecordConstructorArgs.__init__(self, **options)
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
         if not isinstance(base, ScenarioEnv):
             raise TypeError(f"CbfSafetyFilter needs a bullet_cbf env, got {type(base).__name__}")
         if base.seat.speed_filter is not None:
             raise ValueError("this env already has a safety filter")
-        self.certifier = CbfCertifier(
-            alpha=alpha, safety_radius=safety_radius, barrier=barrier, q=q, solver=solver, tol=tol
-        )
-        self.alpha, self.safety_radius, self.tol = alpha, safety_radius, self.certifier.tol
+        self.tol = self.certifier.tol
         self._base = base
         base.seat.speed_filter = self._filter
 
