@@ -143,7 +143,7 @@ def test_features_that_cannot_change_are_left_out():
 @pytest.mark.parametrize("env_id", ["bullet_cbf/RampMerge-v0", "bullet_cbf/Roundabout-v0"])
 def test_every_kinematic_entry_varies_and_uses_its_range(env_id):
     """Over 4 episodes with random actions.  Measured: every kinematic entry's largest
-    |value| ≥ 0.26 (progress on the ramp: the ramp route is 510 m, the episode 90 m of
+    |value| ≥ 0.25 (progress on the ramp: the ramp route is 510 m, the episode 90 m of
     it); 0.30–1.0 for the positions, relative velocities and speeds."""
     env = gym.make(env_id)
     env.action_space.seed(0)
