@@ -1,7 +1,7 @@
 """PPO (Stable-Baselines3, default hyperparameters) on RampMerge-v0, with and without the filter.
 
     pip install 'bullet-cbf[rl]'           # stable-baselines3 and torch
-    python examples/train_ppo.py           # 20k steps each, ≈ 5 min on 2 cores
+    python examples/train_ppo.py           # 20k steps each, ≈ 6–7 min per agent on 2 cores
     python examples/train_ppo.py --steps 50000 --out runs/ppo.json
 
 Trains one PPO agent on ``bullet_cbf/RampMerge-v0`` through
