@@ -153,11 +153,20 @@ def test_no_module_imports_its_own_package() -> None:
 
 def test_every_module_imports() -> None:
     """Every module of the package imports, in a fresh interpreter (no module looks
-    complete because this process imported its dependencies already)."""
+    complete because this process imported its dependencies already); a module of an
+    optional extra that is not installed says so (``pip install 'bullet-cbf[...]'``)."""
     import subprocess
     import sys
 
-    code = "import importlib, sys\nfor m in sys.argv[1:]:\n    importlib.import_module(m)\n"
+    code = (
+        "import importlib, sys\n"
+        "for m in sys.argv[1:]:\n"
+        "    try:\n"
+        "        importlib.import_module(m)\n"
+        "    except ImportError as exc:\n"
+        '        if "pip install \'bullet-cbf[" not in str(exc):\n'
+        "            raise\n"
+    )
     names = sorted(modules())
     done = subprocess.run(
         [sys.executable, "-c", code, *names], capture_output=True, text=True, check=False

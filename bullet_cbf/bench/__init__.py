@@ -57,6 +57,7 @@ def bench(quick: bool = False) -> dict[str, Any]:
     """Measure everything; ``quick`` shortens each measurement."""
     from bullet_cbf.bench import batch as bench_batch
     from bullet_cbf.bench import causality as bench_causality
+    from bullet_cbf.bench import envs as bench_envs
     from bullet_cbf.bench import estimation as bench_estimation
     from bullet_cbf.bench import qp as bench_qp
 
@@ -77,4 +78,6 @@ def bench(quick: bool = False) -> dict[str, Any]:
     # start-up (≈ 2 s: a spawned interpreter imports pybullet and CasADi) a small part
     # of the wall time, as it is in a batch of hundreds.
     out["batch"] = bench_batch.bench(trials=4 if quick else 16, scenario="roundabout")
+    # Env steps/s with random actions (one env, and AsyncVectorEnv with 2 workers).
+    out["envs"] = bench_envs.bench(quick)
     return out
