@@ -1,8 +1,9 @@
-"""Batches of seeded trials that lose nothing: running them (:mod:`.run`), where they run
-(:mod:`.backends`) and the folder on disk (:mod:`.store`).  The public names are
-importable from here (``bullet_cbf.batch.run_batch``, ``trial``, ``trial_seed``, ...)."""
+"""Batches of seeded trials that lose nothing: running them (:mod:`.run`), one trial and
+its row (:mod:`.trial`), where they run (:mod:`.backends`) and the folder on disk
+(:mod:`.store`).  The public names are importable from here
+(``bullet_cbf.batch.run_batch``, ``trial``, ``trial_seed``, ...)."""
 
-from bullet_cbf.batch.run import DIGITS, OUTPUTS, BatchResult, run_batch, trial, trial_seed
+from bullet_cbf.batch.run import OUTPUTS, BatchResult, run_batch
 from bullet_cbf.batch.store import (
     FORMAT,
     MANIFEST,
@@ -17,6 +18,7 @@ from bullet_cbf.batch.store import (
     read_rows,
     rows_csv,
 )
+from bullet_cbf.batch.trial import DIGITS, run_task, trial, trial_seed
 
 __all__ = [
     "DIGITS",
@@ -35,6 +37,7 @@ __all__ = [
     "read_rows",
     "rows_csv",
     "run_batch",
+    "run_task",
     "trial",
     "trial_seed",
 ]

@@ -1,7 +1,7 @@
 """Where batch trials run: a local process pool (default) or a Ray cluster.
 
 A backend takes a task (a module-level function, picklable by name: by default
-:func:`bullet_cbf.batch.run.run_task`) and picklable trial specs, and yields each
+:func:`bullet_cbf.batch.trial.run_task`) and picklable trial specs, and yields each
 trial's result (``{"row": ..., "perf": ...}``) as it finishes, in completion order.
 Both call the same task on the same specs, so the rows are the same whichever backend
 runs them.

@@ -141,7 +141,7 @@ BEST_FRACTION = 0.95
 
 def batch_task(spec: dict[str, Any]) -> dict[str, Any]:
     """Worker entry point of the alpha-table batch (``run_batch(task=batch_task)``; the
-    counterpart of :func:`bullet_cbf.batch.run.run_task`)."""
+    counterpart of :func:`bullet_cbf.batch.trial.run_task`)."""
     import gc
 
     from bullet_cbf.batch.backends import worker_perf
