@@ -172,3 +172,40 @@ def test_every_module_imports() -> None:
         [sys.executable, "-c", code, *names], capture_output=True, text=True, check=False
     )
     assert done.returncode == 0, done.stderr
+
+
+LAYERS = {
+    "bullet_cbf.scenario": ("bullet_cbf.sim", "bullet_cbf.batch", "bullet_cbf.envs"),
+    "bullet_cbf.world": ("bullet_cbf.scenario", "bullet_cbf.sim"),
+    "bullet_cbf.perception": ("bullet_cbf.scenario", "bullet_cbf.sim"),
+    "bullet_cbf.sim": (
+        "bullet_cbf.batch",
+        "bullet_cbf.experiments",
+        "bullet_cbf.figures",
+        "bullet_cbf.bench",
+        "bullet_cbf.envs",
+    ),
+}
+"""Package → what it must not import (the README's "Layout"): the schema knows nothing
+of the runtime, the world and perception nothing of scenarios, the simulation nothing of
+what is built on it."""
+
+
+def test_the_layers_import_one_way() -> None:
+    wrong = [
+        f"{m} imports {t}"
+        for m, targets in graph().items()
+        for package, banned in LAYERS.items()
+        if m == package or m.startswith(package + ".")
+        for t in targets
+        if t.startswith(banned)
+    ]
+    assert wrong == []
+
+
+def test_batch_folders_from_before_the_layout_still_name_their_controller() -> None:
+    """``reproduce alpha-table`` folders store ``bullet_cbf.alpha_table:PaceCar``."""
+    from bullet_cbf import control
+    from bullet_cbf.experiments.alpha_table.trial import PaceCar
+
+    assert control.resolve("bullet_cbf.alpha_table:PaceCar") is PaceCar
