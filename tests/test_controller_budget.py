@@ -1,4 +1,4 @@
-"""A controller's time budget (bullet_cbf.control.time_budget, Simulation._decide).
+"""A controller's time budget (bullet_cbf.control.time_budget, Agent.decide).
 
 A controller that sleeps or loops is interrupted within its per-call budget: the call
 is a logged controller error and the car brakes; OVERRUN_STRIKES overruns in a row end

@@ -2,6 +2,7 @@
 the ego's online learning, and the writers of a run's files.  ``Simulation``, ``Agent``
 and ``Tick`` are importable from here (``bullet_cbf.sim.Simulation``)."""
 
-from bullet_cbf.sim.simulation import ONSETS_KEPT, OVERRUN_STRIKES, Agent, Hook, Simulation, Tick
+from bullet_cbf.sim.agent import ONSETS_KEPT, OVERRUN_STRIKES, Agent, Hook, Tick
+from bullet_cbf.sim.simulation import Simulation
 
 __all__ = ["ONSETS_KEPT", "OVERRUN_STRIKES", "Agent", "Hook", "Simulation", "Tick"]

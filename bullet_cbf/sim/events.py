@@ -45,7 +45,8 @@ from bullet_cbf.world.lowlevel import G
 from bullet_cbf.world.track import ROAD_FRICTION
 
 if TYPE_CHECKING:
-    from bullet_cbf.sim.simulation import Agent, Simulation
+    from bullet_cbf.sim.agent import Agent
+    from bullet_cbf.sim.simulation import Simulation
 
 EPS_T = 1e-9
 """Tolerance on times compared with tick times [s]."""
@@ -70,7 +71,8 @@ def friction_decel(a: Agent) -> float:
 
 @dataclasses.dataclass
 class Override:
-    """A scripted command that replaces a car's controller output (see ``Simulation._decide``)."""
+    """A scripted command that replaces a car's controller output (see
+    :meth:`~bullet_cbf.sim.Agent.decide`)."""
 
     name: str
     t_fire: float

@@ -21,97 +21,24 @@ from __future__ import annotations
 import gc
 import math
 import time
-import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from bullet_cbf import control, learning
-from bullet_cbf.cbf import unreachable
+from bullet_cbf import control
 from bullet_cbf.metrics import TrialMetrics
-from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
+from bullet_cbf.observation import Estimate, LearnedAlpha, Observation
 from bullet_cbf.perception.estimation import TrackerBank
 from bullet_cbf.perception.sensing import NoiseParams, Sensor
-from bullet_cbf.scenario import Scenario, ScenarioError, VehicleSpec, check_seconds
-from bullet_cbf.sim.events import EventEngine, Override
+from bullet_cbf.scenario import Scenario, ScenarioError, check_seconds
+from bullet_cbf.sim import record
+from bullet_cbf.sim.agent import Agent, Hook, Tick
+from bullet_cbf.sim.events import EventEngine
 from bullet_cbf.sim.online import OnlineLearning
-from bullet_cbf.world.geometry import PathSample
 from bullet_cbf.world.lowlevel import LowLevel, LowLevelParams
-from bullet_cbf.world.track import ROUTE_END_MARGIN, Route
-from bullet_cbf.world.vehicle import Car, CarState
+from bullet_cbf.world.track import ROUTE_END_MARGIN
 from bullet_cbf.world.world import NEAR_DISTANCE, World
-
-ONSETS_KEPT = 200
-"""Infeasibility onsets listed in ``summary()`` (all are counted) [-]."""
-
-OVERRUN_STRIKES = 3
-"""Consecutive overruns of a controller's time budget that end the trial [-]: one is a
-hiccup (the car brakes for a tick), three in a row a controller that hangs."""
-
-
-@dataclass
-class Agent:
-    """A car in a running simulation: its body, route, low level and controller."""
-
-    spec: VehicleSpec
-    route: Route
-    car: Car
-    low: LowLevel
-    controller: control.Controller
-    alpha: np.ndarray
-    radius: float
-    barrier: str
-    """``hocbf`` or ``paper``: how the car's CBF controller enforces its rows."""
-    nominal: float
-    s: float
-    state: CarState | None = None
-    lateral: float = 0.0
-    cmd: float = 0.0
-    steer: float = 0.0
-    emergency: bool = False
-    infeasible_steps: int = 0
-    unreachable: bool = False
-    """This tick's command is one the car cannot follow (:func:`bullet_cbf.cbf.unreachable`)."""
-    emergency_brakes: int = 0
-    errors: int = 0
-    overruns: int = 0
-    """Consecutive ticks at which the controller overran its time budget."""
-    completed: float | None = None
-    off_road: bool = False
-    info: dict[str, Any] = field(default_factory=dict)
-    sample: PathSample | None = None
-    """The route at ``s`` (heading, grade, ...), read once per tick."""
-    limit: float = 0.0
-    """The curvature speed limit at ``s`` [m/s], read once per tick."""
-    override: Override | None = None
-    """A scripted command (bullet_cbf.sim.events) that replaces the controller's output."""
-    hard_brake: bool = False
-    """Full-torque brake this tick (infeasible/failed controller, or a scripted hard brake)."""
-
-    @property
-    def id(self) -> str:
-        return self.spec.id
-
-    def goal_s(self) -> float:
-        end = self.route.length - ROUTE_END_MARGIN
-        if self.route.merge_s is None:
-            return end
-        return min(self.route.merge_s + self.spec.goal_after_merge, end)
-
-
-@dataclass
-class Tick:
-    """The record of one control tick: one row per vehicle, and the tick's events."""
-
-    t: float
-    rows: list[dict[str, Any]]
-    collisions: list[dict[str, Any]]
-    done: bool
-
-
-Hook = Callable[["Simulation", Tick], None]
 
 
 class Simulation:
@@ -299,88 +226,7 @@ class Simulation:
         read at the end of the last tick) and its own trackers' latest estimates
         (updated at the start of that tick, so one control period older once a tick
         has run); never ground truth of the others."""
-        return self._observation(self.agents[vehicle])
-
-    def _observation(self, a: Agent) -> Observation:
-        st = a.state
-        q, limit = a.sample, a.limit
-        merge = math.inf if a.route.merge_s is None else a.route.merge_s - a.s
-        me = SelfState(
-            position=np.array([st.x, st.y]),
-            velocity=np.array([st.vx, st.vy]),
-            speed=st.speed,
-            heading=st.yaw,
-            route_s=a.s,
-            route_length=a.route.length,
-            tangent=np.array([math.cos(q.heading), math.sin(q.heading)]),
-            distance_to_merge=merge,
-            speed_limit=limit,
-            curvature=q.curvature,
-        )
-        return Observation(
-            t=self.t,
-            dt=self.dt,
-            vehicle=a.id,
-            me=me,
-            others=self.estimates[a.id],
-            nominal_speed=min(a.nominal, limit),
-            alpha=a.alpha,
-            safety_radius=a.radius,
-            speed_range=(0.0, self.scenario.spec.defaults.speed_max),
-            barrier=a.barrier,
-            learned=self.learned if a.id == self.observer else {},
-            causality=self.causality if a.id == self.observer else {},
-        )
-
-    def _decide(self, a: Agent, obs: Observation) -> None:
-        """Run the controller; failures and infeasibility become an emergency brake."""
-        a.info = {}
-        try:
-            with control.time_budget(self.controller_timeout):
-                out = a.controller.act(obs)
-            a.overruns = 0
-            brake = None
-            if isinstance(out, control.Decision):
-                speed, infeasible, a.info = float(out.speed), out.infeasible, dict(out.info)
-                brake = out.emergency_brake
-            else:
-                speed, infeasible = float(out), False
-            if not math.isfinite(speed):
-                raise ValueError(f"returned a non-finite speed ({speed})")
-        except (Exception, control.ControllerTimeout) as exc:
-            a.errors += 1
-            if isinstance(exc, control.ControllerTimeout):
-                a.overruns += 1
-                if a.overruns >= OVERRUN_STRIKES:
-                    self.stop(
-                        f"{a.id}'s controller overran its {self.controller_timeout:g} s "
-                        f"time budget {a.overruns} ticks in a row"
-                    )
-            if len(self.controller_errors) < 100:
-                self.controller_errors.append(
-                    {
-                        "t": round(self.t, 4),
-                        "vehicle": a.id,
-                        "error": f"{type(exc).__name__}: {exc}",
-                        "traceback": traceback.format_exc(limit=3),
-                    }
-                )
-            speed, infeasible, brake = 0.0, True, True
-            a.info = {"error": type(exc).__name__}
-        if infeasible:
-            a.infeasible_steps += 1
-            if not a.emergency:
-                a.emergency_brakes += 1
-                if len(self.infeasible_onsets) < ONSETS_KEPT:
-                    self.infeasible_onsets.append({"t": round(self.t, 4), "vehicle": a.id})
-        a.emergency = infeasible
-        a.cmd = min(max(speed, 0.0), obs.speed_range[1])
-        a.unreachable = not infeasible and unreachable(
-            a.barrier, obs.me.speed, a.cmd, self.dt, self.lowlevel_params.decel_max
-        )
-        a.hard_brake = infeasible if brake is None else bool(brake)
-        if a.override is not None:  # a scripted event drives this car (bullet_cbf.sim.events)
-            a.cmd, a.hard_brake = a.override.command(self, a)
+        return self.agents[vehicle].observe(self)
 
     def step(self) -> Tick:
         """Advance one control tick and return its record."""
@@ -394,7 +240,7 @@ class Simulation:
         t1 = clock()
         with control.alarm_handler(self.controller_timeout):  # budgets: once per tick
             for a in self.agents.values():
-                self._decide(a, self._observation(a))
+                a.decide(self, a.observe(self))
         t1b = clock()
         if self.online is not None:
             me = self.agents[self.observer].state
@@ -428,7 +274,7 @@ class Simulation:
         self._read_states()
         new = self._record_contacts(contacts)
         self._update_metrics()
-        rows = [self._row(a) for a in self.agents.values()]
+        rows = [record.trajectory_row(self, a) for a in self.agents.values()]
         self._record_metrics(rows)
         done = self.t >= self.duration - 1e-9
         tick = Tick(self.t, rows, new, done)
@@ -486,39 +332,6 @@ class Simulation:
         reach = np.array([a.unreachable for a in self.agents.values()], dtype=int)
         self.metrics.record(self.t, state, done, reach)
 
-    def _row(self, a: Agent) -> dict[str, Any]:
-        st = a.state
-        row = {
-            "t": self.t,
-            "vehicle": a.id,
-            "x": st.x,
-            "y": st.y,
-            "z": st.z,
-            "yaw": st.yaw,
-            "speed": st.speed,
-            "cmd_speed": a.cmd,
-            "steer": a.steer,
-            "route_s": a.s,
-            "lateral": a.lateral,
-            "nominal_speed": a.info.get("nominal_speed", min(a.nominal, a.limit)),
-            "infeasible": int(a.emergency),
-            "off_road": int(a.off_road),
-        }
-        est = self.estimates.get(self.observer, {}).get(a.id)
-        if est is not None:
-            row.update(
-                est_x=est.position[0],
-                est_y=est.position[1],
-                est_vx=est.velocity[0],
-                est_vy=est.velocity[1],
-                est_cov_trace=float(np.trace(est.covariance)),
-            )
-        else:
-            row.update(est_x=None, est_y=None, est_vx=None, est_vy=None, est_cov_trace=None)
-        row["active"] = a.info.get("active", "")
-        row["solve_us"] = a.info.get("solve_us")
-        return row
-
     # -- whole runs ----------------------------------------------------------------------
     def run(
         self,
@@ -558,49 +371,6 @@ class Simulation:
         return ticks
 
     def summary(self) -> dict[str, Any]:
-        """Metrics of the run so far (the content of ``summary.json``)."""
-        from bullet_cbf.sim.output import versions
-
-        task = [a for a in self.agents.values() if a.spec.task]
-        task_time = None
-        if task and all(a.completed is not None for a in task):
-            task_time = max(a.completed for a in task)
-        completion = {a.id: a.completed for a in self.agents.values()}
-        completion["task"] = task_time
-        return {
-            "scenario": self.scenario.spec.name,
-            "scenario_sha256": self.scenario.sha256,
-            "seed": self.seed,
-            "versions": versions(),
-            "duration": self.t,
-            "physics_rate": self.scenario.spec.physics.rate,
-            "control_rate": self.scenario.spec.physics.control_rate,
-            "controllers": {
-                a.id: self.scenario.resolve(a.spec, "controller") for a in self.agents.values()
-            },
-            "safety_radius": {a.id: a.radius for a in self.agents.values()},
-            "collisions": self.collisions,
-            "min_distance": None if math.isinf(self.min_distance) else self.min_distance,
-            "min_distance_pair": self.min_distance_pair,
-            "completion_time": completion,
-            "infeasible_steps": {a.id: a.infeasible_steps for a in self.agents.values()},
-            "emergency_brakes": {a.id: a.emergency_brakes for a in self.agents.values()},
-            "infeasible_onsets": self.infeasible_onsets,
-            "barrier": {a.id: a.barrier for a in self.agents.values()},
-            **self.metrics.summary(task_time),
-            "off_road": [e for e in self.events if e["event"] == "off_road"],
-            "events": self.events,
-            "stop_reason": self.stop_reason,
-            "controller_errors": self.controller_errors,
-            "estimation": dict(self.trackers.stats),
-            "learning": self._learning_summary(),
-        }
-
-    def _learning_summary(self) -> dict[str, Any] | None:
-        if self.online is None:
-            return None
-        out = self.online.summary()
-        truth = self.agents[self.online.target].alpha
-        out["alpha_true"] = [float(x) for x in truth]
-        out["alpha_mse"] = learning.mse(out["alpha_estimate"], truth)
-        return out
+        """Metrics of the run so far (the content of ``summary.json``; see
+        :func:`bullet_cbf.sim.record.summary`)."""
+        return record.summary(self)

@@ -1,0 +1,184 @@
+"""A car in a running simulation (:class:`Agent`): what its controller is handed
+(:meth:`Agent.observe`, estimates only) and how its decision becomes the tick's command
+(:meth:`Agent.decide`, within the controller's time budget); the record of one control
+tick (:class:`Tick`)."""
+
+from __future__ import annotations
+
+import math
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from bullet_cbf import control
+from bullet_cbf.cbf import unreachable
+from bullet_cbf.observation import Observation, SelfState
+from bullet_cbf.scenario import VehicleSpec
+from bullet_cbf.world.geometry import PathSample
+from bullet_cbf.world.lowlevel import LowLevel
+from bullet_cbf.world.track import ROUTE_END_MARGIN, Route
+from bullet_cbf.world.vehicle import Car, CarState
+
+if TYPE_CHECKING:
+    from bullet_cbf.sim.events import Override
+    from bullet_cbf.sim.simulation import Simulation
+
+
+ONSETS_KEPT = 200
+"""Infeasibility onsets listed in ``summary()`` (all are counted) [-]."""
+
+OVERRUN_STRIKES = 3
+"""Consecutive overruns of a controller's time budget that end the trial [-]: one is a
+hiccup (the car brakes for a tick), three in a row a controller that hangs."""
+
+
+@dataclass
+class Agent:
+    """A car in a running simulation: its body, route, low level and controller."""
+
+    spec: VehicleSpec
+    route: Route
+    car: Car
+    low: LowLevel
+    controller: control.Controller
+    alpha: np.ndarray
+    radius: float
+    barrier: str
+    """``hocbf`` or ``paper``: how the car's CBF controller enforces its rows."""
+    nominal: float
+    s: float
+    state: CarState | None = None
+    lateral: float = 0.0
+    cmd: float = 0.0
+    steer: float = 0.0
+    emergency: bool = False
+    infeasible_steps: int = 0
+    unreachable: bool = False
+    """This tick's command is one the car cannot follow (:func:`bullet_cbf.cbf.unreachable`)."""
+    emergency_brakes: int = 0
+    errors: int = 0
+    overruns: int = 0
+    """Consecutive ticks at which the controller overran its time budget."""
+    completed: float | None = None
+    off_road: bool = False
+    info: dict[str, Any] = field(default_factory=dict)
+    sample: PathSample | None = None
+    """The route at ``s`` (heading, grade, ...), read once per tick."""
+    limit: float = 0.0
+    """The curvature speed limit at ``s`` [m/s], read once per tick."""
+    override: Override | None = None
+    """A scripted command (bullet_cbf.sim.events) that replaces the controller's output."""
+    hard_brake: bool = False
+    """Full-torque brake this tick (infeasible/failed controller, or a scripted hard brake)."""
+
+    @property
+    def id(self) -> str:
+        return self.spec.id
+
+    def goal_s(self) -> float:
+        end = self.route.length - ROUTE_END_MARGIN
+        if self.route.merge_s is None:
+            return end
+        return min(self.route.merge_s + self.spec.goal_after_merge, end)
+
+    def observe(self, sim: Simulation) -> Observation:
+        """What this car's controller is handed now (:meth:`Simulation.observation`)."""
+        a = self
+        st = a.state
+        q, limit = a.sample, a.limit
+        merge = math.inf if a.route.merge_s is None else a.route.merge_s - a.s
+        me = SelfState(
+            position=np.array([st.x, st.y]),
+            velocity=np.array([st.vx, st.vy]),
+            speed=st.speed,
+            heading=st.yaw,
+            route_s=a.s,
+            route_length=a.route.length,
+            tangent=np.array([math.cos(q.heading), math.sin(q.heading)]),
+            distance_to_merge=merge,
+            speed_limit=limit,
+            curvature=q.curvature,
+        )
+        return Observation(
+            t=sim.t,
+            dt=sim.dt,
+            vehicle=a.id,
+            me=me,
+            others=sim.estimates[a.id],
+            nominal_speed=min(a.nominal, limit),
+            alpha=a.alpha,
+            safety_radius=a.radius,
+            speed_range=(0.0, sim.scenario.spec.defaults.speed_max),
+            barrier=a.barrier,
+            learned=sim.learned if a.id == sim.observer else {},
+            causality=sim.causality if a.id == sim.observer else {},
+        )
+
+    def decide(self, sim: Simulation, obs: Observation) -> None:
+        """Run the controller on ``obs`` within its time budget and set this tick's command;
+        failures and infeasibility become an emergency brake (logged in ``sim``)."""
+        a = self
+        a.info = {}
+        try:
+            with control.time_budget(sim.controller_timeout):
+                out = a.controller.act(obs)
+            a.overruns = 0
+            brake = None
+            if isinstance(out, control.Decision):
+                speed, infeasible, a.info = float(out.speed), out.infeasible, dict(out.info)
+                brake = out.emergency_brake
+            else:
+                speed, infeasible = float(out), False
+            if not math.isfinite(speed):
+                raise ValueError(f"returned a non-finite speed ({speed})")
+        except (Exception, control.ControllerTimeout) as exc:
+            a.errors += 1
+            if isinstance(exc, control.ControllerTimeout):
+                a.overruns += 1
+                if a.overruns >= OVERRUN_STRIKES:
+                    sim.stop(
+                        f"{a.id}'s controller overran its {sim.controller_timeout:g} s "
+                        f"time budget {a.overruns} ticks in a row"
+                    )
+            if len(sim.controller_errors) < 100:
+                sim.controller_errors.append(
+                    {
+                        "t": round(sim.t, 4),
+                        "vehicle": a.id,
+                        "error": f"{type(exc).__name__}: {exc}",
+                        "traceback": traceback.format_exc(limit=3),
+                    }
+                )
+            speed, infeasible, brake = 0.0, True, True
+            a.info = {"error": type(exc).__name__}
+        if infeasible:
+            a.infeasible_steps += 1
+            if not a.emergency:
+                a.emergency_brakes += 1
+                if len(sim.infeasible_onsets) < ONSETS_KEPT:
+                    sim.infeasible_onsets.append({"t": round(sim.t, 4), "vehicle": a.id})
+        a.emergency = infeasible
+        a.cmd = min(max(speed, 0.0), obs.speed_range[1])
+        a.unreachable = not infeasible and unreachable(
+            a.barrier, obs.me.speed, a.cmd, sim.dt, sim.lowlevel_params.decel_max
+        )
+        a.hard_brake = infeasible if brake is None else bool(brake)
+        if a.override is not None:  # a scripted event drives this car (bullet_cbf.sim.events)
+            a.cmd, a.hard_brake = a.override.command(sim, a)
+
+
+@dataclass
+class Tick:
+    """The record of one control tick: one row per vehicle, and the tick's events."""
+
+    t: float
+    rows: list[dict[str, Any]]
+    collisions: list[dict[str, Any]]
+    done: bool
+
+
+Hook = Callable[["Simulation", Tick], None]
+"""Called after every tick with the simulation and the tick's record."""

@@ -1,0 +1,101 @@
+"""What a trial records: each car's row of ``trajectory.csv`` per tick
+(:func:`trajectory_row`) and the metrics of the run (:func:`summary`, the content of
+``summary.json``), read from a :class:`~bullet_cbf.sim.Simulation`'s state."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from bullet_cbf import learning
+from bullet_cbf.sim.output import versions
+
+if TYPE_CHECKING:
+    from bullet_cbf.sim.agent import Agent
+    from bullet_cbf.sim.simulation import Simulation
+
+
+def trajectory_row(sim: Simulation, a: Agent) -> dict[str, Any]:
+    """Car ``a``'s row of ``trajectory.csv`` at the current tick (its true state and
+    command; the observer's estimate of it)."""
+    st = a.state
+    row = {
+        "t": sim.t,
+        "vehicle": a.id,
+        "x": st.x,
+        "y": st.y,
+        "z": st.z,
+        "yaw": st.yaw,
+        "speed": st.speed,
+        "cmd_speed": a.cmd,
+        "steer": a.steer,
+        "route_s": a.s,
+        "lateral": a.lateral,
+        "nominal_speed": a.info.get("nominal_speed", min(a.nominal, a.limit)),
+        "infeasible": int(a.emergency),
+        "off_road": int(a.off_road),
+    }
+    est = sim.estimates.get(sim.observer, {}).get(a.id)
+    if est is not None:
+        row.update(
+            est_x=est.position[0],
+            est_y=est.position[1],
+            est_vx=est.velocity[0],
+            est_vy=est.velocity[1],
+            est_cov_trace=float(np.trace(est.covariance)),
+        )
+    else:
+        row.update(est_x=None, est_y=None, est_vx=None, est_vy=None, est_cov_trace=None)
+    row["active"] = a.info.get("active", "")
+    row["solve_us"] = a.info.get("solve_us")
+    return row
+
+
+def summary(sim: Simulation) -> dict[str, Any]:
+    """Metrics of the run so far (the content of ``summary.json``)."""
+    task = [a for a in sim.agents.values() if a.spec.task]
+    task_time = None
+    if task and all(a.completed is not None for a in task):
+        task_time = max(a.completed for a in task)
+    completion = {a.id: a.completed for a in sim.agents.values()}
+    completion["task"] = task_time
+    return {
+        "scenario": sim.scenario.spec.name,
+        "scenario_sha256": sim.scenario.sha256,
+        "seed": sim.seed,
+        "versions": versions(),
+        "duration": sim.t,
+        "physics_rate": sim.scenario.spec.physics.rate,
+        "control_rate": sim.scenario.spec.physics.control_rate,
+        "controllers": {
+            a.id: sim.scenario.resolve(a.spec, "controller") for a in sim.agents.values()
+        },
+        "safety_radius": {a.id: a.radius for a in sim.agents.values()},
+        "collisions": sim.collisions,
+        "min_distance": None if math.isinf(sim.min_distance) else sim.min_distance,
+        "min_distance_pair": sim.min_distance_pair,
+        "completion_time": completion,
+        "infeasible_steps": {a.id: a.infeasible_steps for a in sim.agents.values()},
+        "emergency_brakes": {a.id: a.emergency_brakes for a in sim.agents.values()},
+        "infeasible_onsets": sim.infeasible_onsets,
+        "barrier": {a.id: a.barrier for a in sim.agents.values()},
+        **sim.metrics.summary(task_time),
+        "off_road": [e for e in sim.events if e["event"] == "off_road"],
+        "events": sim.events,
+        "stop_reason": sim.stop_reason,
+        "controller_errors": sim.controller_errors,
+        "estimation": dict(sim.trackers.stats),
+        "learning": _learning_summary(sim),
+    }
+
+
+def _learning_summary(sim: Simulation) -> dict[str, Any] | None:
+    if sim.online is None:
+        return None
+    out = sim.online.summary()
+    truth = sim.agents[sim.online.target].alpha
+    out["alpha_true"] = [float(x) for x in truth]
+    out["alpha_mse"] = learning.mse(out["alpha_estimate"], truth)
+    return out
