@@ -1,73 +1,13 @@
 """Paper Table I: how well four methods learn a target driver's α, over roundabout trials.
 
 ``bullet-cbf reproduce alpha-table [--trials 200] [--seed S] [--workers W] [--out DIR]``
-runs the trials through the batch machinery (:mod:`bullet_cbf.batch`: one resumable
-row per trial in ``OUT/trials/results.jsonl``) and writes ``OUT/alpha_table.{md,csv,json}``
-with the paper's columns — average MSE (all), std MSE (all), average MSE (best 95 %),
-std MSE (best 95 %) — per method, the paper's values and the relative error beside
-ours, and Fig. 2a/2b of one representative trial into ``OUT/figures``.
-The trial itself (layout, recording, estimates) is
-:mod:`bullet_cbf.experiments.alpha_table.trial`, the figures
-:mod:`bullet_cbf.experiments.alpha_table.figures`; the trial's names and
-:func:`trial_figures` are importable from here too.
-
-**The trial** (:func:`run_trial`). The shipped roundabout (``scenario.load("roundabout")``,
-its motion noise N(0, 1) m/s and sensor noise unchanged) with these changes, made in
-code (:class:`TableLayout`, :func:`table_scenario`):
-
-* the ego learns the target s5 (``[learning] target``);
-* a *pace car* drives on the ring 20 m ahead of s5 with a random stop-and-go speed
-  profile (slow phases at 2–4 m/s for 3–5 s, then the ring's limit for 2–3 s, ramped
-  at 2.5 m/s²), and s5 cruises at 8 m/s: s5 (directly, or behind a car that merged
-  in front of it) closes in, is held by its CBF, falls back, and closes in again —
-  several causal intervals per trial, whatever α is drawn.  Without it a driver with
-  α in the table's range meets only the ring's merging traffic and is constrained
-  briefly or never (a larger α lets a merging car in later): on the shipped layout as
-  of 2026-12-13, 14–62 truth-active ticks per trial and no Ours w/CMS estimate in 12
-  of 24 trials (``TableLayout(pace=None, target_nominal=None)``; with the pace car
-  every trial had one).  The ramp keeps the pace car's decelerations within what the
-  cars behind it can follow (a step from 10 to 3 m/s made s5's *actual* ḣ miss its
-  commanded one by up to 0.8 1/s).  The stop-and-go waves cause some rear-end
-  contacts between other ring cars (``collisions``; ``target_collisions`` counts the
-  target's);
-* s5's α is drawn per trial, uniform on [0.5, 2] × [0, 0.1] 1/s (h scaled by R², see
-  :mod:`bullet_cbf.cbf`), from the trial seed.
-
-**The data each method sees — the ego's only.**  The Simulation's tracker bank keeps
-its history (:meth:`~bullet_cbf.sim.Simulation.keep_track_history`, before the
-first tick); after the run every track of the ego is RTS-smoothed
-(:meth:`~bullet_cbf.perception.estimation.TrackerBank.smoothed`, once per unbroken segment:
-when a track is dropped and at the end).  For every pair (s5, k): h from the
-smoothed positions (the ego's own position is its odometry), ḣ by forward
-difference (aligned with the control applied at that tick,
-:func:`~bullet_cbf.learning.forward_difference_rate`), and the CMS mask from the
-ego's online monitor (``sim.online.records``' causal flag at that tick).  Then
-
-* "Ours w/CMS" — Algorithm 2 per pair on the causal samples, ᾱ = the mean of the
-  pooled D_jk (as :class:`~bullet_cbf.learning.TargetAlphaLearner`), with the
-  scenario's ``[learning]`` thresholds (those of the online learner);
-* "NBF w/CMS" — :func:`~bullet_cbf.learning.fit_nbf` on the causal samples of all pairs;
-* "Parametric-CBF", "NBF w/o CMS" — ridge / NBF on every sample of every pair.
-
-Two reference estimates are recorded beside them (rows ``online`` and ``oracle``):
-the ᾱ the ego's *online* learner had at the end of the run (filtered estimates,
-the same CMS), and Algorithm 2 on the ground-truth active mask (the target's QP
-says which rows bind; for scoring only, never seen by a learner).
-
-**No causal interval, no α.**  A method that gets no usable sample (Ours: an empty
-D) records None, never a made-up α.  The table's statistics are over the trials in
-which *all four* methods have an estimate (paired, the same trials for every
-method); the "no estimate" column counts, per method, the trials left out for it.
-
-**What the ego's controller received** is recorded per trial by a proxy around the
-ego's controller that reads each tick's ``Observation.learned[s5]`` before
-delegating: ``controller_ticks_with_alpha`` (ticks at which it had ᾱ with
-samples > 0), ``controller_first_alpha_t`` and ``controller_alpha_end.*``
-(``ImpactAware.target_alpha``, the α it used for s5 at its last decision).
-
-Units: α [1/s], squared errors [1/s²] (mean over α's two components).  The paper's
-h is in m² (its α in other units), so absolute MSEs are not comparable with its
-numbers; the ordering of the methods is.
+runs the trials as a batch (``run_batch(task=batch_task)``: one resumable row per trial
+in ``OUT/trials/results.jsonl``) and writes ``OUT/alpha_table.{md,csv,json}`` with the
+paper's columns (average and std of the MSE, all trials and the best 95 %) per method,
+the paper's values and our relative error, and Fig. 2a/2b of one representative trial
+into ``OUT/figures``.  The trial is :mod:`.trial` (its names are importable from here),
+the figures :mod:`.figures`; how the trial is set up, what data each method sees and
+why: the README, "The α table (paper Table I)".
 """
 
 from __future__ import annotations
@@ -137,8 +77,6 @@ BEST_FRACTION = 0.95
 
 
 # -- the batch -----------------------------------------------------------------------------
-
-
 def batch_task(spec: dict[str, Any]) -> dict[str, Any]:
     """Worker entry point of the alpha-table batch (``run_batch(task=batch_task)``; the
     counterpart of :func:`bullet_cbf.batch.trial.run_task`)."""
