@@ -30,9 +30,9 @@ the kernel width and the centres are computed once on the full window, and the
 m-th refit solves the same regularised system restricted to S_m = {1..n}\\{m}, so
 the two see identical features and agree to rounding.
 
-Defaults (:class:`CmsOptions`) are the DESIGN's kinematic starting point (E = 3,
-centres at the data, median width, λ = 1e-3, σ = 1, 30-tick windows) and are
-explained field by field there.  On the coupled logistic maps of Sugihara et al.
+Defaults (:class:`CmsOptions`, explained field by field there) are the starting point
+of the kinematic prototype that preceded this simulator (E = 3, centres at the data,
+median width, λ = 1e-3, σ = 1, 30-tick windows).  On the coupled logistic maps of Sugihara et al.
 (x drives y at 0.1, y drives x at 0.02) they rank the true direction first in
 95-98 % of 30-sample windows.  λ = 1e-6 overfits (LOO errors blow up, ≤ 40 %),
 λ = 1e-1 over-smooths (≈ 90 %); E = 2 is slightly better there (≈ 98 %), E = 4
