@@ -69,11 +69,10 @@ def test_plot_of_a_run_folder_draws_deviation_and_distance(
     code, out, err = run_cli(capsys, "plot", run_folder)
     assert code == 0, err
     figs = run_folder / "figures"
-    for name in ("control_deviation", "distance"):
+    # ramp_merge has a [learning] target: the ego's online CMS learner wrote causality.csv
+    for name in ("control_deviation", "distance", "causality"):
         assert_figure(figs / f"{name}.png")
         assert f"{figs / name}.png" in out
-    if (run_folder / "causality.csv").exists():  # the ego's online CMS learner ran
-        assert_figure(figs / "causality.png")
 
 
 def test_the_distance_figure_has_the_dashed_safety_radius(run_folder: Path) -> None:
