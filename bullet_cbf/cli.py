@@ -79,13 +79,9 @@ def run_trial(
         sc = scenario.load(scenario_name)
         scenario.check_seconds(duration)
         scenario.check_seconds(controller_timeout, "--controller-timeout")
+        scenario.check_controllers(sc, controllers)
     except scenario.ScenarioError as exc:
         raise UserError(str(exc)) from None
-    for vid, spec in controllers.items():
-        try:
-            control.resolve(spec)
-        except control.ControllerError as exc:
-            raise UserError(f"--controller {vid}={spec}: {exc}") from None
     if seed is not None and seed < 0:
         raise UserError("--seed: must be >= 0")
     seed = sc.spec.seed if seed is None else seed

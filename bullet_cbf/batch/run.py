@@ -115,7 +115,6 @@ def run_batch(
     (default :func:`run_task`; a module-level function, which workers import by name).
     Raises :class:`BatchError` for user errors (exit 2 in the CLI).
     """
-    from bullet_cbf import control
     from bullet_cbf import scenario as scenario_mod
     from bullet_cbf.sim import output
     from bullet_cbf.sim.output import versions, write_atomic
@@ -135,16 +134,7 @@ def run_batch(
         else:
             path = scenario_mod.find(str(scenario))
             sc = scenario_mod.load(path)
-        for vid, spec in controllers.items():
-            if vid not in sc.vehicle_ids:
-                raise BatchError(
-                    f"--controller: no vehicle '{vid}' in {sc.source} "
-                    f"(vehicles: {', '.join(sc.vehicle_ids)})"
-                )
-            try:
-                control.resolve(spec)
-            except control.ControllerError as exc:
-                raise BatchError(f"--controller {vid}={spec}: {exc}") from None
+        scenario_mod.check_controllers(sc, controllers)
     except scenario_mod.ScenarioError as exc:
         raise BatchError(str(exc)) from None
     identity = {

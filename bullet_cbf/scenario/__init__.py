@@ -3,7 +3,12 @@
 with errors that name the file and the field.  The public names are importable from
 here (``bullet_cbf.scenario.load``, ``loads``, ``from_dict``, ``with_barrier``, ...)."""
 
-from bullet_cbf.scenario.checks import basis_terms, check_controller, check_seconds
+from bullet_cbf.scenario.checks import (
+    basis_terms,
+    check_controller,
+    check_controllers,
+    check_seconds,
+)
 from bullet_cbf.scenario.load import (
     Scenario,
     decode,
@@ -41,6 +46,7 @@ __all__ = [
     "VehicleSpec",
     "basis_terms",
     "check_controller",
+    "check_controllers",
     "check_seconds",
     "decode",
     "find",

@@ -43,6 +43,22 @@ def check_seconds(value: float | None, flag: str = "--duration") -> None:
         )
 
 
+def check_controllers(sc: Scenario, controllers: dict[str, str], resolve: bool = True) -> None:
+    """Controller overrides given beside a scenario (``--controller VEHICLE=SPEC``): every
+    vehicle is one of ``sc``'s and (``resolve``) every spec names a controller class."""
+    for vid, spec in controllers.items():
+        if vid not in sc.vehicle_ids:
+            raise ScenarioError(
+                f"--controller: no vehicle '{vid}' in {sc.source} "
+                f"(vehicles: {', '.join(sc.vehicle_ids)})"
+            )
+        if resolve:
+            try:
+                control.resolve(spec)
+            except control.ControllerError as exc:
+                raise ScenarioError(f"--controller {vid}={spec}: {exc}") from None
+
+
 def controller_class(spec: str, base: Path | None, where: str) -> type:
     """The class a controller spec names; ScenarioError naming ``<where>.controller``."""
     try:

@@ -31,7 +31,7 @@ from bullet_cbf.metrics import TrialMetrics
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation
 from bullet_cbf.perception.estimation import TrackerBank
 from bullet_cbf.perception.sensing import NoiseParams, Sensor
-from bullet_cbf.scenario import Scenario, ScenarioError, check_seconds
+from bullet_cbf.scenario import Scenario, check_controllers, check_seconds
 from bullet_cbf.sim import record
 from bullet_cbf.sim.agent import Agent, Hook, Tick
 from bullet_cbf.sim.events import EventEngine
@@ -55,12 +55,7 @@ class Simulation:
         controller_timeout: float | None = None,
     ) -> None:
         if controllers:
-            unknown = sorted(set(controllers) - set(scenario.vehicle_ids))
-            if unknown:
-                raise ScenarioError(
-                    f"--controller: no vehicle '{unknown[0]}' in {scenario.source} "
-                    f"(vehicles: {', '.join(scenario.vehicle_ids)})"
-                )
+            check_controllers(scenario, dict(sorted(controllers.items())), resolve=False)
             scenario = scenario.with_controllers(controllers)
         check_seconds(duration, "duration")
         check_seconds(controller_timeout, "controller_timeout")
