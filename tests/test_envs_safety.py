@@ -8,12 +8,15 @@
 * the filter reads only the ego's observation (its trackers' estimates);
 * with the filter an always-full-speed ego never collides on the ramp while the same
   policy without it does; over ramp trials in which a hand-coded constant speed
-  collides unfiltered, the filtered one never does (30 trials in the slow suite).
+  collides unfiltered, the filtered one never does (30 trials in the slow suite);
+* in ``action="accel"`` the action is integrated from the command the filter applied
+  (full throttle: 0 filtered collisions over seeds 0–29 in the slow suite).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import gymnasium as gym
@@ -281,3 +284,43 @@ def test_filter_leaves_no_collision_where_hand_coded_actions_collide():
 @pytest.mark.slow
 def test_filter_leaves_no_collision_over_30_trials_that_collide_unfiltered():
     _check_filter_on_colliding_trials(30)
+
+
+# -- the accel action through the filter ---------------------------------------------------
+
+FULL_THROTTLE = np.array([1.0], dtype=np.float32)
+"""In ``action="accel"``: always the top acceleration (3 m/s²)."""
+
+
+def _full_throttle(seed: int, filtered: bool) -> list[tuple]:
+    env = gym.make(RAMP, action="accel")
+    env = CbfSafetyFilter(env) if filtered else env
+    steps = run_episode(env, seed, lambda k: FULL_THROTTLE)
+    env.close()
+    return steps
+
+
+def test_accel_goes_on_from_the_command_the_filter_applied():
+    """Seed 11: the filter has no safe command for a few ticks and applies the
+    least-violating one (speeding up to clear s1).  The accel action is integrated from
+    that command, not from 0: holding 0 made the ego brake from 22 m/s in front of s1
+    once the QP was feasible again, and s1 ran into it."""
+    steps = _full_throttle(11, filtered=True)
+    reports = [s[4]["safety_filter"] for s in steps[1:]]
+    assert any(r["reason"] == "infeasible_least_violation" for r in reports)
+    step_up = 3.0 * 0.05  # accel_max · dt
+    for before, now in itertools.pairwise(reports):
+        assert now["requested"] == pytest.approx(min(before["speed"] + step_up, 25.0), abs=1e-9)
+    last = steps[-1][4]
+    assert last["collision"]["count"] == 0 and last["is_success"]
+
+
+@pytest.mark.slow
+def test_full_throttle_accel_filtered_never_collides_over_30_seeds():
+    """Measured: unfiltered, full throttle collides on 9 of seeds 0–29; filtered on none,
+    all 30 at the goal."""
+    bare = [s for s in range(30) if _full_throttle(s, False)[-1][4]["collision"]["count"]]
+    filtered = [_full_throttle(s, True)[-1][4] for s in range(30)]
+    print("unfiltered collisions on seeds", bare)
+    assert bare
+    assert not any(i["collision"]["count"] for i in filtered)

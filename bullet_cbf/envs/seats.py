@@ -14,9 +14,10 @@ desired speed along the route, a ↦ (a + 1)/2 · speed_max [m/s] (−1 stops, 0
 of ``[defaults] speed_max``, +1 is speed_max; ``speed_to_action`` converts).
 ``accel``: a desired acceleration, a·accel_max for a ≥ 0 and a·decel_max for a < 0
 (``LowLevelParams``' limits, 3 and 8 m/s²), integrated into the desired speed
-(clipped to [0, speed_max]).  The low level turns the speed into torque and
-steering as for every car, and the scenario's motion noise perturbs the command
-as it does every driver's.
+(clipped to [0, speed_max]) from the command last applied: with a safety filter, the
+filter's command where it changed the request.  The low level turns the speed into
+torque and steering as for every car, and the scenario's motion noise perturbs the
+command as it does every driver's.
 
 **Reward** per step (``info["reward_terms"]`` holds the weighted terms, which sum
 to the reward)::
@@ -184,7 +185,10 @@ class Seat:
         else:
             _, self.filter_report = self.speed_filter(obs, desired)
             decision = report_decision(self.filter_report)
-        self.speed = 0.0 if decision.infeasible else float(decision.speed)
+        # what is applied is what the car holds: the filter's command when it changed
+        # the request (0 after an emergency brake, the least-violating command when it
+        # had no safe one), so that an accel action goes on from there
+        self.speed = float(decision.speed)
         # in control = this decision is applied: no scripted override replaces it
         self.in_control = self.sim.agents[self.vehicle].override is None
         return decision
