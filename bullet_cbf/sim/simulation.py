@@ -8,8 +8,8 @@ One control tick (``step``):
    — controllers see only these estimates;
 3. each controller decides a desired speed within its wall-time budget; one that
    raises, returns NaN/inf or overruns is logged and its car brakes (and
-   :data:`OVERRUN_STRIKES` overruns in a row end the trial); infeasible safety QPs
-   brake too (flagged);
+   :data:`~bullet_cbf.sim.agent.OVERRUN_STRIKES` overruns in a row end the trial);
+   infeasible safety QPs brake too (flagged; :meth:`~bullet_cbf.sim.Agent.decide`);
 4. motion noise N(0, σ_m) perturbs each driver's command (the paper's uncertainty);
 5. the low level turns speeds into steering and wheel-motor commands;
 6. physics substeps; contacts become collisions; off-road and completion checks;
