@@ -2,8 +2,8 @@
 
 :class:`TrackerBank` keeps one tracker per (observer, target) pair and steps them all
 together once per control tick; the filter models (CTRV extended / unscented, constant
-velocity) and their batched and filterpy backends live in :mod:`bullet_cbf.perception.filters`
-(their public names are re-exported here).
+velocity) live in :mod:`bullet_cbf.perception.filters` (their public names are re-exported
+here), their batched and filterpy backends in :mod:`bullet_cbf.perception.cores`.
 
 Alignment for learning: a causal filter's velocity at tick t describes the
 interval before t, while a control decided at t acts after t.  ``smooth`` (RTS)
@@ -22,8 +22,8 @@ from filterpy.kalman.kalman_filter import rts_smoother as linear_rts_smoother
 from numpy.typing import NDArray
 
 from bullet_cbf.observation import Estimate
+from bullet_cbf.perception.cores import CORES
 from bullet_cbf.perception.filters import (
-    CORES,
     GATE,
     INIT_YAW_RATE_STD,
     R_FLOOR_STD,

@@ -1,0 +1,260 @@
+"""The two backends of the filter models of :mod:`bullet_cbf.perception.filters`, which
+compute the same numbers: ``"filterpy"`` (one filterpy filter object per pair, the
+reference) and ``"batched"`` (the same equations on stacked arrays over all pairs, the
+default).  :data:`CORES` maps (model, backend) to a core class."""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import (
+    ExtendedKalmanFilter,
+    KalmanFilter,
+    MerweScaledSigmaPoints,
+    UnscentedKalmanFilter,
+)
+from numpy.typing import NDArray
+
+from bullet_cbf.perception.filters import (
+    GATE,
+    UKF_POINTS,
+    CtrvModel,
+    CvModel,
+    ctrv_fx,
+    ctrv_jacobian,
+    ctrv_process_noise,
+    make_filterpy_ukf,
+    mean_angles,
+    residual,
+    state_add,
+)
+from bullet_cbf.perception.sensing import wrap_angle
+
+_EYE5 = np.eye(5)
+
+
+def _cholesky(m: NDArray) -> tuple[NDArray, NDArray]:
+    """Lower Cholesky factors of a stack and which ones exist (finite, positive definite)."""
+    if np.isfinite(m).all():
+        try:
+            return np.linalg.cholesky(m), np.ones(len(m), dtype=bool)
+        except np.linalg.LinAlgError:
+            pass  # rare: find the culprits one by one
+    ok = np.isfinite(m).all(axis=(1, 2))
+    chol = np.zeros_like(m)
+    for k in np.flatnonzero(ok):
+        try:
+            chol[k] = np.linalg.cholesky(m[k])
+        except np.linalg.LinAlgError:
+            ok[k] = False
+    return chol, ok
+
+
+def _require_pd(p: NDArray) -> None:
+    """Raise LinAlgError unless p is finite and positive definite (as ``_cholesky`` tests)."""
+    if not np.isfinite(p).all():
+        raise np.linalg.LinAlgError("covariance is not finite")
+    np.linalg.cholesky(p)
+
+
+def _store(core: _Batched, idx: NDArray, accept: NDArray, x: NDArray, p: NDArray) -> None:
+    """Write the posteriors of the accepted rows (gated rows keep their prior)."""
+    if not accept.all():
+        idx, x, p = idx[accept], x[accept], p[accept]
+    core.x[idx], core.p[idx] = x, p
+
+
+class _Batched:
+    """Stacked states x (n, dim) and covariances p (n, dim, dim) of all pairs."""
+
+    def __init__(self, model: CtrvModel | CvModel, n: int) -> None:
+        self.model = model
+        self.x, self.p = np.zeros((n, model.dim)), np.zeros((n, model.dim, model.dim))
+
+    def initialise(self, idx: NDArray, x: NDArray, p: NDArray) -> None:
+        self.x[idx], self.p[idx] = x, p
+
+    def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
+        """Kalman update for z = s[:4] with diagonal R, (4, 4) or per row (m, 4, 4); returns
+        the gate's verdict.
+
+        R diagonal ⇒ the joint update equals four scalar updates in sequence (no matrix
+        inverse), and Σ νⱼ²/sⱼ of the sequential innovations is exactly yᵀS⁻¹y.
+        """
+        x, p = self.x[idx], self.p[idx]
+        d2 = np.zeros(len(x))
+        for j in range(4):
+            nu = z[:, j] - x[:, j]
+            if j == 3:
+                nu = wrap_angle(nu)
+            s = p[:, j, j] + r[..., j, j]
+            k = p[:, :, j] / s[:, None]
+            x = x + k * nu[:, None]
+            p = p - (k[:, :, None] * k[:, None, :]) * s[:, None, None]
+            d2 += nu * nu / s
+        x[:, 3] = wrap_angle(x[:, 3])
+        accept = d2 <= GATE
+        _store(self, idx, accept, x, p)
+        return accept
+
+
+class _BatchedEkf(_Batched):
+    """filterpy's ExtendedKalmanFilter on stacked arrays: x ← f(x), P ← F P Fᵀ + Q."""
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        x, p = self.x[idx], self.p[idx]
+        _, ok = _cholesky(p)  # a non-positive-definite P ⇒ reset, as for the UKF
+        f = ctrv_jacobian(x, dt)
+        q = ctrv_process_noise(x[:, 3], dt, self.model.params)
+        self.x[idx], self.p[idx] = ctrv_fx(x, dt), f @ p @ f.transpose(0, 2, 1) + q
+        return ~ok
+
+
+class _BatchedUkf(_Batched):
+    """filterpy's UnscentedKalmanFilter on stacked arrays.
+
+    Predict: sigma points x ± columns of chol((λ+n)P) (the rows of filterpy's upper
+    factor), f, circular mean, + Q.  Update: h(s) = s[:4] is linear and the points are
+    symmetric about x, so the unscented update is exactly the Kalman one (ẑ = h(x),
+    S = P_zz + R, P_xz = P[:, :4]) to rounding, while the heading spread of the points
+    stays below π/2; ``test_backends_agree`` checks it against filterpy.
+    """
+
+    def __init__(self, model: CtrvModel, n: int) -> None:
+        super().__init__(model, n)
+        pts = MerweScaledSigmaPoints(**UKF_POINTS)
+        self.wm, self.wc = pts.Wm, pts.Wc
+        self.scale = pts.alpha**2 * (pts.n + pts.kappa)  # λ + n
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        x = self.x[idx]
+        chol, ok = _cholesky(self.scale * self.p[idx])
+        xc = (x if ok.all() else np.where(ok[:, None], x, 0.0))[:, None, :]
+        sig = np.empty((len(x), 11, 5))
+        sig[:, :1] = xc
+        np.add(xc, chol.transpose(0, 2, 1), out=sig[:, 1:6])
+        np.subtract(xc, chol.transpose(0, 2, 1), out=sig[:, 6:])
+        sf = ctrv_fx(sig, dt)
+        xm = mean_angles(sf, self.wm)
+        r = residual(sf, xm[:, None, :])
+        q = ctrv_process_noise(x[:, 3], dt, self.model.params)
+        self.x[idx], self.p[idx] = xm, (r.transpose(0, 2, 1) * self.wc) @ r + q
+        return ~ok
+
+
+class _BatchedKf(_Batched):
+    """filterpy's KalmanFilter (H = I, Joseph-form update) on stacked arrays."""
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        f, q = self.model.matrices(dt)
+        _, ok = _cholesky(self.p[idx])
+        self.x[idx] = self.x[idx] @ f.T
+        self.p[idx] = f @ self.p[idx] @ f.T + q
+        return ~ok
+
+    def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
+        x, p = self.x[idx], self.p[idx]
+        y = z - x
+        si = np.linalg.inv(p + r)
+        k = p @ si
+        accept = np.einsum("mi,mij,mj->m", y, si, y) <= GATE
+        ikh = np.eye(4) - k
+        p = ikh @ p @ ikh.transpose(0, 2, 1) + k @ r @ k.transpose(0, 2, 1)
+        _store(self, idx, accept, x + (k @ y[..., None])[..., 0], p)
+        return accept
+
+
+class _Filterpy(_Batched):
+    """The reference: one filterpy object per pair, mirrored into x and p after each step."""
+
+    def __init__(self, model: CtrvModel | CvModel, n: int) -> None:
+        super().__init__(model, n)
+        self.filters = [self._make() for _ in range(n)]
+
+    def initialise(self, idx: NDArray, x: NDArray, p: NDArray) -> None:
+        super().initialise(idx, x, p)
+        for k, xk, pk in zip(idx, x, p, strict=True):
+            self.filters[k].x, self.filters[k].P = xk.copy(), pk.copy()
+
+    def predict(self, idx: NDArray, dt: float) -> NDArray:
+        failed = np.zeros(len(idx), dtype=bool)
+        for i, k in enumerate(idx):
+            f = self.filters[k]
+            try:
+                self._predict(f, dt)
+            except (np.linalg.LinAlgError, ValueError):  # not positive definite / finite
+                failed[i] = True
+            self.x[k], self.p[k] = f.x, f.P
+        return failed
+
+    def update(self, idx: NDArray, z: NDArray, r: NDArray) -> NDArray:
+        accept = np.zeros(len(idx), dtype=bool)
+        for i, k in enumerate(idx):
+            f = self.filters[k]
+            self._update(f, z[i], np.array(r if r.ndim == 2 else r[i]))
+            accept[i] = f.y @ f.SI @ f.y <= GATE
+            if not accept[i]:  # undo: the gate needs filterpy's innovation first
+                f.x, f.P = f.x_prior.copy(), f.P_prior.copy()
+            self.x[k], self.p[k] = f.x, f.P
+        return accept
+
+
+class _FilterpyUkf(_Filterpy):
+    _make = staticmethod(make_filterpy_ukf)
+
+    def _predict(self, f: UnscentedKalmanFilter, dt: float) -> None:
+        f.Q = ctrv_process_noise(f.x[None, 3], dt, self.model.params)[0]
+        f.predict(dt=dt)  # scipy's Cholesky raises on a bad P
+
+    def _update(self, f: UnscentedKalmanFilter, z: NDArray, r: NDArray) -> None:
+        f.update(z, R=r)
+
+
+class _CtrvEkf(ExtendedKalmanFilter):
+    """filterpy's EKF with the CTRV transition (``predict_x`` is its documented hook)."""
+
+    def __init__(self) -> None:
+        super().__init__(dim_x=5, dim_z=4)
+        self.x, self.dt = np.zeros(5), 0.05
+
+    def predict_x(self, u: object = 0) -> None:
+        self.x = ctrv_fx(self.x, self.dt)
+
+
+class _FilterpyEkf(_Filterpy):
+    _make = _CtrvEkf
+    _H = np.eye(4, 5)
+
+    def _predict(self, f: _CtrvEkf, dt: float) -> None:
+        _require_pd(f.P)  # the batched backend's reset rule
+        f.dt, f.F = dt, ctrv_jacobian(f.x[None], dt)[0]
+        f.Q = ctrv_process_noise(f.x[None, 3], dt, self.model.params)[0]
+        f.predict()
+
+    def _update(self, f: _CtrvEkf, z: NDArray, r: NDArray) -> None:
+        f.update(z, lambda s: self._H, lambda s: s[:4], R=r, residual=residual)
+        f.x = state_add(f.x, 0.0)
+
+
+class _FilterpyKf(_Filterpy):
+    def _make(self) -> KalmanFilter:
+        kf = KalmanFilter(dim_x=4, dim_z=4)
+        kf.H = np.eye(4)
+        return kf
+
+    def _predict(self, f: KalmanFilter, dt: float) -> None:
+        _require_pd(f.P)
+        f_mat, q = self.model.matrices(dt)
+        f.predict(F=f_mat, Q=q)
+
+    def _update(self, f: KalmanFilter, z: NDArray, r: NDArray) -> None:
+        f.update(z, R=r)
+
+
+CORES = {
+    ("ekf", "batched"): _BatchedEkf,
+    ("ekf", "filterpy"): _FilterpyEkf,
+    ("ukf", "batched"): _BatchedUkf,
+    ("ukf", "filterpy"): _FilterpyUkf,
+    ("kf", "batched"): _BatchedKf,
+    ("kf", "filterpy"): _FilterpyKf,
+}
