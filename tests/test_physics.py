@@ -20,7 +20,7 @@ import pytest
 
 from bullet_cbf import scenario
 from bullet_cbf.sim import Simulation
-from bullet_cbf.world import track
+from bullet_cbf.world import road
 from bullet_cbf.world.geometry import Path
 from bullet_cbf.world.lowlevel import G, LowLevel, LowLevelParams
 from bullet_cbf.world.track import RampHighway, Roundabout, Route
@@ -29,7 +29,7 @@ from bullet_cbf.world.world import World
 
 PRM = CarParams()
 LLP = LowLevelParams()
-MU = PRM.tyre_friction * track.ROAD_FRICTION
+MU = PRM.tyre_friction * road.ROAD_FRICTION
 """Tyre–road friction coefficient the contact really uses (pybullet multiplies them)."""
 FREE_SPIN = 200.0
 """A wheel target [rad/s] (64 m/s) far above any speed here: the motor saturates."""

@@ -42,7 +42,7 @@ from bullet_cbf.scenario.events import (
     TimeTrigger,
 )
 from bullet_cbf.world.lowlevel import G
-from bullet_cbf.world.track import ROAD_FRICTION
+from bullet_cbf.world.road import ROAD_FRICTION
 
 if TYPE_CHECKING:
     from bullet_cbf.sim.agent import Agent

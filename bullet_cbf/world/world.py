@@ -22,7 +22,8 @@ import sys
 from dataclasses import dataclass
 
 from bullet_cbf import import_pybullet
-from bullet_cbf.world.track import Track, TrackBodies
+from bullet_cbf.world.road import TrackBodies
+from bullet_cbf.world.track import Track
 from bullet_cbf.world.vehicle import Car, CarParams
 
 p = import_pybullet()
