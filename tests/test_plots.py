@@ -201,7 +201,7 @@ def test_plotting_a_folder_never_imports_its_controllers(
 def test_plot_of_an_alpha_table_folder_draws_the_error_distributions(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
-    from bullet_cbf.experiments.alpha_table.trial import METHOD_KEYS, REFERENCE_KEYS
+    from bullet_cbf.experiments.alpha_table.layout import METHOD_KEYS, REFERENCE_KEYS
 
     keys = [*METHOD_KEYS.values(), *REFERENCE_KEYS]
     rng = np.random.default_rng(3)

@@ -14,11 +14,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bullet_cbf.cbf import basis
-from bullet_cbf.experiments.alpha_table.trial import (
-    TrialResult,
-    run_trial,
-    table_scenario,
-)
+from bullet_cbf.experiments.alpha_table.layout import table_scenario
+from bullet_cbf.experiments.alpha_table.trial import TrialResult, run_trial
 
 DPI = 150
 H_MAX = 4.0
@@ -355,7 +352,7 @@ def plot_errors(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    from bullet_cbf.experiments.alpha_table.trial import METHOD_KEYS, REFERENCE_KEYS
+    from bullet_cbf.experiments.alpha_table.layout import METHOD_KEYS, REFERENCE_KEYS
     from bullet_cbf.figures.style import STYLE, save_figure
 
     ok = [r for r in rows if r.get("status") == "ok"]

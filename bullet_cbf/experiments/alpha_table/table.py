@@ -25,20 +25,22 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bullet_cbf.experiments.alpha_table.figures import trial_figures
-from bullet_cbf.experiments.alpha_table.trial import (
+from bullet_cbf.experiments.alpha_table.layout import (
     LAYOUT,
     METHOD_KEYS,
     REFERENCE_KEYS,
-    PaceCar,
     TableLayout,
+    draw,
+    table_scenario,
+    trial_scenario,
+)
+from bullet_cbf.experiments.alpha_table.trial import (
+    PaceCar,
     TrialRecorder,
     TrialResult,
-    draw,
     estimate_all,
     run_trial,
-    table_scenario,
     trial_row,
-    trial_scenario,
 )
 
 __all__ = [  # the trial's names stay importable from here (PaceCar: the scenarios' "controller")
@@ -96,8 +98,6 @@ def batch_task(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 # -- the table -------------------------------------------------------------------------------
-
-
 def _stats(values: list[float]) -> dict[str, float | None]:
     """Mean and sample std (ddof = 1) of all values and of the best (smallest) 95 %.
 
@@ -344,8 +344,6 @@ def timing_share(folder: Path) -> dict[str, float] | None:
 
 
 # -- python -m bullet_cbf.experiments.alpha_table.table figures ... ----------------------------
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m bullet_cbf.experiments.alpha_table.table",
