@@ -96,6 +96,7 @@ class Column:
     header: str
     """With the unit, e.g. ``completion time [s]``."""
     digits: int = 2
+    """Decimals; negative: that many significant digits."""
     paper: str | None = None
     """Row key of the paper's value for this column (shown in the next column)."""
 
@@ -112,7 +113,8 @@ def _fmt(value: Any, digits: int) -> str:
     if isinstance(value, bool):
         return "yes" if value else "no"
     if isinstance(value, float):
-        return f"{value:.{digits}f}"
+        # digits < 0: that many significant digits (p-values: 0.14, 0.00083, 6.9e-05)
+        return f"{value:.{-digits}g}" if digits < 0 else f"{value:.{digits}f}"
     return str(value)
 
 
@@ -123,7 +125,10 @@ def _plain(value: Any, digits: int = 6) -> Any:
     if isinstance(value, tuple) and len(value) == 2:
         return {"mean": value[0], "std": value[1]}
     if isinstance(value, float):
-        return round(value, digits) if math.isfinite(value) else None
+        if not math.isfinite(value):
+            return None
+        # tiny values (p-values) keep 3 significant digits instead of rounding to 0
+        return round(value, digits) if abs(value) >= 1e-3 or value == 0 else float(f"{value:.3g}")
     if isinstance(value, dict):
         return {k: _plain(v, digits) for k, v in value.items()}
     if isinstance(value, list):
@@ -382,7 +387,7 @@ EFFICIENCY_COLUMNS = [
     Column("improvement", "improvement [%]", 1, paper="improvement_paper"),
     Column("paired_gain", "paired gain [s]", 2),
     Column("faster_slower", "faster/slower"),
-    Column("wilcoxon_p", "Wilcoxon p", 4),
+    Column("wilcoxon_p", "Wilcoxon p", -2),
     Column("task_time_both", "both finished [s]", 2),
     Column("improvement_both", "improvement, both finished [%]", 1),
     Column("not_completed", "not completed"),
