@@ -1018,3 +1018,22 @@ def test_roundabout_entry_differs_from_the_roundabout_only_in_s3s_start():
         s3["start"] = dict(s3["start"], s=None)
     assert entry == base
     assert scenario.load("roundabout_entry").vehicle("s3").start.s == 128.0
+
+
+@pytest.mark.parametrize("name", ["ramp_merge", "ramp_merge_cautious"])
+def test_ramp_ego_drives_at_least_2_m_of_descent_on_a_real_grade(name) -> None:
+    """Issue 12: in every trial the ego comes down ≥ 2 m before the merge, grade ≤ 8 %.
+
+    The task (both cars 20 m past the merge point) takes the ego over the whole stretch
+    from its spawn to the merge point, so every finished trial drives this descent.
+    """
+    sc = scenario.load(name)
+    route = sc.track.route("ramp")
+    z_merge = route.path.sample(route.merge_s).z
+    drops = [route.path.sample(sc.starts(seed)["ego"]).z - z_merge for seed in range(50)]
+    assert min(drops) >= 2.0, min(drops)
+    s = np.linspace(0.0, route.merge_s, 2000)
+    z = np.array([route.path.sample(x).z for x in s])
+    grade = np.abs(np.diff(z) / np.diff(s))
+    assert grade.max() <= 0.08 + 1e-9, grade.max()
+    assert z[0] - z[-1] == pytest.approx(3.5)  # from the overpass deck to the main lane
