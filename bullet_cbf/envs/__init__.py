@@ -18,9 +18,14 @@ the simulator is imported when an environment is made):
     obs, info = env.reset(seed=3)
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
 
-The action, observation layout, reward and termination are documented on
-:class:`bullet_cbf.envs.driving.ScenarioEnv`; the safety filter on
-:class:`bullet_cbf.envs.safety.CbfSafetyFilter`.
+The modules: :mod:`~bullet_cbf.envs.driving` (``ScenarioEnv``, the agent drives the
+ego), :mod:`~bullet_cbf.envs.multi` (``ParallelScenarioEnv``, a PettingZoo env in which
+any set of cars are agents; needs ``pettingzoo``), :mod:`~bullet_cbf.envs.seats` (the
+action, reward, termination and info of a driven car), :mod:`~bullet_cbf.envs.encoding`
+(the observation vector, its features and ranges), :mod:`~bullet_cbf.envs.config`
+(``config=`` and ``reset(options=...)`` as scenario fields),
+:mod:`~bullet_cbf.envs.safety` (the CBF safety filter) and
+:mod:`~bullet_cbf.envs.driven` (what the two envs share).
 """
 
 from __future__ import annotations
@@ -38,7 +43,24 @@ ENV_IDS: dict[str, dict[str, Any]] = {
 }
 """Registered ids → their default constructor kwargs."""
 
-__all__ = ["ENV_IDS", "CbfSafetyFilter", "ScenarioEnv", "register_envs"]
+__all__ = [
+    "ENV_IDS",
+    "CbfCertifier",
+    "CbfSafetyFilter",
+    "ParallelScenarioEnv",
+    "ScenarioEnv",
+    "parallel_env",
+    "register_envs",
+]
+
+_LAZY = {
+    "ScenarioEnv": "bullet_cbf.envs.driving",
+    "CbfSafetyFilter": "bullet_cbf.envs.safety",
+    "CbfCertifier": "bullet_cbf.envs.safety",
+    "ParallelScenarioEnv": "bullet_cbf.envs.multi",
+    "parallel_env": "bullet_cbf.envs.multi",
+}
+"""Public names → their modules, imported on first use."""
 
 
 def register_envs() -> None:
@@ -51,15 +73,11 @@ def register_envs() -> None:
 
 
 def __getattr__(name: str) -> Any:
-    # Lazy: `import bullet_cbf` must not pull in pybullet and CasADi.
-    if name == "ScenarioEnv":
-        from bullet_cbf.envs.driving import ScenarioEnv
+    # Lazy: `import bullet_cbf` must not pull in pybullet and CasADi (nor pettingzoo).
+    if name in _LAZY:
+        import importlib
 
-        return ScenarioEnv
-    if name == "CbfSafetyFilter":
-        from bullet_cbf.envs.safety import CbfSafetyFilter
-
-        return CbfSafetyFilter
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
