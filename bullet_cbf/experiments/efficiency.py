@@ -238,7 +238,7 @@ EFFICIENCY_COLUMNS = [
     Column("improvement", "improvement [%]", 1, paper="improvement_paper"),
     Column("paired_gain", "paired gain [s]", 2),
     Column("faster_slower", "faster/slower"),
-    Column("wilcoxon_p", "Wilcoxon p", 4),
+    Column("wilcoxon_p", "Wilcoxon p", -2),
     Column("task_time_both", "both finished [s]", 2),
     Column("improvement_both", "improvement, both finished [%]", 1),
     Column("not_completed", "not completed"),

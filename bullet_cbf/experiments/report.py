@@ -42,6 +42,7 @@ class Column:
     header: str
     """With the unit, e.g. ``completion time [s]``."""
     digits: int = 2
+    """Decimals; negative: that many significant digits."""
     paper: str | None = None
     """Row key of the paper's value for this column (shown in the next column)."""
 
@@ -58,7 +59,8 @@ def _fmt(value: Any, digits: int) -> str:
     if isinstance(value, bool):
         return "yes" if value else "no"
     if isinstance(value, float):
-        return f"{value:.{digits}f}"
+        # digits < 0: that many significant digits (p-values: 0.14, 0.00083, 6.9e-05)
+        return f"{value:.{-digits}g}" if digits < 0 else f"{value:.{digits}f}"
     return str(value)
 
 
@@ -69,7 +71,10 @@ def _plain(value: Any, digits: int = 6) -> Any:
     if isinstance(value, tuple) and len(value) == 2:
         return {"mean": value[0], "std": value[1]}
     if isinstance(value, float):
-        return round(value, digits) if math.isfinite(value) else None
+        if not math.isfinite(value):
+            return None
+        # tiny values (p-values) keep 3 significant digits instead of rounding to 0
+        return round(value, digits) if abs(value) >= 1e-3 or value == 0 else float(f"{value:.3g}")
     if isinstance(value, dict):
         return {k: _plain(v, digits) for k, v in value.items()}
     if isinstance(value, list):
