@@ -27,6 +27,7 @@ from test_scenario_cli import (
 
 import bullet_cbf
 from bullet_cbf import cli, control
+from bullet_cbf.cli import run as cli_run
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.world import render
 
@@ -71,7 +72,7 @@ def test_batch_and_plot_help_list_their_outputs(capsys) -> None:
     [(12.0, 1.0, "12x"), (3.0, 2.0, "1.5x"), (1.0, 3.2, "0.31x"), (0.05, 100.0, "0.0005x")],
 )
 def test_the_pace_is_never_a_bare_zero(simulated: float, wall: float, text: str) -> None:
-    assert cli._pace(simulated, wall) == f"{text} real time"
+    assert cli_run.pace(simulated, wall) == f"{text} real time"
 
 
 def test_a_controller_given_twice_for_one_car_exits_2(tmp_path: Path, capsys) -> None:

@@ -9,7 +9,8 @@ edge to the module ``a.b.c`` when there is one, else to ``a.b``.
 A package's ``__init__`` importing its own modules (to re-export their public names) is
 not an edge: Python runs a package's ``__init__`` before any of its modules, so the
 hazard is the other direction, a module importing the facade of the package it lives
-in, which :func:`test_no_module_imports_its_own_package` forbids.  The root package is
+in, which :func:`test_no_module_imports_its_own_package` forbids (but for a package's
+``__main__``, which ``python -m`` runs after the package's ``__init__``).  The root package is
 the exception there: its ``__init__`` imports only ``bullet_cbf.envs``, which imports
 nothing of the simulator at import time, so ``from bullet_cbf import import_pybullet``
 always finds the root complete.
@@ -146,7 +147,7 @@ def test_no_module_imports_its_own_package() -> None:
         f"{m} imports {p}"
         for m, targets in edges.items()
         for p in targets
-        if p != "bullet_cbf" and m.startswith(p + ".")
+        if p != "bullet_cbf" and m.startswith(p + ".") and not m.endswith(".__main__")
     ]
     assert wrong == []
 
@@ -167,7 +168,7 @@ def test_every_module_imports() -> None:
         '        if "pip install \'bullet-cbf[" not in str(exc):\n'
         "            raise\n"
     )
-    names = sorted(modules())
+    names = sorted(m for m in modules() if not m.endswith(".__main__"))  # those run a command
     done = subprocess.run(
         [sys.executable, "-c", code, *names], capture_output=True, text=True, check=False
     )
