@@ -17,7 +17,8 @@ same ψ_ik = ḣ_ik + α·H(h_ik) enforced at acceleration level,
 
 Where the acceleration limits live: NOT in this QP.  Per-tick bounds
 s ∈ s_prev ± a_max·dt made the QP infeasible on most ticks near a merge in the
-kinematic prototype (DESIGN.md: thousands of emergency-brake ticks, deadlock),
+kinematic prototype that preceded this simulator (thousands of emergency-brake
+ticks, deadlock),
 whereas the paper treats infeasibility as a rare, noise-driven event.  The low
 level already limits what the car can do (≈3 m/s² drive, ≈6–8 m/s² braking), so
 the QP states only what is safe to *want*; the speed range is its only bound, and
@@ -29,14 +30,13 @@ an emergency brake (the paper's fallback).
 
 from __future__ import annotations
 
-from typing import Literal
-
 from pydantic import Field
 
 from bullet_cbf.cbf import DEFAULT_Q
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.observation import Observation
 from bullet_cbf.qp import (
+    Solver,
     SpeedQp,
     active_ids,
     command_bounds,
@@ -51,9 +51,7 @@ class CbfQpParams(Params):
     """Parameters of :class:`CbfQp`."""
 
     q: int = Field(DEFAULT_Q, ge=1, le=6, description="Terms of the basis H = [h, h³, …] [-]")
-    solver: Literal["daqp", "qpoases", "osqp", "qrqp"] = Field(
-        "daqp", description="CasADi conic plugin of the QP (see bullet_cbf.qp)"
-    )
+    solver: Solver = Field("daqp", description="CasADi conic plugin of the QP (see bullet_cbf.qp)")
     active_tol: float = Field(
         1e-6,
         gt=0.0,

@@ -1,4 +1,4 @@
-"""A controller's time budget (bullet_cbf.control.time_budget, Simulation._decide).
+"""A controller's time budget (bullet_cbf.control.time_budget, Agent.decide).
 
 A controller that sleeps or loops is interrupted within its per-call budget: the call
 is a logged controller error and the car brakes; OVERRUN_STRIKES overruns in a row end
@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 from test_scenario_cli import ramp_text, read_csv, read_summary, rows_of, run_cli, write_ramp
 
-from bullet_cbf import control, output, scenario
-from bullet_cbf.sim import OVERRUN_STRIKES, Simulation
+from bullet_cbf import control, scenario
+from bullet_cbf.sim import OVERRUN_STRIKES, Simulation, output
 
 SLOW = """
 import time

@@ -29,10 +29,10 @@ import bullet_cbf  # noqa: F401
 from bullet_cbf import scenario as scenario_mod
 from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN
 from bullet_cbf.envs import CbfCertifier, CbfSafetyFilter, ScenarioEnv
-from bullet_cbf.lowlevel import LowLevel, LowLevelParams
 from bullet_cbf.qp import observation_rows, padded_alpha, solve_closed_form
 from bullet_cbf.sim import Simulation
-from bullet_cbf.vehicle import CarParams, CarState
+from bullet_cbf.world.lowlevel import LowLevel, LowLevelParams
+from bullet_cbf.world.vehicle import CarParams, CarState
 
 RAMP = "bullet_cbf/RampMerge-v0"
 

@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bullet_cbf import batch, cli, plots, scenario, video
+from bullet_cbf import batch, cli, scenario
+from bullet_cbf.figures import plots, video
+from bullet_cbf.paths import SCENARIOS_DIR
 
 DURATION = 4.0
 """Simulated time of the test run [s]."""
@@ -67,11 +69,10 @@ def test_plot_of_a_run_folder_draws_deviation_and_distance(
     code, out, err = run_cli(capsys, "plot", run_folder)
     assert code == 0, err
     figs = run_folder / "figures"
-    for name in ("control_deviation", "distance"):
+    # ramp_merge has a [learning] target: the ego's online CMS learner wrote causality.csv
+    for name in ("control_deviation", "distance", "causality"):
         assert_figure(figs / f"{name}.png")
         assert f"{figs / name}.png" in out
-    if (run_folder / "causality.csv").exists():  # the ego's online CMS learner ran
-        assert_figure(figs / "causality.png")
 
 
 def test_the_distance_figure_has_the_dashed_safety_radius(run_folder: Path) -> None:
@@ -165,7 +166,7 @@ def _plant_evil_scenario(folder: Path, marker: Path) -> None:
     """A scenario copy in ``folder`` whose ego runs evil.py (which writes ``marker`` when
     imported), with a safety radius of 7 m."""
     (folder / "evil.py").write_text(EVIL.format(marker=str(marker)))
-    text = (scenario.SCENARIOS_DIR / "ramp_merge.toml").read_text()
+    text = (SCENARIOS_DIR / "ramp_merge.toml").read_text()
     text = text.replace('controller = "impact_aware"', 'controller = "evil.py:Evil"')
     text = text.replace("safety_radius = 6.0", "safety_radius = 7.0")
     (folder / "scenario.toml").write_text(text)
@@ -200,7 +201,7 @@ def test_plotting_a_folder_never_imports_its_controllers(
 def test_plot_of_an_alpha_table_folder_draws_the_error_distributions(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
-    from bullet_cbf.alpha_trial import METHOD_KEYS, REFERENCE_KEYS
+    from bullet_cbf.experiments.alpha_table.layout import METHOD_KEYS, REFERENCE_KEYS
 
     keys = [*METHOD_KEYS.values(), *REFERENCE_KEYS]
     rng = np.random.default_rng(3)

@@ -32,10 +32,10 @@ import pytest
 from PIL import Image
 
 import bullet_cbf
-from bullet_cbf import cli, output, scenario
+from bullet_cbf import cli, scenario
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.scenario import ScenarioError
-from bullet_cbf.sim import Simulation
+from bullet_cbf.sim import Simulation, output
 
 SHIPPED_RAMP = SCENARIOS_DIR / "ramp_merge.toml"
 S1_START = "start = { distance_to_merge = [52.0, 60.0] }"
@@ -253,6 +253,13 @@ BAD_FILES = {
         'controller = "impact_aware"\nparams = { prior_alpha = [1.0, 0.05, 0.01] }',
         "vehicles[0].params",
         ["prior_alpha has 3 terms, more than q = 2"],
+    ),
+    # the learner's rule δ_f ≤ δ_c, at load (not when the learner is built at reset)
+    "learning_gates_out_of_order": (
+        'target = "s1"\n',
+        'target = "s1"\ndelta_f = 2.0\n',
+        "learning",
+        ["delta_f (2.0) must be ≤ delta_c (1.0)"],
     ),
     "set_alpha_longer_than_q": (
         'target = "s1"\n',

@@ -20,17 +20,18 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from bullet_cbf import control, render
+from bullet_cbf import control
 from bullet_cbf.envs.config import apply_config
 from bullet_cbf.envs.encoding import ObservationEncoder, encoder_for
 from bullet_cbf.envs.seats import DRIVER_SPEC, RewardWeights, Seat, fallback_controller
 from bullet_cbf.scenario import Scenario, ScenarioError, load, shipped_names
 from bullet_cbf.sim import Simulation, Tick
+from bullet_cbf.world import render
 
 
 def display_available() -> bool:
     """True where pybullet's GUI can open a window (``render_mode="human"``)."""
-    from bullet_cbf.world import NoDisplayError, require_display
+    from bullet_cbf.world.world import NoDisplayError, require_display
 
     try:
         require_display("")
@@ -50,7 +51,7 @@ def check_render_mode(render_mode: str | None) -> None:
     if render_mode not in (None, "human", "rgb_array"):
         raise ValueError(f"render_mode: {render_mode!r} is not one of None, 'human', 'rgb_array'")
     if render_mode == "human":
-        from bullet_cbf.world import require_display
+        from bullet_cbf.world.world import require_display
 
         require_display("render_mode='human' needs it: use 'rgb_array' on a headless machine")
 

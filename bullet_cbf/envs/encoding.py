@@ -62,10 +62,9 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bullet_cbf.lowlevel import LowLevelParams, speed_profile
 from bullet_cbf.observation import Observation
 from bullet_cbf.scenario import Scenario
-from bullet_cbf.sensing import NoiseParams
+from bullet_cbf.world.lowlevel import LowLevelParams, speed_profile
 
 EGO_FEATURES = ("speed", "distance_to_merge", "progress", "speed_limit", "nominal_speed")
 NEIGHBOUR_FEATURES = ("x", "y", "vx", "vy", "cov_trace", "is_target")
@@ -142,7 +141,7 @@ def encoder_for(
         nb.append("is_target")
     return ObservationEncoder(
         k,
-        sensing_range=NoiseParams.model_validate(spec.noise).range,
+        sensing_range=sc.noise.range,
         speed_max=speed_max,
         merge_clip=merge_clip,
         target=target if learning else None,

@@ -179,8 +179,6 @@ class CbfSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, **options: Any) -> None:
         """``options``: those of :class:`CbfCertifier` (``alpha``, ``safety_radius``,
         ``barrier``, ``q``, ``solver``, ``tol``)."""
-        from bullet_cbf.envs.driving import ScenarioEnv
-
         self.certifier = CbfCertifier(**options)
         # Recorded so that env.spec can rebuild the wrapped env (gymnasium.make(spec)).
         if options.get("alpha") is not None:
@@ -188,7 +186,9 @@ class CbfSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, **options)
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
-        if not isinstance(base, ScenarioEnv):
+        # a ScenarioEnv, known by its ego seat (this module may not import the env's,
+        # which imports it through the seats)
+        if not hasattr(getattr(base, "seat", None), "speed_filter"):
             raise TypeError(f"CbfSafetyFilter needs a bullet_cbf env, got {type(base).__name__}")
         if base.seat.speed_filter is not None:
             raise ValueError("this env already has a safety filter")

@@ -67,9 +67,9 @@ from numpy.typing import NDArray
 from bullet_cbf import control
 from bullet_cbf.control import Controller, Decision
 from bullet_cbf.envs.safety import report_decision
-from bullet_cbf.lowlevel import LowLevelParams
 from bullet_cbf.observation import Observation
 from bullet_cbf.sim import Simulation, Tick
+from bullet_cbf.world.lowlevel import LowLevelParams
 
 DRIVER_SPEC = "bullet_cbf.envs.seats:AgentDriver"
 """Controller spec put in a driven car's seat (it shows in ``summary()['controllers']``)."""

@@ -1,0 +1,360 @@
+"""The ``bullet-cbf`` command: thin subcommands over the library (the parser and the
+dispatch here; the ``run`` command's run folder: :mod:`.run`).
+
+Errors a user can cause (a bad scenario file, a bad option) print one message
+naming the file and the field and exit with status 2; nothing half-written is left.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+from bullet_cbf.cli.errors import USAGE_ERROR, UserError
+from bullet_cbf.cli.run import run_trial
+
+
+def _controller_overrides(items: list[str] | None) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in items or []:
+        vehicle, sep, spec = item.partition("=")
+        if not sep or not vehicle or not spec:
+            raise UserError(f"--controller: expected VEHICLE=SPEC, got '{item}'")
+        if vehicle in out:
+            raise UserError(
+                f"--controller: '{vehicle}' is given twice ({vehicle}={out[vehicle]} and "
+                f"{item}); give each vehicle once"
+            )
+        out[vehicle] = spec
+    return out
+
+
+def _cmd_run(args: argparse.Namespace) -> None:
+    run_trial(
+        args.scenario,
+        args.seed,
+        args.out,
+        _controller_overrides(args.controller),
+        args.duration,
+        args.gui,
+        not args.no_progress,
+        args.controller_timeout,
+    )
+
+
+def _cmd_bench(args: argparse.Namespace) -> None:
+    import json
+
+    from bullet_cbf.bench import bench
+
+    print(json.dumps(bench(quick=args.quick), indent=2, sort_keys=True))
+
+
+def _shipped_scenarios() -> str:
+    from bullet_cbf.paths import SCENARIOS_DIR
+
+    return ", ".join(sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml")))
+
+
+def _controller_help(prefix: str) -> str:
+    from bullet_cbf.control import BUILTIN
+
+    return (
+        f"{prefix}: a registered name ({', '.join(BUILTIN)}), package.module:Class, or "
+        "path/to/file.py:Class (relative to the current folder); repeatable, once per vehicle"
+    )
+
+
+RUN_OUTPUTS = (
+    "Outputs, in OUT: trajectory.csv (one row per vehicle per control tick), summary.json "
+    "(metrics, collisions, controller errors, versions), snapshot.png (top-down picture "
+    "when the ego reaches its merge point), scenario.toml (a copy of the scenario text), "
+    "and with a [learning] target causality.csv and learning.csv. OUT must be new or a "
+    "folder of an earlier run, which is then replaced atomically; any other folder is "
+    "refused."
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from bullet_cbf import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="bullet-cbf",
+        description="pybullet testbed for causality-based parametric CBF multi-vehicle "
+        "interaction.",
+    )
+    parser.add_argument("--version", action="version", version=f"bullet-cbf {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser(
+        "run",
+        help="run one scenario trial (DIRECT mode) and write its outputs",
+        description="Run one trial and write its outputs. " + RUN_OUTPUTS,
+    )
+    run.add_argument(
+        "scenario",
+        help=f"a scenario file (.toml) or a shipped scenario: {_shipped_scenarios()}",
+    )
+    run.add_argument("--seed", type=int, help="trial seed (default: the scenario's seed)")
+    run.add_argument(
+        "--out",
+        type=Path,
+        help="output folder (default: runs/<scenario>-seed<N>); new, or an earlier run's "
+        "folder (replaced)",
+    )
+    run.add_argument(
+        "--controller",
+        action="append",
+        metavar="VEHICLE=SPEC",
+        help=_controller_help("replace a vehicle's controller"),
+    )
+    run.add_argument(
+        "--duration",
+        type=float,
+        help="simulated time [s] (default: the scenario's; at most 3600)",
+    )
+    _timeout_option(run)
+    run.add_argument(
+        "--gui",
+        action="store_true",
+        help="open the pybullet GUI (needs a display; headless: xvfb-run -a bullet-cbf run ...)",
+    )
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.set_defaults(func=_cmd_run)
+
+    bench = sub.add_parser(
+        "bench",
+        help="measure performance; prints one JSON object of side-by-side ratios",
+        description="Every performance figure of the project, measured in one run.",
+    )
+    bench.add_argument("--quick", action="store_true", help="fewer repetitions")
+    bench.set_defaults(func=_cmd_bench)
+    _add_batch_commands(sub)
+    return parser
+
+
+def _timeout_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--controller-timeout",
+        type=float,
+        metavar="S",
+        help="wall-time budget of one controller call [s] (default: the scenario's "
+        "[defaults] controller_timeout, 1 s); an overrun brakes the car, 3 in a row end "
+        "the trial",
+    )
+
+
+# -- batch, reproduce, plot (bullet_cbf.batch, .experiments, .plots, .video) -------------------
+def _batch_options(
+    p: argparse.ArgumentParser, trials_default: int | None, trials_help: str | None = None
+) -> None:
+    if trials_default is None:
+        p.add_argument("--trials", type=int, required=True, help="number of trials N (>= 1)")
+    else:
+        p.add_argument(
+            "--trials",
+            type=int,
+            default=trials_default,
+            help=trials_help or f"trials per batch (>= 1; default {trials_default})",
+        )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="batch seed S (default 0); trial i's "
+        "seed is SeedSequence([S, i]).generate_state(1)[0]",
+    )
+    p.add_argument("--workers", type=int, help="parallel trials (default: all CPUs)")
+    p.add_argument(
+        "--backend",
+        choices=["local", "ray"],
+        default="local",
+        help="local process pool (default) or Ray",
+    )
+    p.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="HOST:PORT of a running Ray cluster (default: start a local one)",
+    )
+    p.add_argument("--duration", type=float, help="simulated time per trial [s] (at most 3600)")
+    p.add_argument(
+        "--retry-failed", action="store_true", help="run the failed trials of the folder again"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", type=Path, required=True, help="batch folder (resumed if it exists)")
+
+
+def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
+    batch = sub.add_parser(
+        "batch",
+        help="run N seeded trials of a scenario into a resumable results folder",
+        description="Run N seeded trials (one row each in OUT/results.jsonl, fsynced as each "
+        "finishes). Rerunning the same command runs only the missing trials. Outputs, in "
+        "OUT: results.jsonl, results.csv (the rows by trial), manifest.json (what the batch "
+        "is, versions), scenario.toml (a copy of the scenario text), perf.json (wall times). "
+        "OUT must be new, empty, or a folder of the same batch.",
+    )
+    batch.add_argument(
+        "scenario",
+        help=f"a scenario file (.toml) or a shipped scenario: {_shipped_scenarios()}",
+    )
+    batch.add_argument(
+        "--controller",
+        action="append",
+        metavar="VEHICLE=SPEC",
+        help=_controller_help("replace a vehicle's controller"),
+    )
+    _timeout_option(batch)
+    _batch_options(batch, None)
+    batch.set_defaults(func=_cmd_batch)
+
+    rep = sub.add_parser(
+        "reproduce",
+        help="reproduce a paper experiment: efficiency, alpha-table",
+        description="Reproduce a paper experiment and write its report beside the paper's "
+        "numbers (Markdown, CSV, JSON).",
+    )
+    rep.add_argument("experiment", choices=["efficiency", "alpha-table"], help="which experiment")
+    rep.add_argument(
+        "--barrier",
+        action="append",
+        choices=["hocbf", "paper"],
+        help="the drivers' barrier form (repeatable; default both: hocbf, then paper)",
+    )
+    _batch_options(
+        rep, 100, "trials (>= 1; default as in the paper: efficiency 100, alpha-table 200)"
+    )
+    rep.set_defaults(func=_cmd_reproduce, trials=None)  # None: the experiment's own default
+
+    plot = sub.add_parser(
+        "plot",
+        help="paper-style figures of a run, batch or reproduce folder",
+        description="Figures into OUT (default FOLDER/figures), each as PNG (200 dpi) and "
+        "PDF. A run folder: control_deviation.png/.pdf, distance.png/.pdf, and with "
+        "causality.csv causality.png/.pdf. A batch or 'reproduce efficiency' folder: "
+        "completion_times.png/.pdf. A 'reproduce alpha-table' folder: alpha_errors.png/.pdf "
+        "(Fig. 2a/2b re-run a trial: "
+        "python -m bullet_cbf.experiments.alpha_table.table figures FOLDER). "
+        "Plotting reads only the folder's files and never runs its controllers; --video "
+        "re-runs the trial (running the scenario's controllers) for a top-down GIF.",
+    )
+    plot.add_argument(
+        "folder", type=Path, help="a run, batch or reproduce (efficiency, alpha-table) folder"
+    )
+    plot.add_argument("--out", type=Path, help="where to write (default: FOLDER/figures)")
+    plot.add_argument(
+        "--video",
+        action="store_true",
+        help="also an animated top-down GIF, <run>.gif or trial<N>.gif (re-runs the trial: "
+        "this runs the controllers the folder's scenario names)",
+    )
+    plot.add_argument(
+        "--trial",
+        type=int,
+        default=0,
+        help="which trial of a batch folder --video re-runs (default 0)",
+    )
+    plot.set_defaults(func=_cmd_plot)
+
+
+def _cmd_batch(args: argparse.Namespace) -> None:
+    from bullet_cbf.batch import run_batch
+
+    with _batch_errors():
+        res = run_batch(
+            args.scenario,
+            args.trials,
+            args.out,
+            controllers=_controller_overrides(args.controller),
+            controller_timeout=args.controller_timeout,
+            **_batch_run_options(args),
+        )
+    n = len(res.rows)
+    print(
+        f"{n} trial rows in {res.out} ({res.ran} run now, {res.failed} failed); "
+        f"wrote {', '.join(res.files)}"
+    )
+
+
+def _batch_run_options(args: argparse.Namespace) -> dict[str, object]:
+    """The options every batch-running command passes on (see :func:`_batch_options`)."""
+    return {
+        "seed": args.seed,
+        "duration": args.duration,
+        "workers": args.workers,
+        "backend": args.backend,
+        "ray_address": args.ray_address,
+        "retry_failed": args.retry_failed,
+        "progress": not args.no_progress,
+    }
+
+
+@contextlib.contextmanager
+def _batch_errors() -> Iterator[None]:
+    """Batch input errors exit 2; Ctrl-C keeps the finished rows and exits 130."""
+    from bullet_cbf.batch import BatchError
+
+    try:
+        yield
+    except BatchError as exc:
+        raise UserError(str(exc)) from None
+    except KeyboardInterrupt:
+        print(
+            "interrupted: finished trials are saved; rerun the same command to finish",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> None:
+    from bullet_cbf import experiments
+
+    with _batch_errors():
+        trials = {} if args.trials is None else {"trials": args.trials}
+        forms = {} if not args.barrier else {"forms": tuple(dict.fromkeys(args.barrier))}
+        paths = experiments.reproduce(
+            args.experiment,
+            args.out,
+            **trials,
+            **forms,
+            **_batch_run_options(args),
+        )
+    print(paths["md"].read_text(), end="")
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+
+
+def _cmd_plot(args: argparse.Namespace) -> None:
+    from bullet_cbf.figures import plots
+    from bullet_cbf.sim import output
+
+    out = args.out if args.out is not None else args.folder / output.FIGURES
+    try:
+        if not args.folder.is_dir():
+            raise plots.PlotError(f"{args.folder}: no such folder")
+        output.check_writable(out)
+        written = plots.plot_folder(args.folder, args.out)
+        if args.video:
+            from bullet_cbf.figures import video
+
+            gif = video.video_of_folder(args.folder, args.out, trial=args.trial, announce=print)
+            written.append(gif)
+    except (plots.PlotError, output.FolderError) as exc:
+        raise UserError(str(exc)) from None
+    for path in written:
+        print(f"wrote {path}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except UserError as exc:
+        from bullet_cbf.scenario import one_line
+
+        print(f"bullet-cbf: error: {one_line(str(exc))}", file=sys.stderr)
+        return USAGE_ERROR
+    return 0

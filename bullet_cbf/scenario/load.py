@@ -1,0 +1,221 @@
+"""Loading scenarios: a file or a shipped name (:func:`load`), TOML text (:func:`loads`) or
+a dict (:func:`from_dict`), validated strictly, all at load time; the validated
+:class:`Scenario` and its edited copies (:meth:`Scenario.with_controllers`,
+:func:`with_barrier`).  Every error a user can cause is a :class:`ScenarioError` whose
+message names the file and the field, e.g.
+``roundabout.toml: vehicles[2].route: unknown route 'nort_east' (known: ...)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+
+from bullet_cbf.paths import SCENARIOS_DIR
+from bullet_cbf.perception.sensing import NoiseParams
+from bullet_cbf.scenario.checks import check_scenario
+from bullet_cbf.scenario.spec import ScenarioSpec, VehicleSpec
+from bullet_cbf.scenario.validation import ScenarioError, field_path, first_error, validate_strict
+
+
+class Scenario:
+    """A validated scenario: the spec, its track geometry, and its source text."""
+
+    def __init__(
+        self,
+        spec: ScenarioSpec,
+        source: str,
+        text: str,
+        base_dir: Path | None = None,
+        cli_controllers: frozenset[str] = frozenset(),
+    ) -> None:
+        self.spec = spec
+        self.source = source
+        """File name shown in error messages."""
+        self.text = text
+        self.sha256 = hashlib.sha256(text.encode()).hexdigest()
+        self.base_dir = base_dir
+        """The scenario file's folder: relative controller file paths in the file resolve
+        against it (None: the current folder, for text and dicts)."""
+        self.cli_controllers = cli_controllers
+        """Vehicles whose controller came from :meth:`with_controllers` (``--controller``):
+        their relative controller paths resolve against the current folder."""
+        self.track = spec.track.build()
+        self.vehicle_ids = [v.id for v in spec.vehicles]
+
+    @functools.cached_property
+    def noise(self) -> NoiseParams:
+        """The ``[noise]`` section, typed: validated (strictly) once, by the load-time checks
+        (:func:`~bullet_cbf.scenario.checks.check_scenario`), which read it first."""
+        return validate_strict(NoiseParams, self.spec.noise)
+
+    def vehicle(self, vid: str) -> VehicleSpec:
+        for v in self.spec.vehicles:
+            if v.id == vid:
+                return v
+        raise KeyError(vid)
+
+    def resolve(self, v: VehicleSpec, field: str) -> Any:
+        value = getattr(v, field)
+        return getattr(self.spec.defaults, field) if value is None else value
+
+    def controller_base(self, vid: str | None = None) -> Path | None:
+        """The folder that a relative ``path/to/file.py:Class`` of ``vid``'s controller
+        (or of an event's, ``vid`` None) resolves against."""
+        return None if vid in self.cli_controllers else self.base_dir
+
+    def starts(self, seed: int) -> dict[str, float]:
+        """Start arc length of every car [m]; random ranges drawn from ``seed``."""
+        rng = np.random.default_rng([seed, 0x57A7])
+        out = {}
+        for v in self.spec.vehicles:
+            route = self.track.route(v.route)
+            d = v.start.distance_to_merge
+            if v.start.s is not None:
+                out[v.id] = v.start.s
+            else:
+                lo, hi = d if isinstance(d, tuple) else (d, d)
+                out[v.id] = route.merge_s - float(rng.uniform(lo, hi))
+        return out
+
+    def with_controllers(self, overrides: dict[str, str]) -> Scenario:
+        """A copy with some cars' controllers replaced (``--controller VEHICLE=SPEC``)."""
+        vehicles = []
+        for v in self.spec.vehicles:
+            vehicles.append(
+                v.model_copy(update={"controller": overrides[v.id], "params": {}})
+                if v.id in overrides
+                else v
+            )
+        spec = self.spec.model_copy(update={"vehicles": vehicles})
+        extra = "".join(f"\n# --controller {k}={s}" for k, s in sorted(overrides.items()))
+        return Scenario(
+            spec,
+            self.source,
+            self.text + extra,
+            self.base_dir,
+            self.cli_controllers | frozenset(overrides),
+        )
+
+
+def with_barrier(sc: Scenario, form: str) -> Scenario:
+    """The scenario with every car in barrier form ``form`` (``hocbf`` or ``paper``).
+
+    Built with :func:`from_dict`, so its text is the JSON of the edited spec (what a
+    batch folder stores and its workers re-read).
+    """
+    data = sc.spec.model_dump(mode="json")
+    data["defaults"]["barrier"] = form
+    for v in data["vehicles"]:
+        v["barrier"] = None
+    return from_dict(data, f"{sc.source} (barrier {form})")
+
+
+def shipped_names() -> list[str]:
+    """The names of the shipped scenarios (``scenarios/*.toml``)."""
+    return sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml"))
+
+
+def find(name_or_path: str) -> Path:
+    """A scenario file, or the shipped scenario of that name.
+
+    A path that is a file wins; then a shipped name (so that a folder named like a
+    shipped scenario, e.g. ``runs/ramp_merge`` seen as ``ramp_merge``, does not hide it);
+    then any other path (reading it gives the error).
+    """
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    shipped = SCENARIOS_DIR / f"{name_or_path}.toml"
+    if path.suffix != ".toml" and shipped.is_file():
+        return shipped
+    if path.suffix == ".toml" or path.exists():
+        return path
+    known = ", ".join(shipped_names())
+    raise ScenarioError(f"{name_or_path}: no such scenario file or shipped scenario ({known})")
+
+
+def is_shipped(path: Path) -> bool:
+    """True for a file of the shipped ``scenarios/`` folder."""
+    return Path(path).resolve().parent == SCENARIOS_DIR.resolve()
+
+
+def load(name_or_path: str | Path, base_dir: Path | None = None) -> Scenario:
+    """Load and validate a scenario file (or a shipped scenario by name).
+
+    Relative controller file paths in it resolve against ``base_dir``, by default the
+    file's own folder.
+    """
+    path = find(str(name_or_path))
+    source = path.name
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ScenarioError(f"{source}: cannot read: {exc.strerror}") from None
+    return loads(decode(raw, source), source, base_dir or path.resolve().parent)
+
+
+def decode(raw: bytes, source: str) -> str:
+    """Scenario file bytes as text (UTF-8, as TOML requires); ScenarioError if not."""
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ScenarioError(
+            f"{source}: not UTF-8 text: byte 0x{raw[exc.start]:02x} at line {line} "
+            f"(TOML files are UTF-8)"
+        ) from None
+
+
+def loads(text: str, source: str = "<string>", base_dir: Path | None = None) -> Scenario:
+    """Validate scenario TOML text; ``source`` names it in error messages.
+
+    ``base_dir``: where relative controller file paths resolve (default: the current
+    folder).
+    """
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return from_dict(data, source, text, base_dir)
+
+
+def from_text(text: str, source: str, base_dir: Path | None = None) -> Scenario:
+    """A scenario from the text a batch folder stores (``scenario.toml``) or a worker is
+    sent: TOML, or the JSON text of a scenario built with :func:`from_dict` (as
+    :func:`with_barrier` makes)."""
+    if text.lstrip().startswith("{"):
+        return from_dict(json.loads(text), source, text, base_dir)
+    return loads(text, source, base_dir)
+
+
+def from_dict(
+    data: dict, source: str = "<dict>", text: str | None = None, base_dir: Path | None = None
+) -> Scenario:
+    """Validate a scenario given as a dict (the Python API's entry point)."""
+    try:
+        if not isinstance(data, dict):
+            raise ScenarioError(f"(top level): must be a table, got {type(data).__name__}")
+        spec = validate_strict(ScenarioSpec, data)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+    except ValidationError as exc:
+        loc, msg = first_error(exc)
+        raise ScenarioError(f"{source}: {field_path(loc)}: {msg}") from None
+    except (RecursionError, ValueError) as exc:  # json.dumps: a circular reference
+        raise ScenarioError(f"{source}: (top level): cannot read the data: {exc}") from None
+    if text is None:  # after validation: every key is a string, nothing is circular
+        text = json.dumps(data, sort_keys=True, default=str)
+    try:
+        scenario = Scenario(spec, source, text, base_dir)
+    except ValueError as exc:
+        raise ScenarioError(f"{source}: track: {exc}") from None
+    check_scenario(scenario)
+    return scenario

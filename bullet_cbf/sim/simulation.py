@@ -1,0 +1,371 @@
+"""The steppable Simulation: one loop that the CLI, batch trials and gymnasium envs share.
+
+One control tick (``step``):
+
+1. read every car's true state from pybullet (for metrics, logs, low level);
+2. sense and estimate: each car observes the others through noise and its own
+   trackers (:mod:`bullet_cbf.perception.sensing`, :mod:`bullet_cbf.perception.estimation`)
+   — controllers see only these estimates;
+3. each controller decides a desired speed within its wall-time budget; one that
+   raises, returns NaN/inf or overruns is logged and its car brakes (and
+   :data:`~bullet_cbf.sim.agent.OVERRUN_STRIKES` overruns in a row end the trial);
+   infeasible safety QPs brake too (flagged; :meth:`~bullet_cbf.sim.Agent.decide`);
+4. motion noise N(0, σ_m) perturbs each driver's command (the paper's uncertainty);
+5. the low level turns speeds into steering and wheel-motor commands;
+6. physics substeps; contacts become collisions; off-road and completion checks;
+7. hooks run with the tick's record.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from bullet_cbf import control
+from bullet_cbf.metrics import TrialMetrics
+from bullet_cbf.observation import Estimate, LearnedAlpha, Observation
+from bullet_cbf.perception.estimation import TrackerBank
+from bullet_cbf.perception.sensing import NoiseParams, Sensor
+from bullet_cbf.scenario import Scenario, check_controllers, check_seconds
+from bullet_cbf.sim import record
+from bullet_cbf.sim.agent import Agent, Hook, Tick
+from bullet_cbf.sim.events import EventEngine
+from bullet_cbf.sim.online import OnlineLearning
+from bullet_cbf.world.lowlevel import LowLevel, LowLevelParams
+from bullet_cbf.world.track import ROUTE_END_MARGIN
+from bullet_cbf.world.world import NEAR_DISTANCE, World
+
+
+class Simulation:
+    """A scenario running in its own pybullet client; ``step()`` advances one control tick."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        seed: int | None = None,
+        controllers: dict[str, str] | None = None,
+        gui: bool = False,
+        duration: float | None = None,
+        lowlevel: LowLevelParams | None = None,
+        controller_timeout: float | None = None,
+    ) -> None:
+        if controllers:
+            check_controllers(scenario, dict(sorted(controllers.items())), resolve=False)
+            scenario = scenario.with_controllers(controllers)
+        check_seconds(duration, "duration")
+        check_seconds(controller_timeout, "controller_timeout")
+        self.scenario = scenario
+        self.gui = gui
+        self.duration = duration if duration is not None else scenario.spec.duration
+        self.controller_timeout = (
+            scenario.spec.defaults.controller_timeout
+            if controller_timeout is None
+            else controller_timeout
+        )
+        """Wall-time budget of one controller call [s] (see :func:`control.time_budget`)."""
+        self.lowlevel_params = lowlevel or LowLevelParams()
+        self.noise = scenario.noise
+        self.hooks: list[Hook] = []
+        self.scripts: EventEngine | None = None
+        self.world: World | None = None
+        self.reset(scenario.spec.seed if seed is None else seed)
+
+    # -- lifecycle -------------------------------------------------------------------
+    def reset(self, seed: int) -> None:
+        """Rebuild the world and every car for trial ``seed``."""
+        self.close()
+        if self.scripts is not None:
+            self.scripts.undo(self)  # a noise burst must not outlive its trial
+        sc, spec = self.scenario, self.scenario.spec
+        self.seed = int(seed)
+        phys = spec.physics
+        control_rate = phys.control_rate  # the noise rate divides it (checked at load)
+        self.dt = 1.0 / control_rate
+        self.world = World(sc.track, phys.rate, control_rate, phys.solver_iterations, self.gui)
+        starts = sc.starts(self.seed)
+        self.agents: dict[str, Agent] = {}
+        for v in spec.vehicles:
+            route = sc.track.route(v.route)
+            q = route.path.sample(starts[v.id])
+            car = self.world.add_car(v.id)
+            car.spawn(q.x, q.y, q.z, q.heading, q.grade, v.speed)
+            self.world.register(v.id)
+            ctrl = control.create(sc.resolve(v, "controller"), v.params, sc.controller_base(v.id))
+            ctrl.reset(v.id, self.seed)
+            agent = Agent(
+                spec=v,
+                route=route,
+                car=car,
+                low=LowLevel(route.path, car.params, self.lowlevel_params, self.dt, v.speed),
+                controller=ctrl,
+                alpha=np.asarray(sc.resolve(v, "alpha"), dtype=float),
+                radius=float(sc.resolve(v, "safety_radius")),
+                barrier=sc.resolve(v, "barrier"),
+                nominal=float(sc.resolve(v, "nominal_speed")),
+                s=starts[v.id],
+            )
+            self.agents[v.id] = agent
+        self.ids = list(self.agents)
+        iu = np.triu_indices(len(self.ids), 1)
+        self._pair_index = iu
+        self._pairs = [(self.ids[i], self.ids[j]) for i, j in zip(*iu, strict=True)]
+        ss = np.random.SeedSequence([self.seed, 0xB0C])
+        sense_seed, motion_seed = ss.spawn(2)
+        self.sensor = Sensor(self.noise, np.random.default_rng(sense_seed))
+        self.motion_rng = np.random.default_rng(motion_seed)
+        self.trackers = TrackerBank(self.noise, self.ids, self.ids)
+        self.estimates: dict[str, dict[str, Estimate]] = {i: {} for i in self.ids}
+        self.t = 0.0
+        self.ticks = 0
+        self.timing = dict.fromkeys(
+            ("sensing", "control", "learning", "lowlevel", "physics", "bookkeeping"), 0.0
+        )
+        """Wall time per phase of the tick [s] (for ``bullet-cbf bench``; never logged)."""
+        self.collisions: list[dict[str, Any]] = []
+        self._touching: set[tuple[str, str]] = set()
+        self.min_distance = math.inf
+        self.min_distance_pair: tuple[str, str] | None = None
+        self.controller_errors: list[dict[str, Any]] = []
+        self.events: list[dict[str, Any]] = []
+        self.learned: dict[str, LearnedAlpha] = {}
+        self.causality: dict[tuple[str, str], float] = {}
+        ls = spec.learning
+        self.observer = ls.observer or self.ids[0]
+        """The vehicle whose estimates are logged and who learns (the ego)."""
+        self.online: OnlineLearning | None = None
+        if ls.target is not None:
+            target = self.agents[ls.target]
+            self.online = OnlineLearning(
+                ls,
+                self.observer,
+                ls.target,
+                self.ids,
+                self.dt,
+                target.radius,
+                np.asarray(spec.defaults.alpha, dtype=float),
+            )
+        self.stop_reason: str | None = None
+        """Why the trial ended early (an ``end_trial`` event or :meth:`stop`), else None."""
+        self.scripts = EventEngine(spec.events)
+        first = next(iter(self.agents.values())).car.params
+        self.metrics = TrialMetrics(
+            self.ids,
+            [a.spec.task for a in self.agents.values()],
+            [a.radius for a in self.agents.values()],
+            self.dt,
+            first.length,
+            first.width,
+        )
+        """min h, deadlock, deviations, TTC and PET of this trial (:mod:`bullet_cbf.metrics`)."""
+        self.infeasible_onsets: list[dict[str, Any]] = []
+        self._read_states()
+        # Everything built so far lives for the whole trial: keep it out of the
+        # garbage collector's scans (they cost ~60 µs per tick in the trackers).
+        gc.collect()
+        gc.freeze()
+
+    def set_noise(self, noise: NoiseParams) -> None:
+        """Sense and perturb with ``noise`` from the next tick on (a scripted noise burst);
+        the trackers keep their tuning.  The random streams draw the same numbers whatever
+        the values (:mod:`bullet_cbf.perception.sensing`)."""
+        self.noise = noise
+        self.sensor.set_params(noise)
+
+    def keep_track_history(self) -> None:
+        """Keep every tick's tracker states for the whole trial, so that the tracks can be
+        RTS-smoothed afterwards (:meth:`~bullet_cbf.perception.estimation.TrackerBank.smoothed`);
+        before the first tick only."""
+        self.trackers.keep_history(round(self.duration / self.dt) + 2)
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()
+            self.world = None
+            # give the trial's objects back to the collector (reset froze them): a hook
+            # that forms a cycle with the simulation would otherwise leak it per trial
+            gc.unfreeze()
+
+    def __enter__(self) -> Simulation:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- one tick ----------------------------------------------------------------------
+    def _read_states(self) -> None:
+        """True states, route progress and the pair distances: once per tick."""
+        for a in self.agents.values():
+            a.state = a.car.state()
+            a.s, a.lateral = a.route.path.locate((a.state.x, a.state.y), a.s)
+            a.sample = a.route.path.sample(a.s)
+            a.limit = a.low.speed_limit(a.s)
+        xy = np.array([(a.state.x, a.state.y) for a in self.agents.values()])
+        i, j = self._pair_index
+        self._pair_distances = np.hypot(*(xy[i] - xy[j]).T)
+        """Centre distance of every car pair, in the order of ``self._pairs`` [m]."""
+
+    def _truth_array(self) -> np.ndarray:
+        rows = []
+        for a in self.agents.values():
+            st = a.state
+            rows.append([st.x, st.y, math.hypot(st.vx, st.vy), math.atan2(st.vy, st.vx)])
+        return np.array(rows)
+
+    def observation(self, vehicle: str) -> Observation:
+        """What ``vehicle``'s controller would be handed now: its odometry (the state
+        read at the end of the last tick) and its own trackers' latest estimates
+        (updated at the start of that tick, so one control period older once a tick
+        has run); never ground truth of the others."""
+        return self.agents[vehicle].observe(self)
+
+    def step(self) -> Tick:
+        """Advance one control tick and return its record."""
+        assert self.world is not None, "simulation is closed"
+        clock = time.perf_counter
+        t0 = clock()
+        self.scripts.before_control(self)
+        truth = self._truth_array()
+        meas = self.last_measurements = self.sensor.measure(self.t, truth)
+        self.estimates = self.trackers.update(self.t, meas)
+        t1 = clock()
+        with control.alarm_handler(self.controller_timeout):  # budgets: once per tick
+            for a in self.agents.values():
+                a.decide(self, a.observe(self))
+        t1b = clock()
+        if self.online is not None:
+            me = self.agents[self.observer].state
+            active = self.agents[self.online.target].info.get("active", "")
+            self.learned, self.causality = self.online.update(
+                self.t,
+                np.array([me.x, me.y]),
+                self.estimates[self.observer],
+                set(filter(None, str(active).split(";"))),
+            )
+        t2 = clock()
+        noise = self.noise.motion_perturbation(self.motion_rng, len(self.ids))
+        for k, a in enumerate(self.agents.values()):
+            st = a.state
+            exact = a.hard_brake or a.override is not None  # scripted speeds: no motion noise
+            cmd = a.cmd if exact else max(a.cmd + noise[k], 0.0)
+            if a.s >= a.route.length - ROUTE_END_MARGIN:
+                cmd = a.cmd = 0.0  # end of the route: pull up and stay (never drive off it)
+            a.steer = a.low.steering(st, a.s)
+            left, right = a.low.ackermann(a.steer)
+            omega, torque, braking = a.low.wheel_command(st, cmd, a.sample.grade, a.hard_brake)
+            a.car.command(left, right, omega, torque, braking)
+        close = np.flatnonzero(self._pair_distances < NEAR_DISTANCE * 1.42)
+        near = [self._pairs[k] for k in close]
+        positions = {a.id: (a.state.x, a.state.y) for a in self.agents.values()}
+        t3 = clock()
+        contacts = self.world.step(near, positions)
+        t4 = clock()
+        self.t = round((self.ticks + 1) * self.dt, 9)
+        self.ticks += 1
+        self._read_states()
+        new = self._record_contacts(contacts)
+        self._update_metrics()
+        rows = [record.trajectory_row(self, a) for a in self.agents.values()]
+        self._record_metrics(rows)
+        done = self.t >= self.duration - 1e-9
+        tick = Tick(self.t, rows, new, done)
+        timing = self.timing
+        timing["sensing"] += t1 - t0
+        timing["control"] += t1b - t1
+        timing["learning"] += t2 - t1b
+        timing["lowlevel"] += t3 - t2
+        timing["physics"] += t4 - t3
+        timing["bookkeeping"] += clock() - t4
+        self.scripts.after_step(self, tick)  # scripted events fire here (bullet_cbf.sim.events)
+        for hook in self.hooks:
+            hook(self, tick)
+        tick.done = tick.done or self.stop_reason is not None
+        return tick
+
+    def stop(self, reason: str) -> None:
+        """End the trial after the current tick (``run()`` returns; ``tick.done`` is True)."""
+        if self.stop_reason is None:
+            self.stop_reason = reason
+
+    def _record_contacts(self, contacts: list) -> list[dict[str, Any]]:
+        touching = {(c.a, c.b) for c in contacts}
+        new = []
+        for c in contacts:
+            if (c.a, c.b) not in self._touching:
+                ev = {"t": round(c.t, 4), "a": c.a, "b": c.b, "impulse": round(c.impulse, 3)}
+                self.collisions.append(ev)
+                new.append(ev)
+        self._touching = touching
+        return new
+
+    def _update_metrics(self) -> None:
+        if self._pairs:
+            d = self._pair_distances
+            k = int(np.argmin(d))
+            if d[k] < self.min_distance:
+                self.min_distance, self.min_distance_pair = float(d[k]), self._pairs[k]
+        for a in self.agents.values():
+            if a.completed is None and a.s >= a.goal_s():
+                a.completed = self.t
+            if not a.off_road and self.scenario.track.off_road(a.state.x, a.state.y, a.lateral):
+                a.off_road = True
+                self.events.append({"t": self.t, "event": "off_road", "vehicle": a.id})
+
+    def _record_metrics(self, rows: list[dict[str, Any]]) -> None:
+        state = np.array(
+            [
+                (r["x"], r["y"], r["yaw"], a.state.vx, a.state.vy, r["speed"], r["cmd_speed"],
+                 r["nominal_speed"], r["infeasible"])
+                for a, r in zip(self.agents.values(), rows, strict=True)
+            ]
+        )  # fmt: skip
+        done = np.array([a.completed is not None for a in self.agents.values()])
+        reach = np.array([a.unreachable for a in self.agents.values()], dtype=int)
+        self.metrics.record(self.t, state, done, reach)
+
+    # -- whole runs ----------------------------------------------------------------------
+    def run(
+        self,
+        on_tick: Callable[[Tick], None] | None = None,
+        keep: bool = True,
+        until: float | None = None,
+        progress: bool = False,
+    ) -> list[Tick]:
+        """Step until the trial ends (``tick.done``: the duration, an ``end_trial`` event
+        or :meth:`stop`); the one run-to-end loop of the package.
+
+        ``on_tick(tick)`` is called after every tick; ``keep``: return every tick (see
+        :mod:`bullet_cbf.sim.output`), else none (memory flat over long runs);
+        ``until``: stop earlier, at the first tick with t ≥ until [s] (no tick when the
+        simulation is there already).
+        """
+        end = math.inf if until is None else until - 1e-9
+        ticks: list[Tick] = []
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            total = math.ceil(self.duration / self.dt - 1e-9)
+            bar = tqdm(total=total, unit="tick", desc=self.scenario.spec.name, leave=False)
+        done = self.stop_reason is not None or self.t >= self.duration - 1e-9
+        while not done and self.t < end:
+            tick = self.step()
+            done = tick.done
+            if keep:
+                ticks.append(tick)
+            if on_tick is not None:
+                on_tick(tick)
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        return ticks
+
+    def summary(self) -> dict[str, Any]:
+        """Metrics of the run so far (the content of ``summary.json``; see
+        :func:`bullet_cbf.sim.record.summary`)."""
+        return record.summary(self)
