@@ -73,7 +73,8 @@ over from βψ above ψ ≈ √(β/γ) ≈ 7 1/s, where the condition would othe
 ψ that is far from its boundary (ψ grows like α₂h³; see the README's "Barrier forms").
 β and γ were chosen on development seeds 1000–1019 of the three ramp scenarios
 (noise-free and noisy, both egos) among β ∈ {2, 5, 10} × γ ∈ {0.1, 1, 10}: with
-β = 5, γ = 0.1 no noise-free seed left h ≥ 0, and the cautious ramp gained most."""
+β = 5, γ = 0.1 no noise-free development seed left h ≥ 0, and the cautious ramp gained
+most (on seeds 0–19, two CBF-QP-ego configurations dip to −0.004 and −0.011: README)."""
 
 
 def barrier(p_j: ArrayLike, p_k: ArrayLike, radius: float) -> NDArray:
