@@ -96,12 +96,13 @@ class EnvOptions:
     """Episode length [s] (default: the scenario's)."""
     merge_clip: float = 100.0
     """Distance to the merge point is clipped to ±merge_clip (and divided by it) [m]."""
-    progress_weight: float = 1.0
-    comfort_weight: float = 0.1
-    deviation_weight: float = 0.1
-    collision_penalty: float = 100.0
-    off_road_penalty: float = 100.0
-    goal_reward: float = 0.0
+    # the reward's keyword names; their defaults are RewardWeights' (one place)
+    progress_weight: float = RewardWeights.progress
+    comfort_weight: float = RewardWeights.comfort
+    deviation_weight: float = RewardWeights.deviation
+    collision_penalty: float = RewardWeights.collision
+    off_road_penalty: float = RewardWeights.off_road
+    goal_reward: float = RewardWeights.goal
     render_size: int = 400
     """Width and height of an ``rgb_array`` frame [px]."""
     render_half_width: float = 40.0
