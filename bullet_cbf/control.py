@@ -27,14 +27,15 @@ import sys
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Hashable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from bullet_cbf.observation import Observation
+from bullet_cbf.observation import Observation, TickArrays
 from bullet_cbf.paths import CONTROLLERS_DIR
 
 ENTRY_POINT_GROUP = "bullet_cbf.controllers"
@@ -106,6 +107,25 @@ class Controller(ABC):
     @abstractmethod
     def act(self, obs: Observation) -> float | Decision:
         """Desired speed along the route [m/s] (or a :class:`Decision`)."""
+
+    def batch_key(self) -> Hashable | None:
+        """None (the default): this controller decides alone, through :meth:`act`.
+
+        A controller class that can decide for many cars in one vectorised call returns
+        a key instead: once per tick, the simulation hands every car whose controller is
+        of the same class with an equal key and the same barrier form to one
+        :meth:`act_batch` call, within one time budget (an exception brakes every car of
+        the call).
+        """
+        return None
+
+    @classmethod
+    def act_batch(
+        cls, controllers: Sequence[Controller], view: TickArrays, cars: NDArray
+    ) -> list[float | Decision]:
+        """What :meth:`act` would return for each car ``view.ids[cars[k]]``, driven by
+        ``controllers[k]``, decided at once from the tick's arrays (:meth:`batch_key`)."""
+        raise NotImplementedError(f"{cls.__name__} does not decide in batches")
 
 
 _LOADED: dict[Path, Any] = {}

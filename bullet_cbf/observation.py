@@ -9,6 +9,7 @@ speeds in m/s.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -103,3 +104,40 @@ class Observation:
     """Learned α of other cars (ego only)."""
     causality: dict[tuple[str, str], float] = field(default_factory=dict)
     """CMS index per (target, neighbour) pair (ego only)."""
+
+
+@dataclass(frozen=True)
+class TickArrays:
+    """One control tick as arrays over every car (row k is car ``ids[k]``): what
+    :meth:`~bullet_cbf.control.Controller.act_batch` reads to decide for many cars in
+    one call.  The same numbers as each car's :class:`Observation` (its own odometry
+    and its own trackers' estimates; never ground truth of the others)."""
+
+    t: float
+    """Simulation time [s]."""
+    dt: float
+    """Control period [s]."""
+    ids: tuple[str, ...]
+    position: NDArray
+    """(n, 2) each car's own position [m]."""
+    velocity: NDArray
+    """(n, 2) [m/s]."""
+    speed: NDArray
+    """(n,) signed speed along the heading [m/s]."""
+    tangent: NDArray
+    """(n, 2) unit route tangent at each car (the direction of v = s·t)."""
+    curvature: NDArray
+    """(n,) signed route curvature [1/m]."""
+    nominal_speed: NDArray
+    """(n,) cruise speed capped by the curvature limit [m/s]."""
+    alpha: tuple[NDArray, ...]
+    """Each car's own α [1/s] (lengths may differ)."""
+    safety_radius: NDArray
+    """(n,) R_safe [m]."""
+    barrier: tuple[str, ...]
+    """Each car's barrier form (``hocbf`` / ``paper``)."""
+    speed_range: tuple[float, float]
+    """Admissible speeds (min, max) along the route [m/s], every car."""
+    estimates: Any
+    """:class:`~bullet_cbf.perception.estimation.Estimates`: ``estimates[i][k]`` and
+    ``estimates.dense()`` → (live, position, velocity, acceleration), each (n, n[, 2])."""

@@ -44,7 +44,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from bullet_cbf.cbf import DEFAULT_Q, hocbf_rows, speed_box, speed_constraint_rows
 from bullet_cbf.control import ControllerError
-from bullet_cbf.observation import Observation
+from bullet_cbf.observation import Observation, TickArrays
 
 PAD_ROW_BOUND = -1e9
 """Lower bound of a padding row 0·s ≥ −1e9 (trivially satisfied) [1/s]."""
@@ -344,6 +344,36 @@ def observation_rows(
             me.position, me.tangent, me.speed, me.curvature, p, v, acc, alpha, obs.safety_radius
         )
     return ids, a, c
+
+
+def tick_rows(
+    view: TickArrays, cars: ArrayLike, alpha: ArrayLike, barrier: str, responsible: bool = True
+) -> tuple[NDArray, NDArray, NDArray]:
+    """:func:`observation_rows` of several cars at once, from the tick's arrays.
+
+    Car ``view.ids[cars[g]]`` with α ``alpha[g]`` (shape (G, q)) against every car
+    k = 0..n−1 it tracks: returns (rows, a, c), each (G, n); ``rows[g, k]`` is False
+    where car g has no row for k (itself, untracked, or behind it with
+    ``responsible``), and there a = 0, c = −inf (a row every s satisfies).  Row for row
+    the same numbers as :func:`observation_rows`.
+    """
+    cars = np.asarray(cars, dtype=int)
+    live, pos, vel, acc = view.estimates.dense()
+    rows = live[cars].copy()
+    p_i, t_i = view.position[cars][:, None, :], view.tangent[cars][:, None, :]
+    p = np.where(rows[..., None], pos[cars], p_i + t_i)  # untracked: a harmless stand-in
+    if responsible:
+        rows &= ~behind(p_i, t_i, p)
+    v = np.where(rows[..., None], vel[cars], 0.0)
+    radius = view.safety_radius[cars]
+    alpha = np.asarray(alpha, dtype=float)[:, None, :]
+    if barrier == "paper":
+        a, c = speed_constraint_rows(p_i, t_i, p, v, alpha, radius)
+    else:
+        acc_k = np.where(rows[..., None], acc[cars], 0.0)
+        u, kap = view.speed[cars][:, None], view.curvature[cars][:, None]  # like p_i: (G, 1)
+        a, c, _ = hocbf_rows(p_i, t_i, u, kap, p, v, acc_k, alpha, radius)
+    return rows, np.where(rows, a, 0.0), np.where(rows, c, -np.inf)
 
 
 def command_bounds(obs: Observation, barrier: str | None = None) -> tuple[float, float]:

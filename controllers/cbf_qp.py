@@ -30,19 +30,27 @@ an emergency brake (the paper's fallback).
 
 from __future__ import annotations
 
+import time
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
 from pydantic import Field
 
-from bullet_cbf.cbf import DEFAULT_Q
+from bullet_cbf.cbf import DEFAULT_Q, speed_box
 from bullet_cbf.control import Controller, Decision, Params
-from bullet_cbf.observation import Observation
+from bullet_cbf.observation import Observation, TickArrays
 from bullet_cbf.qp import (
     Solver,
     SpeedQp,
     active_ids,
     command_bounds,
     fallback,
+    feasible_intervals,
     observation_rows,
     padded_alpha,
+    solve_closed_form,
+    tick_rows,
     violated,
 )
 
@@ -51,7 +59,12 @@ class CbfQpParams(Params):
     """Parameters of :class:`CbfQp`."""
 
     q: int = Field(DEFAULT_Q, ge=1, le=6, description="Terms of the basis H = [h, h³, …] [-]")
-    solver: Solver = Field("daqp", description="CasADi conic plugin of the QP (see bullet_cbf.qp)")
+    solver: Literal["interval"] | Solver = Field(
+        "interval",
+        description="'interval': the exact closed form (the feasible set of the 1-D QP is "
+        "an interval), every such driver of the tick in one vectorised call; or a CasADi "
+        "conic plugin, one solve per car (see bullet_cbf.qp)",
+    )
     active_tol: float = Field(
         1e-6,
         gt=0.0,
@@ -72,7 +85,8 @@ class CbfQp(Controller):
 
     def __init__(self, **params) -> None:
         super().__init__(**params)
-        self.qp = SpeedQp(solver=self.params.solver)
+        interval = self.params.solver == "interval"
+        self.qp = None if interval else SpeedQp(solver=self.params.solver)
 
     def act(self, obs: Observation) -> Decision:
         lo, hi = command_bounds(obs)
@@ -80,7 +94,10 @@ class CbfQp(Controller):
         # Own α padded to q terms (α = [γ] is the linear κ = γh).
         ids, a, c = observation_rows(obs, padded_alpha(obs.alpha, self.params.q))
         # (s − s̄)² = s² − 2 s̄ s + const ⇒ ½h s² + g s with h = 2, g = −2 s̄.
-        res = self.qp.solve(2.0, -2.0 * nominal, a, c, lo, hi)
+        if self.qp is None:
+            res = solve_closed_form(2.0, -2.0 * nominal, a, c, lo, hi)
+        else:
+            res = self.qp.solve(2.0, -2.0 * nominal, a, c, lo, hi)
         info = {
             "nominal_speed": nominal,
             "n_constraints": len(ids),
@@ -97,3 +114,58 @@ class CbfQp(Controller):
         info["n_active"], info["active"] = active_ids(ids, res.active(self.params.active_tol))
         info["speed"] = res.x
         return Decision(speed=res.x, infeasible=False, info=info)
+
+    def batch_key(self) -> tuple | None:
+        """Interval drivers with the same q and tolerance decide together (one call a tick)."""
+        if self.params.solver != "interval":
+            return None
+        return (self.params.q, self.params.active_tol)
+
+    @classmethod
+    def act_batch(
+        cls, controllers: Sequence[CbfQp], view: TickArrays, cars: np.ndarray
+    ) -> list[Decision]:
+        """:meth:`act` of every car in ``cars`` at once: their rows as (G, n) arrays
+        (:func:`bullet_cbf.qp.tick_rows`) and their QPs as one vectorised interval
+        intersection — the same answers as the closed form car by car."""
+        t0 = time.perf_counter()
+        par = controllers[0].params
+        form = view.barrier[cars[0]]
+        alpha = np.stack([padded_alpha(view.alpha[i], par.q) for i in cars])
+        rows, a, c = tick_rows(view, cars, alpha, form)
+        lbx, ubx = speed_box(form, view.speed[cars], *view.speed_range)
+        lo, hi = feasible_intervals(a, c, lbx, ubx)
+        nominal = view.nominal_speed[cars]
+        x = np.minimum(np.maximum(nominal, lo), hi)
+        ok = lo <= hi
+        active = rows & (a * x[:, None] - c <= par.active_tol * (1.0 + np.abs(c)))
+        t_us = (time.perf_counter() - t0) * 1e6 / len(cars)
+        ids = view.ids
+        out = []
+        for g, i in enumerate(cars.tolist()):
+            info = {
+                "nominal_speed": float(nominal[g]),
+                "n_constraints": int(np.count_nonzero(rows[g])),
+                "status": "closed form" if ok[g] else "empty interval",
+                "solve_time_us": t_us,
+                "infeasible": not ok[g],
+            }
+            names = [ids[k] for k in np.flatnonzero(rows[g])]
+            if not ok[g]:
+                m = rows[g]
+                speed, brake = fallback(a[g, m], c[g, m], float(lbx[g]), float(ubx[g]))
+                info["n_active"], info["active"] = _active(names, violated(a[g, m], c[g, m], speed))
+                info.update(speed=speed, emergency_brake=brake)
+                out.append(Decision(speed=speed, infeasible=True, emergency_brake=brake, info=info))
+                continue
+            speed = float(x[g])
+            info["n_active"], info["active"] = _active(ids, np.flatnonzero(active[g]))
+            info["speed"] = speed
+            out.append(Decision(speed=speed, infeasible=False, info=info))
+        return out
+
+
+def _active(ids: Sequence[str], idx) -> tuple[int, str]:
+    """:func:`~bullet_cbf.qp.active_ids`, named in sorted order (as :meth:`CbfQp.act` rows are)."""
+    n, names = active_ids(list(ids), idx)
+    return n, ";".join(sorted(names.split(";"))) if names else ""

@@ -23,7 +23,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Hashable
-from dataclasses import asdict, astuple, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -130,7 +130,11 @@ class GateCounts:
         return self.samples - self.skipped_noncausal - self.skipped_nonfinite
 
     def __add__(self, other: GateCounts) -> GateCounts:
-        return GateCounts(*(a + b for a, b in zip(astuple(self), astuple(other), strict=True)))
+        # field by field (dataclasses.astuple deep-copies: 10× slower, and this runs every tick)
+        return GateCounts(**{k: getattr(self, k) + getattr(other, k) for k in _COUNT_FIELDS})
+
+
+_COUNT_FIELDS = tuple(f.name for f in fields(GateCounts))
 
 
 @dataclass(frozen=True)
@@ -267,6 +271,13 @@ class SequentialAlphaEstimator:
         """ᾱ = mean of D_jk [1/s], or None when nothing was accepted."""
         return _mean_std(self._dataset)[0]
 
+    def pooled(self) -> tuple[NDArray | None, NDArray | None, int]:
+        """(ᾱ_j, its per-component std, |D|) of the pooled accepted estimates in one pass
+        (:attr:`estimate` and :attr:`confidence` without the gate counts)."""
+        data = self.dataset
+        mean, std = _mean_std(data)
+        return mean, std, len(data)
+
     @property
     def confidence(self) -> AlphaConfidence:
         return AlphaConfidence(len(self._dataset), _mean_std(self._dataset)[1], self.counts)
@@ -308,6 +319,13 @@ class TargetAlphaLearner:
 
     def pair_estimates(self) -> dict[Hashable, NDArray | None]:
         return {k: est.estimate for k, est in self._estimators.items()}
+
+    def pooled(self) -> tuple[NDArray | None, NDArray | None, int]:
+        """(ᾱ_j, its per-component std, |D|) of the pooled accepted estimates in one pass
+        (:attr:`estimate` and :attr:`confidence` without the gate counts)."""
+        data = self.dataset
+        mean, std = _mean_std(data)
+        return mean, std, len(data)
 
     @property
     def confidence(self) -> AlphaConfidence:

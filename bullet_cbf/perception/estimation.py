@@ -48,6 +48,7 @@ __all__ = [
     "SLOW_SPEED",
     "Backend",
     "SmoothedTrack",
+    "Estimates",
     "TrackerBank",
     "ctrv_fx",
     "ctrv_jacobian",
@@ -94,6 +95,7 @@ class TrackerBank:
         history: int = 0,
     ) -> None:
         self.params, self.observers, self.targets = params, list(observers), list(targets)
+        self.observer_index = {o: i for i, o in enumerate(self.observers)}
         pairs = [
             (i, j)
             for i, o in enumerate(self.observers)
@@ -131,7 +133,7 @@ class TrackerBank:
         self.live[idx], self.last[idx], self.gated_run[idx] = True, t, 0
         self.epoch[idx] += 1
 
-    def update(self, t: float, m: Measurements) -> dict[str, dict[str, Estimate]]:
+    def update(self, t: float, m: Measurements) -> Estimates:
         """Advance every track to time t [s] and fold in this tick's measurements."""
         if m.z.shape != (len(self.observers), len(self.targets), 4):
             raise ValueError(f"measurements of shape {m.z.shape}, expected (n_obs, n_tgt, 4)")
@@ -185,19 +187,14 @@ class TrackerBank:
         self._start(idx[again], z[again], _rows(r, again), t)
         self.stats["resets"] += again.size
 
-    def _estimates(self) -> dict[str, dict[str, Estimate]]:
-        out: dict[str, dict[str, Estimate]] = {o: {} for o in self.observers}
+    def _estimates(self) -> Estimates:
         idx = np.flatnonzero(self.live)
         x = self.core.x[idx]
         pos, vel, cov = self.model.report(x, self.core.p[idx])
         acc = self.model.acceleration(x)
         for a in (pos, vel, cov, acc):
             a.flags.writeable = False  # estimates are shared views: keep them immutable
-        names = self._names
-        for pair, pk, vk, ck, ak in zip(idx.tolist(), pos, vel, cov, acc, strict=True):
-            observer, target = names[pair]
-            out[observer][target] = Estimate(target, pk, vk, ck, ak)
-        return out
+        return Estimates(self, idx, pos, vel, cov, acc)
 
     def smoothed(self, observer: str, target: str) -> SmoothedTrack | None:
         """RTS-smoothed kept history of one track: its latest unbroken segment (no reset,
@@ -217,6 +214,64 @@ class TrackerBank:
         rows.reverse()
         t, _, x, p = (np.array(c) for c in zip(*rows, strict=True))
         return smooth(self.params, t, x, p)
+
+
+class Estimates(Mapping[str, dict[str, Estimate]]):
+    """One tick's estimates of a :class:`TrackerBank`: ``estimates[observer][target]`` is
+    an :class:`~bullet_cbf.observation.Estimate`, and the same numbers as arrays
+    (:meth:`dense`) for code that decides for many cars at once.
+
+    An observer's dict of ``Estimate`` objects is built when it is first asked for
+    (and then kept for the tick): most cars' controllers read the arrays, and 56
+    objects a tick cost more than the filters' own arithmetic.
+    """
+
+    def __init__(self, bank: TrackerBank, idx, pos, vel, cov, acc) -> None:
+        self._bank, self._idx = bank, idx
+        self._pos, self._vel, self._cov, self._acc = pos, vel, cov, acc
+        self._dicts: dict[str, dict[str, Estimate]] = {}
+        self._dense: tuple[NDArray, NDArray, NDArray, NDArray] | None = None
+
+    def __getitem__(self, observer: str) -> dict[str, Estimate]:
+        out = self._dicts.get(observer)
+        if out is None:
+            bank = self._bank
+            i = bank.observer_index[observer]  # KeyError for an unknown observer (Mapping)
+            out = {}
+            for k in np.flatnonzero(bank._oi[self._idx] == i).tolist():
+                target = bank.targets[bank._tj[self._idx[k]]]
+                out[target] = Estimate(
+                    target, self._pos[k], self._vel[k], self._cov[k], self._acc[k]
+                )
+            self._dicts[observer] = out
+        return out
+
+    def __iter__(self):
+        return iter(self._bank.observers)
+
+    def __len__(self) -> int:
+        return len(self._bank.observers)
+
+    def __contains__(self, observer: object) -> bool:
+        return observer in self._bank.observer_index
+
+    def dense(self) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """(live, position, velocity, acceleration) of every (observer, target) pair:
+        shapes (n_obs, n_tgt), (n_obs, n_tgt, 2) ×3; NaN where not tracked (and on
+        the diagonal when observers are targets)."""
+        if self._dense is None:
+            bank = self._bank
+            shape = (len(bank.observers), len(bank.targets))
+            live = np.zeros(shape, dtype=bool)
+            arrays = [np.full((*shape, 2), np.nan) for _ in range(3)]
+            oi, tj = bank._oi[self._idx], bank._tj[self._idx]
+            live[oi, tj] = True
+            for out, src in zip(arrays, (self._pos, self._vel, self._acc), strict=True):
+                out[oi, tj] = src
+                out.flags.writeable = False
+            live.flags.writeable = False
+            self._dense = (live, *arrays)
+        return self._dense
 
 
 # --- smoothing for the learner, and the log columns -----------------------------------

@@ -120,21 +120,34 @@ class Agent:
     def decide(self, sim: Simulation, obs: Observation) -> None:
         """Run the controller on ``obs`` within its time budget and set this tick's command;
         failures and infeasibility become an emergency brake (logged in ``sim``)."""
-        a = self
-        a.info = {}
         try:
             with control.time_budget(sim.controller_timeout):
-                out = a.controller.act(obs)
-            a.overruns = 0
-            brake = None
-            if isinstance(out, control.Decision):
-                speed, infeasible, a.info = float(out.speed), out.infeasible, dict(out.info)
-                brake = out.emergency_brake
-            else:
-                speed, infeasible = float(out), False
-            if not math.isfinite(speed):
-                raise ValueError(f"returned a non-finite speed ({speed})")
+                out = self.controller.act(obs)
         except (Exception, control.ControllerTimeout) as exc:
+            out = exc
+        self.settle(sim, out)
+
+    def settle(self, sim: Simulation, out: float | control.Decision | BaseException) -> None:
+        """Set this tick's command from the controller's output ``out`` — a speed, a
+        :class:`~bullet_cbf.control.Decision`, or the exception its call raised (the car
+        brakes and the error is logged)."""
+        a = self
+        a.info = {}
+        brake = None
+        exc = out if isinstance(out, BaseException) else None
+        if exc is None:
+            a.overruns = 0
+            try:
+                if isinstance(out, control.Decision):
+                    speed, infeasible, a.info = float(out.speed), out.infeasible, dict(out.info)
+                    brake = out.emergency_brake
+                else:
+                    speed, infeasible = float(out), False
+                if not math.isfinite(speed):
+                    raise ValueError(f"returned a non-finite speed ({speed})")
+            except Exception as bad:
+                exc = bad
+        if exc is not None:
             a.errors += 1
             if isinstance(exc, control.ControllerTimeout):
                 a.overruns += 1
@@ -149,7 +162,7 @@ class Agent:
                         "t": round(sim.t, 4),
                         "vehicle": a.id,
                         "error": f"{type(exc).__name__}: {exc}",
-                        "traceback": traceback.format_exc(limit=3),
+                        "traceback": "".join(traceback.format_exception(exc, limit=3)),
                     }
                 )
             speed, infeasible, brake = 0.0, True, True
@@ -161,9 +174,9 @@ class Agent:
                 if len(sim.infeasible_onsets) < ONSETS_KEPT:
                     sim.infeasible_onsets.append({"t": round(sim.t, 4), "vehicle": a.id})
         a.emergency = infeasible
-        a.cmd = min(max(speed, 0.0), obs.speed_range[1])
+        a.cmd = min(max(speed, 0.0), sim.scenario.spec.defaults.speed_max)
         a.unreachable = not infeasible and unreachable(
-            a.barrier, obs.me.speed, a.cmd, sim.dt, sim.lowlevel_params.decel_max
+            a.barrier, a.state.speed, a.cmd, sim.dt, sim.lowlevel_params.decel_max
         )
         a.hard_brake = infeasible if brake is None else bool(brake)
         if a.override is not None:  # a scripted event drives this car (bullet_cbf.sim.events)

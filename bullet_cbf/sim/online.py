@@ -218,13 +218,10 @@ class OnlineLearning:
         self._prev = (h, causal)
 
     def published(self) -> dict[str, LearnedAlpha]:
-        est = self.learner.estimate
-        conf = self.learner.confidence
+        est, std, n = self.learner.pooled()
         if est is None:
             return {self.target: LearnedAlpha(alpha=self.prior, samples=0)}
-        return {
-            self.target: LearnedAlpha(alpha=np.asarray(est), samples=conf.n_accepted, std=conf.std)
-        }
+        return {self.target: LearnedAlpha(alpha=np.asarray(est), samples=n, std=std)}
 
     def intervals(self) -> dict[str, list[tuple[float, float]]]:
         """Per neighbour, [(t_first, t_last)] [s] of consecutive ticks labelled causal."""

@@ -1,0 +1,79 @@
+"""The tick as arrays: batched drivers decide as each car would alone.
+
+* ``CbfQp.act_batch`` (every interval driver of a tick in one vectorised call) gives,
+  for every driver on every tick of a run, the decision of the same car's own
+  ``act`` (closed form) and, within 1e-6 m/s, the CasADi (DAQP) solve of the same QP;
+  feasibility and the activity label agree;
+* the lazy estimates mapping is the bank's estimates, object for object.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bullet_cbf import control, scenario
+from bullet_cbf.scenario.load import with_barrier
+from bullet_cbf.sim import Simulation
+
+
+@pytest.mark.parametrize(
+    ("name", "form", "seconds"),
+    [("roundabout_entry", "hocbf", 6.0), ("ramp_merge_paper", "paper", 8.0)],
+)
+def test_batched_drivers_decide_as_each_car_alone(monkeypatch, name, form, seconds):
+    cls = control.resolve("cbf_qp")
+    batch = cls.act_batch.__func__
+    sc = with_barrier(scenario.load(name), form)
+    sim = Simulation(
+        sc, seed=5, duration=seconds, controllers={"ego": "cbf_qp"}, controller_timeout=3600.0
+    )
+    daqp = {k: cls(solver="daqp", q=a.controller.params.q) for k, a in sim.agents.items()}
+    counts = {"decisions": 0, "infeasible": 0, "active": 0}
+
+    def checking(klass, controllers, view, cars):
+        out = batch(klass, controllers, view, cars)
+        for ctrl, k, dec in zip(controllers, cars.tolist(), out, strict=True):
+            obs = sim.observation(view.ids[k])
+            alone = ctrl.act(obs)
+            casadi = daqp[view.ids[k]].act(obs)
+            assert dec.infeasible == alone.infeasible == casadi.infeasible
+            assert dec.speed == pytest.approx(alone.speed, rel=0, abs=1e-12)
+            assert abs(dec.speed - casadi.speed) <= 1e-6
+            assert dec.info["active"] == alone.info["active"]
+            assert dec.info["n_constraints"] == alone.info["n_constraints"]
+            assert dec.emergency_brake == alone.emergency_brake
+            counts["decisions"] += 1
+            counts["infeasible"] += dec.infeasible
+            counts["active"] += bool(dec.info["active"])
+        return out
+
+    monkeypatch.setattr(cls, "act_batch", classmethod(checking))
+    sim.run(keep=False)
+    n_cars = len(sim.ids)
+    assert not sim.controller_errors
+    assert counts["decisions"] == sim.ticks * n_cars  # every car is an interval driver
+    # the run exercised bound rows and (at the merge) infeasible ticks, not only free roads
+    assert counts["active"] >= 10
+    assert counts["infeasible"] > 0 or name == "roundabout_entry"
+
+
+def test_estimates_mapping_is_the_banks_estimates():
+    sim = Simulation(scenario.load("roundabout"), seed=1, duration=1.0)
+    sim.run(keep=False)
+    est = sim.estimates
+    live, pos, vel, acc = est.dense()
+    assert set(est) == set(sim.ids) and len(est) == len(sim.ids)
+    for i, o in enumerate(sim.ids):
+        assert est[o] is est[o]  # built once per tick
+        tracked = {sim.ids[j] for j in np.flatnonzero(live[i])}
+        assert set(est[o]) == tracked and o not in tracked
+        for j, t in enumerate(sim.ids):
+            if t in est[o]:
+                e = est[o][t]
+                np.testing.assert_array_equal(e.position, pos[i, j])
+                np.testing.assert_array_equal(e.velocity, vel[i, j])
+                np.testing.assert_array_equal(e.acceleration, acc[i, j])
+            else:
+                assert np.isnan(pos[i, j]).all()
+    assert est.get("nobody") is None and "nobody" not in est
