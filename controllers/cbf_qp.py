@@ -142,7 +142,7 @@ class CbfQp(Controller):
         t_us = (time.perf_counter() - t0) * 1e6 / len(cars)
         ids = view.ids
         out = []
-        for g, i in enumerate(cars.tolist()):
+        for g in range(len(cars)):
             info = {
                 "nominal_speed": float(nominal[g]),
                 "n_constraints": int(np.count_nonzero(rows[g])),
