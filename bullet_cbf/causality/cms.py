@@ -54,8 +54,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.lapack import dpotrf, dtrtri
-from scipy.spatial.distance import cdist, pdist, squareform
 
 _CONSTANT_RTOL = 1e-10
 """A series whose std is below this fraction of its magnitude counts as constant."""
@@ -190,6 +188,8 @@ def _target_features(target: NDArray, opts: CmsOptions) -> tuple[NDArray, bool] 
 
     φ(u, c) = exp(−‖u − c‖² / (2w²)); Φ is n×n (centres at every point), A is n×K.
     """
+    from scipy.spatial.distance import cdist, pdist, squareform  # here: import cost ≈ 0.3 s
+
     z, varying = _standardise(target, opts)
     if not varying:
         return None
@@ -214,6 +214,8 @@ def _loo_residuals(features: NDArray, every_point: bool, Y: NDArray, ridge: floa
     if every_point:
         # Rippa: G = LLᵀ (LAPACK potrf), L⁻¹ (trtri, n³/3 flops), G⁻¹ = L⁻ᵀL⁻¹,
         # so (G⁻¹)_mm is the squared norm of column m of L⁻¹ and c = L⁻ᵀ(L⁻¹Y).
+        from scipy.linalg.lapack import dpotrf, dtrtri  # here: import cost ≈ 0.3 s
+
         G = features.copy()
         G.flat[:: n + 1] += ridge
         L, info = dpotrf(G, lower=1, clean=1, overwrite_a=1)

@@ -10,7 +10,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.stats import rankdata
 
 from bullet_cbf.causality.cms import cms_rows, make_options
 
@@ -133,5 +132,7 @@ def roc_auc(scores: ArrayLike, labels: ArrayLike) -> float:
     n_neg = y.size - n_pos
     if n_pos == 0 or n_neg == 0:
         raise ValueError("ROC AUC needs both positive and negative labels")
+    from scipy.stats import rankdata  # here: scipy.stats costs ≈ 0.8 s to import
+
     ranks = rankdata(s)  # average ranks give ties half a win
     return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))

@@ -19,7 +19,6 @@ from collections.abc import Callable
 import casadi
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import nnls
 
 from bullet_cbf.cbf import basis
 from bullet_cbf.learning.algorithm2 import DEFAULTS, SequentialAlphaEstimator, ridge_solve
@@ -68,6 +67,8 @@ def fit_parametric_cbf(
     hh = basis(h, q)
     if nonnegative:
         a = np.vstack([hh, math.sqrt(ridge) * np.eye(q)])
+        from scipy.optimize import nnls  # here: scipy.optimize costs ≈ 0.5 s to import
+
         return nnls(a, np.concatenate([-h_dot, np.zeros(q)]))[0]
     return ridge_solve(hh.T @ hh, hh.T @ h_dot, ridge)
 

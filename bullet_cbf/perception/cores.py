@@ -5,13 +5,10 @@ default).  :data:`CORES` maps (model, backend) to a core class."""
 
 from __future__ import annotations
 
+from functools import cache
+from typing import TYPE_CHECKING
+
 import numpy as np
-from filterpy.kalman import (
-    ExtendedKalmanFilter,
-    KalmanFilter,
-    MerweScaledSigmaPoints,
-    UnscentedKalmanFilter,
-)
 from numpy.typing import NDArray
 
 from bullet_cbf.perception.filters import (
@@ -28,6 +25,10 @@ from bullet_cbf.perception.filters import (
     state_add,
 )
 from bullet_cbf.perception.sensing import wrap_angle
+
+if TYPE_CHECKING:
+    from filterpy.kalman import KalmanFilter, UnscentedKalmanFilter
+# filterpy is imported where it is used (see bullet_cbf.perception.filters)
 
 _EYE5 = np.eye(5)
 
@@ -121,6 +122,8 @@ class _BatchedUkf(_Batched):
 
     def __init__(self, model: CtrvModel, n: int) -> None:
         super().__init__(model, n)
+        from filterpy.kalman import MerweScaledSigmaPoints
+
         pts = MerweScaledSigmaPoints(**UKF_POINTS)
         self.wm, self.wc = pts.Wm, pts.Wc
         self.scale = pts.alpha**2 * (pts.n + pts.kappa)  # λ + n
@@ -209,34 +212,43 @@ class _FilterpyUkf(_Filterpy):
         f.update(z, R=r)
 
 
-class _CtrvEkf(ExtendedKalmanFilter):
+@cache
+def _ctrv_ekf() -> type:
     """filterpy's EKF with the CTRV transition (``predict_x`` is its documented hook)."""
+    from filterpy.kalman import ExtendedKalmanFilter
 
-    def __init__(self) -> None:
-        super().__init__(dim_x=5, dim_z=4)
-        self.x, self.dt = np.zeros(5), 0.05
+    class CtrvEkf(ExtendedKalmanFilter):
+        def __init__(self) -> None:
+            super().__init__(dim_x=5, dim_z=4)
+            self.x, self.dt = np.zeros(5), 0.05
 
-    def predict_x(self, u: object = 0) -> None:
-        self.x = ctrv_fx(self.x, self.dt)
+        def predict_x(self, u: object = 0) -> None:
+            self.x = ctrv_fx(self.x, self.dt)
+
+    return CtrvEkf
 
 
 class _FilterpyEkf(_Filterpy):
-    _make = _CtrvEkf
     _H = np.eye(4, 5)
 
-    def _predict(self, f: _CtrvEkf, dt: float) -> None:
+    def _make(self):
+        return _ctrv_ekf()()
+
+    def _predict(self, f, dt: float) -> None:
         _require_pd(f.P)  # the batched backend's reset rule
         f.dt, f.F = dt, ctrv_jacobian(f.x[None], dt)[0]
         f.Q = ctrv_process_noise(f.x[None, 3], dt, self.model.params)[0]
         f.predict()
 
-    def _update(self, f: _CtrvEkf, z: NDArray, r: NDArray) -> None:
+    def _update(self, f, z: NDArray, r: NDArray) -> None:
         f.update(z, lambda s: self._H, lambda s: s[:4], R=r, residual=residual)
         f.x = state_add(f.x, 0.0)
 
 
 class _FilterpyKf(_Filterpy):
     def _make(self) -> KalmanFilter:
+        from filterpy.kalman import KalmanFilter
+
         kf = KalmanFilter(dim_x=4, dim_z=4)
         kf.H = np.eye(4)
         return kf

@@ -18,7 +18,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman.kalman_filter import rts_smoother as linear_rts_smoother
 from numpy.typing import NDArray
 
 from bullet_cbf.observation import Estimate
@@ -305,6 +304,8 @@ def smooth(params: NoiseParams, t: NDArray, x: NDArray, p: NDArray) -> SmoothedT
     filter's own model, F_k = ∂f/∂x at the filtered x_k.  Headings are unwrapped first
     so that the differences stay small.
     """
+    from filterpy.kalman.kalman_filter import rts_smoother as linear_rts_smoother
+
     t, x, p = np.asarray(t, float), np.asarray(x, float), np.asarray(p, float)
     dts = np.diff(t)
     if params.filter == "kf":

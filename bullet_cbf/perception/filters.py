@@ -35,23 +35,26 @@ two agree.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import (
-    MerweScaledSigmaPoints,
-    UnscentedKalmanFilter,
-)
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from bullet_cbf.perception.sensing import NoiseParams, wrap_angle
 
+if TYPE_CHECKING:
+    from filterpy.kalman import UnscentedKalmanFilter
+
+# filterpy is imported where it is used: ``import filterpy.<anything>`` imports all of
+# filterpy, and with it scipy.stats (≈ 0.8 s), which a batch worker on the batched
+# backends never needs.
+
 Backend = Literal["batched", "filterpy"]
 
-GATE = float(chi2.ppf(0.999, 4))
-"""Mahalanobis² gate on the 4-D innovation (χ² 99.9 %) [-]."""
+GATE = 18.466826952903151
+"""Mahalanobis² gate on the 4-D innovation: the χ² (4 dof) 99.9 % quantile [-]
+(``scipy.stats.chi2.ppf(0.999, 4)``, stated as a number so that importing the trackers
+does not import scipy.stats; ``tests/test_estimation.py`` checks it)."""
 R_FLOOR_STD = np.array([0.01, 0.01, 0.01, 1e-3])
 """Floor on the measurement std of [x, y, v, ψ] [m, m, m/s, rad]."""
 INIT_YAW_RATE_STD = 0.5
@@ -140,6 +143,8 @@ def state_add(s: NDArray, ds: NDArray) -> NDArray:
 
 def make_filterpy_ukf() -> UnscentedKalmanFilter:
     """A filterpy UKF on the CTRV model (Q and R are set per call)."""
+    from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
     return UnscentedKalmanFilter(
         dim_x=5, dim_z=4, dt=0.05, hx=lambda s: s[:4], fx=ctrv_fx,
         points=MerweScaledSigmaPoints(**UKF_POINTS), x_mean_fn=mean_angles,
@@ -230,6 +235,8 @@ class CvModel:
         if dt not in self._mats:
             f = np.eye(4)
             f[0, 2] = f[1, 3] = dt
+            from filterpy.common import Q_discrete_white_noise
+
             q = Q_discrete_white_noise(2, dt, self.params.accel_std**2, 2, order_by_dim=False)
             self._mats[dt] = f, q
         return self._mats[dt]

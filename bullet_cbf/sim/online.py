@@ -52,7 +52,7 @@ import numpy as np
 
 from bullet_cbf.causality import CausalityMonitor
 from bullet_cbf.cbf import barrier, kappa
-from bullet_cbf.learning import TargetAlphaLearner
+from bullet_cbf.learning.algorithm2 import TargetAlphaLearner
 from bullet_cbf.observation import Estimate, LearnedAlpha
 from bullet_cbf.scenario.spec import LearningSpec
 

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bullet_cbf import learning
+from bullet_cbf.learning.algorithm2 import mse
 from bullet_cbf.sim.output import versions
 
 if TYPE_CHECKING:
@@ -97,5 +97,5 @@ def _learning_summary(sim: Simulation) -> dict[str, Any] | None:
     out = sim.online.summary()
     truth = sim.agents[sim.online.target].alpha
     out["alpha_true"] = [float(x) for x in truth]
-    out["alpha_mse"] = learning.mse(out["alpha_estimate"], truth)
+    out["alpha_mse"] = mse(out["alpha_estimate"], truth)
     return out
