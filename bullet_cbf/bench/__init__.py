@@ -53,6 +53,63 @@ def _loop(controllers: str | None, seconds: float, learning: bool = True) -> dic
     }
 
 
+def _import_seconds(module: str = "bullet_cbf.sim", repeats: int = 3) -> float:
+    """Median wall time of ``import module`` in a fresh interpreter [s] (what a batch
+    worker pays before its first trial)."""
+    import statistics
+    import subprocess
+    import sys
+
+    code = f"import time; t = time.perf_counter(); import {module}; print(time.perf_counter() - t)"
+    times = [
+        float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             check=True).stdout)
+        for _ in range(repeats)
+    ]  # fmt: skip
+    return statistics.median(times)
+
+
+def _side_by_side(seconds: float, repeats: int) -> dict[str, Any]:
+    """Our full roundabout pipeline, bare physics and HighwayEnv's ``roundabout-v0``,
+    measured alternately in this process (so that a change of machine load hits both):
+    the medians of the per-round ratios."""
+    import statistics
+
+    from bullet_cbf.bench import highway
+
+    rounds = []
+    for _ in range(repeats):
+        hw = highway.bench(seconds=max(seconds, 10.0))
+        ours = _loop(None, seconds)
+        rounds.append((hw, ours))
+    out: dict[str, Any] = {"rounds": repeats}
+    if "missing" in rounds[0][0]:
+        out["highway_env"] = rounds[0][0]
+    else:
+        out["highway_env_real_time_factor"] = [r[0]["real_time_factor"] for r in rounds]
+        out["full_pipeline_over_highway_env"] = statistics.median(
+            o["real_time_factor"] / hw["real_time_factor"] for hw, o in rounds
+        )
+    out["full_pipeline_real_time_factor"] = [r[1]["real_time_factor"] for r in rounds]
+    out["full_pipeline_over_bare_physics"] = statistics.median(
+        o["loop_over_bare"] for _, o in rounds
+    )
+    out["full_pipeline_ms_per_tick"] = statistics.median(
+        1e3 * o["wall_s"] / (o["steps"] / 3) for _, o in rounds
+    )
+    return out
+
+
+TARGETS = {
+    "full_pipeline_over_highway_env": 0.75,
+    "nominal_loop_over_bare_physics": 0.65,
+    "full_pipeline_over_bare_physics": 0.45,
+    "two_workers_over_one": 1.8,
+}
+"""Targets of the one-tick-as-arrays work (issue 15), on the 2-core reference machine;
+``import_bullet_cbf_sim_s`` has its own (≤ 0.6 s)."""
+
+
 def bench(quick: bool = False) -> dict[str, Any]:
     """Measure everything; ``quick`` shortens each measurement."""
     from bullet_cbf.bench import batch as bench_batch
@@ -73,6 +130,8 @@ def bench(quick: bool = False) -> dict[str, Any]:
         "qp": bench_qp.bench(n=300 if quick else 2000),
         "estimation": bench_estimation.bench(),
     }
+    side = _side_by_side(seconds, repeats=1 if quick else 3)
+    out["side_by_side"] = side
     out["causality"] = bench_causality.bench()
     # Roundabout trials (8 cars, 20 s) as users run them; 16 of them make the pool's
     # start-up (≈ 2 s: a spawned interpreter imports pybullet and CasADi) a small part
@@ -80,4 +139,20 @@ def bench(quick: bool = False) -> dict[str, Any]:
     out["batch"] = bench_batch.bench(trials=4 if quick else 16, scenario="roundabout")
     # Env steps/s with random actions (one env, and AsyncVectorEnv with 2 workers).
     out["envs"] = bench_envs.bench(quick)
+    out["import_bullet_cbf_sim_s"] = _import_seconds()
+    ratios = {
+        "full_pipeline_over_highway_env": side.get("full_pipeline_over_highway_env"),
+        "nominal_loop_over_bare_physics": out["roundabout_nominal"]["loop_over_bare"],
+        "full_pipeline_over_bare_physics": side["full_pipeline_over_bare_physics"],
+        "two_workers_over_one": out["batch"]["speedup_2_over_1"],
+    }
+    out["ratios"] = {
+        k: {"value": v, "target": TARGETS[k], "met": None if v is None else v >= TARGETS[k]}
+        for k, v in ratios.items()
+    }
+    out["ratios"]["import_bullet_cbf_sim_s"] = {
+        "value": out["import_bullet_cbf_sim_s"],
+        "target": 0.6,
+        "met": out["import_bullet_cbf_sim_s"] <= 0.6,
+    }
     return out
