@@ -60,7 +60,7 @@ def run_trial(
         raise UserError(str(exc)) from None
     if seed is not None and seed < 0:
         raise UserError("--seed: must be >= 0")
-    seed = sc.spec.seed if seed is None else seed
+    seed = sc.trial_seed(seed)
     out = out or Path("runs") / f"{sc.spec.name}-seed{seed}"
     try:
         output.check_run_folder(out)

@@ -15,9 +15,9 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from pydantic import ValidationError
 
+from bullet_cbf import seeds
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.perception.sensing import NoiseParams
 from bullet_cbf.scenario.checks import check_scenario
@@ -71,9 +71,13 @@ class Scenario:
         (or of an event's, ``vid`` None) resolves against."""
         return None if vid in self.cli_controllers else self.base_dir
 
+    def trial_seed(self, seed: int | None = None) -> int:
+        """The seed of a trial: ``seed``, or the file's ``seed`` when None."""
+        return int(self.spec.seed if seed is None else seed)
+
     def starts(self, seed: int) -> dict[str, float]:
         """Start arc length of every car [m]; random ranges drawn from ``seed``."""
-        rng = np.random.default_rng([seed, 0x57A7])
+        rng = seeds.rng(seed, "starts")
         out = {}
         for v in self.spec.vehicles:
             route = self.track.route(v.route)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from bullet_cbf import control
+from bullet_cbf import control, seeds
 from bullet_cbf.metrics import TrialMetrics
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, TickArrays
 from bullet_cbf.perception.estimation import TrackerBank
@@ -73,7 +73,7 @@ class Simulation:
         self.hooks: list[Hook] = []
         self.scripts: EventEngine | None = None
         self.world: World | None = None
-        self.reset(scenario.spec.seed if seed is None else seed)
+        self.reset(scenario.trial_seed(seed))
 
     # -- lifecycle -------------------------------------------------------------------
     def reset(self, seed: int) -> None:
@@ -114,10 +114,8 @@ class Simulation:
         iu = np.triu_indices(len(self.ids), 1)
         self._pair_index = iu
         self._pairs = [(self.ids[i], self.ids[j]) for i, j in zip(*iu, strict=True)]
-        ss = np.random.SeedSequence([self.seed, 0xB0C])
-        sense_seed, motion_seed = ss.spawn(2)
-        self.sensor = Sensor(self.noise, np.random.default_rng(sense_seed))
-        self.motion_rng = np.random.default_rng(motion_seed)
+        self.sensor = Sensor(self.noise, seeds.rng(self.seed, "sensing"))
+        self.motion_rng = seeds.rng(self.seed, "motion")
         self.trackers = TrackerBank(self.noise, self.ids, self.ids)
         self.estimates: dict[str, dict[str, Estimate]] = {i: {} for i in self.ids}
         self.t = 0.0

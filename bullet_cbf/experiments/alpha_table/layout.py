@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from bullet_cbf import seeds
+
 
 @dataclass(frozen=True)
 class TableLayout:
@@ -103,7 +105,7 @@ def table_scenario(layout: TableLayout = LAYOUT) -> Any:
 def draw(seed: int, layout: TableLayout = LAYOUT, horizon: float = 3600.0) -> dict[str, Any]:
     """The trial's random choices from its seed: the target's α [1/s] and the pace
     car's schedule (``times`` [s], ``speeds`` [m/s]) up to ``horizon`` [s]."""
-    rng = np.random.default_rng([int(seed), 0xA1FA])
+    rng = seeds.rng(seed, "alpha_table")
     alpha = [float(rng.uniform(lo, hi)) for lo, hi in layout.alpha_range]
     times, speeds = [0.0], [layout.pace_fast]
     t = float(rng.uniform(*layout.pace_first))
