@@ -26,6 +26,14 @@ every infeasible tick reported is a genuine conflict of the CBF rows.
 
 Infeasible ⇒ ``Decision(speed=0.0, infeasible=True)``: the low level treats it as
 an emergency brake (the paper's fallback).
+
+How it is solved (``solver``): the QP has one variable, so its feasible set is an
+interval and the answer is s̄ clipped onto it.  The default ``"interval"`` computes
+exactly that, and the simulation hands every such driver of a tick to one
+:meth:`CbfQp.act_batch` call (rows for all drivers as (G, n) arrays,
+:func:`bullet_cbf.qp.tick_rows`); ``tests/test_tick_arrays.py`` checks it against each
+car's own ``act`` and against CasADi's DAQP (within 1e-6 m/s) on every tick of two
+runs.  A CasADi conic plugin (``"daqp"``, ``"qpoases"``, ...) solves car by car.
 """
 
 from __future__ import annotations

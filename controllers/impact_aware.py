@@ -273,10 +273,12 @@ class ImpactAware(Controller):
         # every neighbour, behind ones included, can be a target: a_ij of each
         every, a_all, c_all = observation_rows(obs, alpha_i, responsible=False)
         # the ego's own constraints: the same rows, or those of the cars not behind it
-        if par.constrain_behind:
+        if par.constrain_behind or not every:
             ids, a, c = every, a_all, c_all
-        else:
-            ids, a, c = observation_rows(obs, alpha_i)
+        else:  # observation_rows(obs, alpha_i): the same rows, those behind dropped
+            p = np.array([obs.others[k].position for k in every], dtype=float)
+            keep = ~behind(obs.me.position, obs.me.tangent, p)
+            ids, a, c = [k for k, f in zip(every, keep, strict=True) if f], a_all[keep], c_all[keep]
         row = {k: n for n, k in enumerate(every)}
         v_i = self._ego_speed_prediction(obs) * np.asarray(obs.me.tangent, dtype=float)
 
