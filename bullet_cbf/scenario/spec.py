@@ -58,7 +58,13 @@ class PhysicsSpec(Model):
     """Physics rate [Hz]."""
     control_rate: Annotated[float, Field(ge=1, le=100)] = 20.0
     """Control rate [Hz]; must divide the physics rate."""
-    solver_iterations: Annotated[int, Field(ge=1, le=500)] = 30
+    solver_iterations: Annotated[int, Field(ge=1, le=500)] = 20
+    """pybullet's constraint-solver iterations per physics step [-].  They set most of a
+    step's cost (≈ 5.6 µs each on ≈ 225 µs fixed).  20 is the lowest count that passes
+    every physical test (braking to 8 m/s², the ring lap, climbing, contacts; the
+    suite) with a margin: at 15 they pass too (only a slow test pinning one seed's
+    min h moved); at 10 the emergency brake no longer reaches 8 m/s² (the probe
+    reported in issue 15).  It was 30 before the fast tick."""
 
     @model_validator(mode="after")
     def _divides(self) -> PhysicsSpec:

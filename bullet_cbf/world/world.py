@@ -75,7 +75,7 @@ class World:
         track: Track,
         physics_rate: float = 60.0,
         control_rate: float = 20.0,
-        solver_iterations: int = 30,
+        solver_iterations: int = 20,
         gui: bool = False,
     ) -> None:
         self.track = track
