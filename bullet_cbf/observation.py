@@ -104,6 +104,9 @@ class Observation:
     """Learned α of other cars (ego only)."""
     causality: dict[tuple[str, str], float] = field(default_factory=dict)
     """CMS index per (target, neighbour) pair (ego only)."""
+    prior_alpha: NDArray | None = None
+    """The scenario's prior α of the other drivers [1/s] (``[defaults] alpha``: the α
+    of a car that states none, and where the ego's learner starts); None: not given."""
 
 
 @dataclass(frozen=True)

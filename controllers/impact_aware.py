@@ -33,7 +33,8 @@ Choices the paper leaves open (documented defaults):
   bound on the ego's speed: it keeps moving away) there were none, at no
   measurable cost in completion time (4.508 ± 0.419 s vs 4.463 ± 0.300 s).
 * **ᾱ_j.**  ``obs.learned[j].alpha`` when the learner has accepted estimates
-  (``samples > 0``), otherwise ``prior_alpha``.
+  (``samples > 0``), otherwise ``prior_alpha``: by default the scenario's one prior
+  (``[defaults] alpha``, ``obs.prior_alpha``), the α the learner starts from.
 * **Whose velocity the target controls.**  h_ij and ḣ_ij are symmetric in (i, j),
   so the target's constraint value ḣ_ji + ᾱ_j H(h_ji) at t_f equals the m_j above
   evaluated with the predicted velocities.  But the target only decides *its own*
@@ -94,6 +95,10 @@ from bullet_cbf.qp import (
     padded_alpha,
     violated,
 )
+from bullet_cbf.scenario.spec import Defaults
+
+FALLBACK_PRIOR = Defaults.model_fields["alpha"].default
+"""ᾱ_j [1/s] for an observation that carries no prior: the schema's ``[defaults] alpha``."""
 
 
 class ImpactAwareParams(Params):
@@ -105,8 +110,10 @@ class ImpactAwareParams(Params):
     targets: tuple[str, ...] | None = Field(
         None, description="Target ids; None = every neighbour in range"
     )
-    prior_alpha: tuple[float, ...] = Field(
-        (1.0, 0.05), description="ᾱ_j when the learner has none [1/s]"
+    prior_alpha: tuple[float, ...] | None = Field(
+        None,
+        description="ᾱ_j when the learner has none [1/s]; None: the scenario's prior, "
+        "[defaults] alpha (obs.prior_alpha), where the learner starts too",
     )
     q: int = Field(DEFAULT_Q, ge=1, le=6, description="Terms of the basis H [-]")
     ego_prediction: Literal["previous", "nominal", "measured"] = Field(
@@ -140,14 +147,14 @@ class ImpactAwareParams(Params):
 
     @field_validator("prior_alpha")
     @classmethod
-    def _nonnegative(cls, v: tuple[float, ...]) -> tuple[float, ...]:
-        if not v or min(v) < 0.0:
+    def _nonnegative(cls, v: tuple[float, ...] | None) -> tuple[float, ...] | None:
+        if v is not None and (not v or min(v) < 0.0):
             raise ValueError("must be a non-empty list of values ≥ 0 [1/s]")
         return v
 
     @model_validator(mode="after")
     def _prior_fits(self) -> ImpactAwareParams:
-        if len(self.prior_alpha) > self.q:
+        if self.prior_alpha is not None and len(self.prior_alpha) > self.q:
             raise ValueError(
                 f"prior_alpha has {len(self.prior_alpha)} terms, more than q = {self.q}"
             )
@@ -179,7 +186,11 @@ class ImpactAware(Controller):
         """ᾱ_j [1/s]: the learned estimate when it has samples, else the prior."""
         learned = obs.learned.get(j)
         alpha = learned.alpha if learned is not None and learned.samples > 0 else None
-        return padded_alpha(self.params.prior_alpha if alpha is None else alpha, self.params.q)
+        if alpha is None:
+            alpha = self.params.prior_alpha
+        if alpha is None:
+            alpha = FALLBACK_PRIOR if obs.prior_alpha is None else obs.prior_alpha
+        return padded_alpha(alpha, self.params.q)
 
     def _ego_speed_prediction(self, obs: Observation) -> float:
         mode = self.params.ego_prediction

@@ -115,6 +115,7 @@ class Agent:
             barrier=a.barrier,
             learned=sim.learned if a.id == sim.observer else {},
             causality=sim.causality if a.id == sim.observer else {},
+            prior_alpha=sim.prior_alpha,
         )
 
     def decide(self, sim: Simulation, obs: Observation) -> None:

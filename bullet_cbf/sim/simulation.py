@@ -70,6 +70,10 @@ class Simulation:
         """Wall-time budget of one controller call [s] (see :func:`control.time_budget`)."""
         self.lowlevel_params = lowlevel or LowLevelParams()
         self.noise = scenario.noise
+        self.prior_alpha = np.asarray(scenario.spec.defaults.alpha, dtype=float)
+        """The one prior α of the drivers [1/s] (``[defaults] alpha``): the learner's
+        starting point and the impact-aware ego's ᾱ of a car it has not learned."""
+        self.prior_alpha.flags.writeable = False
         self.hooks: list[Hook] = []
         self.scripts: EventEngine | None = None
         self.world: World | None = None
@@ -145,7 +149,7 @@ class Simulation:
                 self.ids,
                 self.dt,
                 target.radius,
-                np.asarray(spec.defaults.alpha, dtype=float),
+                self.prior_alpha,
             )
         self.stop_reason: str | None = None
         """Why the trial ended early (an ``end_trial`` event or :meth:`stop`), else None."""
