@@ -139,9 +139,11 @@ def bench(n: int = 2000, seed: int = 0) -> dict:
     """Median and p99 solve times [µs] of both controllers' QPs vs Ipopt, one run."""
     rng = np.random.default_rng(seed)
     controllers = {
-        "cbf_qp": control.create("cbf_qp"),
+        # the drivers' CasADi path (their default, "interval", is the closed form, timed
+        # per tick in the loop benchmark)
+        "cbf_qp": control.create("cbf_qp", {"solver": DEFAULT_SOLVER}),
         "impact_aware": control.create("impact_aware"),
-        "cbf_qp_paper": control.create("cbf_qp"),
+        "cbf_qp_paper": control.create("cbf_qp", {"solver": DEFAULT_SOLVER}),
         "impact_aware_paper": control.create("impact_aware"),
     }
     ipopt = IpoptSpeedQp(NEIGHBOURS)
