@@ -12,7 +12,8 @@ What must be true:
   published one tick before, and the controller uses it;
 * a trial without causal data reports no α (None), and the table leaves it out and
   counts it;
-* Fig. 2a/2b are written for a trial of the folder (a re-run gives the same row).
+* Fig. 2a/2b are written for a trial of the folder (``bullet-cbf plot FOLDER --fig2``;
+  a re-run gives the same row).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 import pytest
 
 from bullet_cbf import cli, scenario
-from bullet_cbf.batch import trial_seed
+from bullet_cbf.batch import BatchOptions, trial_seed
 from bullet_cbf.batch.store import read_rows
 from bullet_cbf.cbf import basis
 from bullet_cbf.experiments.alpha_table import table as alpha_table
@@ -94,10 +95,10 @@ def test_report_has_the_papers_columns_beside_ours(table):
 def test_rerun_resumes_and_gives_the_same_table(table):
     before = json.loads((table / "alpha_table.json").read_text())["rows"]
     lines = (table / "trials" / "results.jsonl").read_text()
+    options = BatchOptions(trials=TRIALS, seed=0, workers=1, progress=False)
     paths = alpha_table.reproduce_alpha_table(
-        table.parent, trials=TRIALS, seed=0, workers=1, progress=False, figures=False,
-        forms=("hocbf",),
-    )  # fmt: skip
+        table.parent, options, figures=False, forms=("hocbf",)
+    )
     assert (table / "trials" / "results.jsonl").read_text() == lines  # nothing re-run
     assert json.loads(paths["hocbf_json"].read_text())["rows"] == before
 
@@ -165,10 +166,12 @@ def test_no_causal_data_gives_no_alpha():
     assert counts["accepted"] == 0
 
 
-def test_figures_command_writes_fig2_for_a_trial(table, tmp_path):
+def test_plot_fig2_writes_fig2_for_a_trial(table, tmp_path, capsys):
     out = tmp_path / "figs"
-    code = alpha_table.main(["figures", str(table), "--trial", "1", "--out", str(out)])
+    code = cli.main(["plot", str(table), "--fig2", "--trial", "1", "--out", str(out)])
     assert code == 0
+    printed = capsys.readouterr().out
+    assert "runs the controllers" in printed and "alpha_plane_trial1.png" in printed
     for stem in ("alpha_plane_trial1.png", "alpha_time_trial1.png", "alpha_trace_trial1.csv"):
         assert (out / stem).stat().st_size > 1000, stem
     trace = (out / "alpha_trace_trial1.csv").read_text().splitlines()

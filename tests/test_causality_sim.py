@@ -11,6 +11,7 @@ unaligned, ungated index scored 0.53.  The lag was chosen on development seeds
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -135,10 +136,59 @@ def test_figure_from_records_and_from_a_run_folder(
         ["run", "roundabout", "--seed", "1", "--duration", "8", "--no-progress", "--out", str(run)]
     )
     assert code == 0 and (run / "causality.csv").exists()
-    assert ce.main([str(run)]) == 0
-    assert "cms.png" in capsys.readouterr().out
-    assert_png(run / "cms.png")
-    assert ce.main([str(tmp_path / "nowhere")]) == 2
+    capsys.readouterr()
+    assert cli.main(["plot", str(run)]) == 0
+    assert "causality.png" in capsys.readouterr().out
+    assert_png(run / "figures" / "causality.png")
+
+
+def test_the_backends_give_the_trials_of_one_process() -> None:
+    """run_trials on a batch backend (2 workers) returns what it returns in-process (as
+    JSON text: an α MSE may be NaN, which equals nothing)."""
+    seeds = [4, 5]
+    here = ce.run_trials("roundabout", seeds, workers=1, duration=3.0)
+    there = ce.run_trials("roundabout", seeds, workers=2, duration=3.0)
+    assert json.dumps(there, sort_keys=True) == json.dumps(here, sort_keys=True)
+    assert [t["seed"] for t in here] == seeds and here[0]["records"]
+
+
+def test_reproduce_causality_writes_the_report(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from bullet_cbf.batch import trial_seed
+
+    out = tmp_path / "cms"
+    argv = ["reproduce", "causality", "--trials", "2", "--duration", "3", "--workers", "2"]
+    assert cli.main([*argv, "--no-progress", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "ROC AUC" in printed and "causality.json" in printed
+    doc = json.loads((out / "causality.json").read_text())
+    assert [r["type"] for r in doc["rows"]] == ["all", *ce.PAIR_TYPES]
+    seeds = [trial_seed(0, i) for i in range(2)]
+    assert doc["meta"]["seeds"] == seeds
+    trials = ce.run_trials("roundabout", seeds, duration=3.0)
+    rep = ce.evaluate("roundabout", seeds, trials=trials)
+    assert doc["meta"]["pair_ticks"] == rep["pair_ticks"]
+    assert doc["meta"]["positives"] == rep["positives"]
+
+
+@pytest.mark.parametrize(
+    ("args", "option"),
+    [
+        (["causality", "--barrier", "hocbf"], "--barrier"),
+        (["efficiency", "--scenario", "roundabout"], "--scenario"),
+        (["causality", "--retry-failed"], "--retry-failed"),
+        (["causality", "--scenario", "no_such_scenario"], "no_such_scenario"),
+    ],
+)
+def test_bad_reproduce_options_exit_2_naming_the_option(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], option: str
+) -> None:
+    out = tmp_path / "never"
+    assert cli.main(["reproduce", *args, "--trials", "1", "--out", str(out)]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and option in err[0], err
+    assert not out.exists()
 
 
 def test_snapshot_figure(tmp_path: Path) -> None:

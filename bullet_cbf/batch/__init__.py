@@ -1,8 +1,9 @@
 """Batches of seeded trials that lose nothing: running them (:mod:`.run`), one trial and
 its row (:mod:`.trial`), where they run (:mod:`.backends`) and the folder on disk
 (:mod:`.store`).  The public names are importable from here
-(``bullet_cbf.batch.run_batch``, ``trial``, ``trial_seed``, ...)."""
+(``bullet_cbf.batch.run_batch``, ``BatchOptions``, ``trial``, ``trial_seed``, ...)."""
 
+from bullet_cbf.batch.options import BatchOptions
 from bullet_cbf.batch.run import OUTPUTS, BatchResult, run_batch
 from bullet_cbf.batch.store import (
     FORMAT,
@@ -18,7 +19,7 @@ from bullet_cbf.batch.store import (
     read_rows,
     rows_csv,
 )
-from bullet_cbf.batch.trial import DIGITS, run_task, trial, trial_seed
+from bullet_cbf.batch.trial import DIGITS, FolderTrial, folder_trial, run_task, trial, trial_seed
 
 __all__ = [
     "DIGITS",
@@ -28,11 +29,14 @@ __all__ = [
     "RESULTS",
     "SCENARIO_COPY",
     "BatchError",
+    "BatchOptions",
     "BatchResult",
+    "FolderTrial",
     "ResultsStore",
     "check_identity",
     "code_sha256",
     "encode_row",
+    "folder_trial",
     "git_commit",
     "read_rows",
     "rows_csv",

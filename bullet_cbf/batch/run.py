@@ -52,6 +52,7 @@ from typing import Any
 
 from bullet_cbf import metrics
 from bullet_cbf.batch.backends import Backend, Task, make_backend
+from bullet_cbf.batch.options import BatchOptions
 from bullet_cbf.batch.store import (
     FORMAT,
     MANIFEST,
@@ -113,21 +114,19 @@ def run_batch(
     ``controller_timeout``: each controller call's budget [s] (default: the scenario's).
     ``task``: the worker entry point that turns a trial spec into its row and perf data
     (default :func:`run_task`; a module-level function, which workers import by name).
+    The batch options (``trials`` to ``progress``) are those of :class:`BatchOptions`
+    (``run_batch(sc, opts.trials, out, **opts.run_kwargs())``), checked there.
     Raises :class:`BatchError` for user errors (exit 2 in the CLI).
     """
     from bullet_cbf import scenario as scenario_mod
     from bullet_cbf.sim import output
     from bullet_cbf.sim.output import versions, write_atomic
 
-    if not isinstance(trials, int) or trials < 1:
-        raise BatchError(f"--trials: must be a whole number >= 1 (got {trials})")
-    if workers is not None and workers < 1:
-        raise BatchError(f"--workers: must be >= 1 (got {workers})")
-    if seed < 0:
-        raise BatchError(f"--seed: must be >= 0 (got {seed})")
+    BatchOptions(trials=trials, seed=seed, workers=workers, duration=duration)  # checks them
+    if trials is None:
+        raise BatchError("--trials: must be a whole number >= 1 (got None)")
     controllers = dict(sorted((controllers or {}).items()))
     try:
-        scenario_mod.check_seconds(duration)
         scenario_mod.check_seconds(controller_timeout, "--controller-timeout")
         if isinstance(scenario, scenario_mod.Scenario):
             sc, path = scenario, None

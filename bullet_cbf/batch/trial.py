@@ -1,16 +1,18 @@
-"""One batch trial: its seed (:func:`trial_seed`), its flat result row (:func:`trial`) and the
-worker entry point that runs it from a picklable spec (:func:`run_task`).  The rules of a
+"""One batch trial: its seed (:func:`trial_seed`), its flat result row (:func:`trial`), the
+worker entry point that runs it from a picklable spec (:func:`run_task`) and what a batch
+folder says of one of its trials, to re-run it (:func:`folder_trial`).  The rules of a
 batch are in :mod:`bullet_cbf.batch.run`."""
 
 from __future__ import annotations
 
+import json
 import time
 import traceback
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from bullet_cbf.batch.backends import failed_row, worker_perf
-from bullet_cbf.batch.store import rounded
+from bullet_cbf.batch.store import MANIFEST, SCENARIO_COPY, BatchError, rounded
 
 DIGITS = 4
 """Decimal places of every number in a row (times are multiples of the 0.05 s tick)."""
@@ -169,3 +171,35 @@ def run_task(spec: dict[str, Any]) -> dict[str, Any]:
         controller_timeout=spec.get("controller_timeout"),
     )
     return {"row": row, "perf": worker_perf(spec["index"], t0)}
+
+
+class FolderTrial(NamedTuple):
+    """What a batch folder says of one trial: enough to run it again."""
+
+    scenario: Any
+    """The :class:`~bullet_cbf.scenario.Scenario` of the folder's ``scenario.toml``."""
+    seed: int
+    controllers: dict[str, str]
+    duration: float | None
+
+
+def folder_trial(folder: Path, index: int) -> FolderTrial:
+    """Trial ``index`` of the batch folder ``folder``, from its ``manifest.json`` and
+    ``scenario.toml`` (relative controller paths resolve where the original file was).
+    Loading the scenario imports the controllers it names: this is for re-running.
+    Raises :class:`BatchError` when ``folder`` holds no batch or no such trial."""
+    from bullet_cbf.scenario import from_text
+
+    folder = Path(folder)
+    if not (folder / MANIFEST).is_file():
+        raise BatchError(f"{folder}: no {MANIFEST} (not a batch folder)")
+    manifest = json.loads((folder / MANIFEST).read_text())
+    ident = manifest["identity"]
+    if not 0 <= index < manifest["trials"]:
+        raise BatchError(f"--trial: {folder} has trials 0..{manifest['trials'] - 1}")
+    original = manifest.get("scenario_path")
+    base = Path(original).parent if isinstance(original, str) else None
+    sc = from_text((folder / SCENARIO_COPY).read_text(), manifest["scenario_source"], base)
+    return FolderTrial(
+        sc, trial_seed(ident["seed"], index), ident["controllers"], ident["duration"]
+    )

@@ -1,5 +1,5 @@
 """The ``bullet-cbf`` command: thin subcommands over the library (the parser and the
-dispatch here; the ``run`` command's run folder: :mod:`.run`).
+dispatch here; the ``run`` command's run folder: :mod:`.run`; ``plot``: :mod:`.plot`).
 
 Errors a user can cause (a bad scenario file, a bad option) print one message
 naming the file and the field and exit with status 2; nothing half-written is left.
@@ -12,9 +12,14 @@ import contextlib
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from bullet_cbf.cli.errors import USAGE_ERROR, UserError
+from bullet_cbf.cli.plot import add_plot_command
 from bullet_cbf.cli.run import run_trial
+
+if TYPE_CHECKING:
+    from bullet_cbf.batch import BatchOptions
 
 
 def _controller_overrides(items: list[str] | None) -> dict[str, str]:
@@ -147,7 +152,7 @@ def _timeout_option(p: argparse.ArgumentParser) -> None:
     )
 
 
-# -- batch, reproduce, plot (bullet_cbf.batch, .experiments, .plots, .video) -------------------
+# -- batch, reproduce, plot (bullet_cbf.batch, .experiments, .figures) --------------------------
 def _batch_options(
     p: argparse.ArgumentParser, trials_default: int | None, trials_help: str | None = None
 ) -> None:
@@ -213,64 +218,50 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
 
     rep = sub.add_parser(
         "reproduce",
-        help="reproduce a paper experiment: efficiency, alpha-table",
+        help="reproduce a paper experiment: efficiency, alpha-table, causality",
         description="Reproduce a paper experiment and write its report beside the paper's "
-        "numbers (Markdown, CSV, JSON).",
+        "numbers (Markdown, CSV, JSON): efficiency (Sec. IV-B, efficiency.*), alpha-table "
+        "(Table I, alpha_table.* and Fig. 2a/2b), causality (the ego's CMS labels scored "
+        "against the target's active constraints, ROC AUC per pair type: causality.*; "
+        "its trials are not stored, so a rerun runs them all again).",
     )
-    rep.add_argument("experiment", choices=["efficiency", "alpha-table"], help="which experiment")
+    rep.add_argument(
+        "experiment", choices=["efficiency", "alpha-table", "causality"], help="which experiment"
+    )
     rep.add_argument(
         "--barrier",
         action="append",
         choices=["hocbf", "paper"],
-        help="the drivers' barrier form (repeatable; default both: hocbf, then paper)",
+        help="efficiency, alpha-table: the drivers' barrier form (repeatable; default both: "
+        "hocbf, then paper)",
+    )
+    rep.add_argument(
+        "--scenario",
+        help="causality: a scenario with a [learning] target, file or shipped name "
+        "(default roundabout)",
     )
     _batch_options(
-        rep, 100, "trials (>= 1; default as in the paper: efficiency 100, alpha-table 200)"
+        rep,
+        100,
+        "trials (>= 1; default as in the paper: efficiency 100, alpha-table 200; causality 20)",
     )
     rep.set_defaults(func=_cmd_reproduce, trials=None)  # None: the experiment's own default
 
-    plot = sub.add_parser(
-        "plot",
-        help="paper-style figures of a run, batch or reproduce folder",
-        description="Figures into OUT (default FOLDER/figures), each as PNG (200 dpi) and "
-        "PDF. A run folder: control_deviation.png/.pdf, distance.png/.pdf, and with "
-        "causality.csv causality.png/.pdf. A batch or 'reproduce efficiency' folder: "
-        "completion_times.png/.pdf. A 'reproduce alpha-table' folder: alpha_errors.png/.pdf "
-        "(Fig. 2a/2b re-run a trial: "
-        "python -m bullet_cbf.experiments.alpha_table.table figures FOLDER). "
-        "Plotting reads only the folder's files and never runs its controllers; --video "
-        "re-runs the trial (running the scenario's controllers) for a top-down GIF.",
-    )
-    plot.add_argument(
-        "folder", type=Path, help="a run, batch or reproduce (efficiency, alpha-table) folder"
-    )
-    plot.add_argument("--out", type=Path, help="where to write (default: FOLDER/figures)")
-    plot.add_argument(
-        "--video",
-        action="store_true",
-        help="also an animated top-down GIF, <run>.gif or trial<N>.gif (re-runs the trial: "
-        "this runs the controllers the folder's scenario names)",
-    )
-    plot.add_argument(
-        "--trial",
-        type=int,
-        default=0,
-        help="which trial of a batch folder --video re-runs (default 0)",
-    )
-    plot.set_defaults(func=_cmd_plot)
+    add_plot_command(sub)
 
 
 def _cmd_batch(args: argparse.Namespace) -> None:
     from bullet_cbf.batch import run_batch
 
     with _batch_errors():
+        opts = _options(args)
         res = run_batch(
             args.scenario,
-            args.trials,
+            opts.trials,
             args.out,
             controllers=_controller_overrides(args.controller),
             controller_timeout=args.controller_timeout,
-            **_batch_run_options(args),
+            **opts.run_kwargs(),
         )
     n = len(res.rows)
     print(
@@ -279,17 +270,20 @@ def _cmd_batch(args: argparse.Namespace) -> None:
     )
 
 
-def _batch_run_options(args: argparse.Namespace) -> dict[str, object]:
-    """The options every batch-running command passes on (see :func:`_batch_options`)."""
-    return {
-        "seed": args.seed,
-        "duration": args.duration,
-        "workers": args.workers,
-        "backend": args.backend,
-        "ray_address": args.ray_address,
-        "retry_failed": args.retry_failed,
-        "progress": not args.no_progress,
-    }
+def _options(args: argparse.Namespace) -> BatchOptions:
+    """The options of every batch-running command (see :func:`_batch_options`), checked."""
+    from bullet_cbf.batch import BatchOptions
+
+    return BatchOptions(
+        trials=args.trials,
+        seed=args.seed,
+        workers=args.workers,
+        backend=args.backend,
+        ray_address=args.ray_address,
+        duration=args.duration,
+        retry_failed=args.retry_failed,
+        progress=not args.no_progress,
+    )
 
 
 @contextlib.contextmanager
@@ -312,39 +306,20 @@ def _batch_errors() -> Iterator[None]:
 def _cmd_reproduce(args: argparse.Namespace) -> None:
     from bullet_cbf import experiments
 
+    own = {"barrier": args.barrier, "scenario": args.scenario}
+    takes = {"causality": ("scenario",)}.get(args.experiment, ("barrier",))
+    for name, value in own.items():
+        if value is not None and name not in takes:
+            raise UserError(f"--{name}: not an option of 'reproduce {args.experiment}'")
+    kwargs: dict[str, object] = {}
+    if args.barrier:
+        kwargs["forms"] = tuple(dict.fromkeys(args.barrier))
+    if args.scenario is not None:
+        kwargs["scenario"] = args.scenario
     with _batch_errors():
-        trials = {} if args.trials is None else {"trials": args.trials}
-        forms = {} if not args.barrier else {"forms": tuple(dict.fromkeys(args.barrier))}
-        paths = experiments.reproduce(
-            args.experiment,
-            args.out,
-            **trials,
-            **forms,
-            **_batch_run_options(args),
-        )
+        paths = experiments.reproduce(args.experiment, args.out, _options(args), **kwargs)
     print(paths["md"].read_text(), end="")
     print("wrote " + ", ".join(str(p) for p in paths.values()))
-
-
-def _cmd_plot(args: argparse.Namespace) -> None:
-    from bullet_cbf.figures import plots
-    from bullet_cbf.sim import output
-
-    out = args.out if args.out is not None else args.folder / output.FIGURES
-    try:
-        if not args.folder.is_dir():
-            raise plots.PlotError(f"{args.folder}: no such folder")
-        output.check_writable(out)
-        written = plots.plot_folder(args.folder, args.out)
-        if args.video:
-            from bullet_cbf.figures import video
-
-            gif = video.video_of_folder(args.folder, args.out, trial=args.trial, announce=print)
-            written.append(gif)
-    except (plots.PlotError, output.FolderError) as exc:
-        raise UserError(str(exc)) from None
-    for path in written:
-        print(f"wrote {path}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,9 +16,13 @@ is the CMS label score of that tick (``index``: the index of the window ending
 * :func:`figure_cms` draws the paper's Fig. 1 (right): the index of every pair
   involving the target over time, one line per neighbour, the truly active
   intervals shaded in the neighbour's colour, the threshold ε_R dashed.
-* ``python -m bullet_cbf.experiments.causality_eval RUN_DIR`` writes ``RUN_DIR/cms.png`` from the
-  ``causality.csv`` of a ``bullet-cbf run`` folder; ``--evaluate N`` instead prints
-  the :func:`evaluate` report of seeds 0..N−1 of a scenario as JSON.
+* ``bullet-cbf reproduce causality`` (:mod:`.causality_report`) evaluates seeded
+  trials of a scenario and writes the report; ``bullet-cbf plot RUN`` draws Fig. 1
+  (right) of a run folder with ``causality.csv``.
+
+The trials run on the batch backends (:mod:`bullet_cbf.batch.backends`, a local process
+pool or Ray) with :func:`trial_task` as the task; no trial row is stored (a trial's
+records are per tick and neighbour), so nothing resumes.
 
 Pair types (of the neighbour k at the tick, from the simulator's ground truth):
 
@@ -33,14 +37,10 @@ A type (or neighbour) with no positive or no negative tick has no AUC (None).
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
-import tomllib
+import time
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -49,16 +49,15 @@ import numpy as np
 from bullet_cbf import scenario as scenario_mod
 from bullet_cbf.causality import roc_auc
 from bullet_cbf.figures.causality import figure_cms, figure_snapshot
-from bullet_cbf.sim.output import jsonable
 
 __all__ = [
     "PAIR_TYPES",
     "evaluate",
     "figure_cms",
     "figure_snapshot",
-    "main",
     "rescore",
     "run_trials",
+    "trial_task",
 ]
 
 PAIR_TYPES = ("ring", "merging", "ego")
@@ -90,11 +89,14 @@ def _types_now(sim: Any, target: str) -> dict[str, str]:
     return out
 
 
-def run_trial(sc: scenario_mod.Scenario, seed: int) -> dict[str, Any]:
-    """One seeded trial: the monitor's records with pair types, and the trial's metrics."""
+def run_trial(
+    sc: scenario_mod.Scenario, seed: int, duration: float | None = None
+) -> dict[str, Any]:
+    """One seeded trial: the monitor's records with pair types, and the trial's metrics
+    (``duration``: simulated time [s], default the scenario's)."""
     from bullet_cbf.sim import Simulation
 
-    with Simulation(sc, seed=seed) as sim:
+    with Simulation(sc, seed=seed, duration=duration) as sim:
         if sim.online is None:
             raise ValueError(f"{sc.source}: the scenario has no [learning] target")
         target = sim.online.target
@@ -128,31 +130,46 @@ def run_trial(sc: scenario_mod.Scenario, seed: int) -> dict[str, Any]:
     }
 
 
-_WORKER_SCENARIO: scenario_mod.Scenario | None = None
-"""The scenario of a worker process (sent once, by the pool's initializer)."""
+def trial_task(spec: dict[str, Any]) -> dict[str, Any]:
+    """The batch backends' task (:data:`bullet_cbf.batch.backends.Task`): :func:`run_trial`
+    of a spec ``{"index", "scenario", "trial_seed", "duration"}``; the trial is the row's."""
+    from bullet_cbf.batch.backends import worker_perf
 
-
-def _init_worker(sc: scenario_mod.Scenario) -> None:
-    global _WORKER_SCENARIO
-    _WORKER_SCENARIO = sc
-
-
-def _trial_job(seed: int) -> dict[str, Any]:
-    assert _WORKER_SCENARIO is not None
-    return run_trial(_WORKER_SCENARIO, seed)
+    t0 = time.perf_counter()
+    trial = run_trial(spec["scenario"], spec["trial_seed"], spec["duration"])
+    row = {"index": spec["index"], "status": "ok", "trial": trial}
+    return {"row": row, "perf": worker_perf(spec["index"], t0)}
 
 
 def run_trials(
-    sc: scenario_mod.Scenario | str | Path, seeds: Iterable[int], workers: int = 1
+    sc: scenario_mod.Scenario | str | Path,
+    seeds: Iterable[int],
+    workers: int | None = 1,
+    backend: str = "local",
+    ray_address: str | None = None,
+    duration: float | None = None,
 ) -> list[dict[str, Any]]:
-    """:func:`run_trial` for every seed, in seed order (processes when ``workers > 1``)."""
+    """:func:`run_trial` for every seed, in seed order: in this process with one local
+    worker, else on a batch backend (``workers`` None: all CPUs or the cluster's)."""
+    from bullet_cbf.batch.backends import make_backend
+
     sc = _load(sc)
     seeds = [int(s) for s in seeds]
-    if workers <= 1 or len(seeds) <= 1:
-        return [run_trial(sc, s) for s in seeds]
-    n = min(workers, len(seeds))
-    with ProcessPoolExecutor(max_workers=n, initializer=_init_worker, initargs=(sc,)) as ex:
-        return list(ex.map(_trial_job, seeds))
+    if backend == "local" and (workers == 1 or len(seeds) <= 1):
+        return [run_trial(sc, s, duration) for s in seeds]
+    specs = [
+        {"index": i, "scenario": sc, "trial_seed": s, "duration": duration}
+        for i, s in enumerate(seeds)
+    ]
+    pool = make_backend(backend, None if workers is None else min(workers, len(seeds)), ray_address)
+    try:
+        rows = {r["row"]["index"]: r["row"] for r in pool.map_unordered(specs, trial_task)}
+    finally:
+        pool.close()
+    failed = [r for r in rows.values() if r["status"] != "ok"]
+    if failed:  # a worker died (an exception in a trial propagates as it is)
+        raise RuntimeError(f"trial {failed[0]['index']}: {failed[0]['error']}")
+    return [rows[i]["trial"] for i in range(len(seeds))]
 
 
 # -- scoring --------------------------------------------------------------------------------
@@ -333,47 +350,3 @@ def _variants(trials: list[dict[str, Any]], types_a: np.ndarray, truth_a: np.nda
                 row[ty] = _auc(s[m], truth_a[m])
             out[f"lag {lag}, {gname}"] = row
     return out
-
-
-# -- command line ---------------------------------------------------------------------------
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m bullet_cbf.experiments.causality_eval RUN_DIR [--out PNG]`` writes
-    RUN_DIR/cms.png; ``python -m bullet_cbf.experiments.causality_eval SCENARIO --evaluate N
-    [--workers W]`` prints
-    the evaluation of seeds 0..N−1 as JSON."""
-    p = argparse.ArgumentParser(
-        prog="python -m bullet_cbf.experiments.causality_eval", description=main.__doc__
-    )
-    p.add_argument("path", help="a bullet-cbf run folder (or, with --evaluate, a scenario)")
-    p.add_argument("--out", help="output PNG (default RUN_DIR/cms.png)")
-    p.add_argument("--threshold", type=float, help="ε_R to draw (default: from summary.json)")
-    p.add_argument("--evaluate", type=int, metavar="N", help="evaluate seeds 0..N-1 of a scenario")
-    p.add_argument("--first-seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1)
-    args = p.parse_args(argv)
-    try:
-        if args.evaluate is not None:
-            seeds = range(args.first_seed, args.first_seed + args.evaluate)
-            rep = evaluate(args.path, seeds, workers=args.workers)
-            rep.pop("per_trial")
-            print(json.dumps(jsonable(rep), indent=1))
-            return 0
-        run = Path(args.path)
-        out = Path(args.out) if args.out else run / "cms.png"
-        figure_cms(run, out, threshold=args.threshold)
-    except (
-        FileNotFoundError,
-        ValueError,
-        scenario_mod.ScenarioError,
-        tomllib.TOMLDecodeError,
-    ) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {out}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

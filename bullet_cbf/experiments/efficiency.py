@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from bullet_cbf.batch import BatchError, read_rows, run_batch
+from bullet_cbf.batch import BatchError, BatchOptions, read_rows, run_batch
 from bullet_cbf.batch.backends import make_backend
 from bullet_cbf.experiments.report import Column, Stat, write_table
 
@@ -67,41 +67,31 @@ def run_grid(
     out: Path,
     scenarios: dict[str, Any],
     methods: dict[str, dict[str, str]],
-    trials: int,
-    seed: int = 0,
-    workers: int | None = None,
-    backend: str = "local",
-    ray_address: str | None = None,
-    duration: float | None = None,
-    retry_failed: bool = False,
-    progress: bool = True,
+    options: BatchOptions,
 ) -> dict[tuple[str, str], list[dict[str, Any]]]:
     """One batch per (scenario key, method) in ``out/<key>/<method>``; rows by index.
 
     ``scenarios`` maps a key (a relative folder, e.g. ``hocbf/ramp_merge``) to a
     loaded :class:`~bullet_cbf.scenario.Scenario`, so every method of a key runs the
-    same text.  The code cannot be pinned that way: :func:`grid_provenance` tells
+    same text; ``options`` (``trials`` given) hold for every batch, which share one
+    backend.  The code cannot be pinned that way: :func:`grid_provenance` tells
     afterwards whether all batches ran the same sources.
     """
-    if not isinstance(trials, int) or trials < 1:
-        raise BatchError(f"--trials: must be a whole number >= 1 (got {trials})")
-    shared = make_backend(backend, workers, ray_address)
+    if options.trials is None:
+        raise BatchError("--trials: must be a whole number >= 1 (got None)")
+    shared = make_backend(options.backend, options.workers, options.ray_address)
     rows = {}
     try:
         for key, sc in scenarios.items():
             for name, controllers in methods.items():
                 res = run_batch(
                     sc,
-                    trials,
+                    options.trials,
                     out / key / name,
-                    seed=seed,
                     controllers=controllers,
-                    duration=duration,
-                    backend=shared,
-                    retry_failed=retry_failed,
-                    progress=progress,
+                    **(options.run_kwargs() | {"backend": shared}),
                 )
-                rows[key, name] = [r for r in res.rows if r["index"] < trials]
+                rows[key, name] = [r for r in res.rows if r["index"] < options.trials]
     finally:
         shared.close()
     return rows
@@ -298,21 +288,21 @@ def efficiency_scenarios(
 
 def reproduce_efficiency(
     out: Path,
-    trials: int = 100,
-    seed: int = 0,
+    options: BatchOptions | None = None,
     scenarios: tuple[str, ...] | None = None,
     forms: tuple[str, ...] = EFFICIENCY_FORMS,
     figure: bool = True,
-    **options: Any,
 ) -> dict[str, Path]:
     """Run the efficiency experiment into ``out``; write ``efficiency.{md,csv,json}`` and
     the paper-style figure of a representative paired seed
-    (:mod:`bullet_cbf.figures.efficiency`)."""
+    (:mod:`bullet_cbf.figures.efficiency`); ``options.trials`` defaults to the paper's 100."""
     from bullet_cbf.batch import git_commit
     from bullet_cbf.sim.output import versions
 
+    options = (options or BatchOptions()).with_trials(100)
+    trials, seed = options.trials, options.seed
     keys = efficiency_scenarios(scenarios, forms)
-    grid = run_grid(out, keys, EFFICIENCY_METHODS, trials, seed, **options)
+    grid = run_grid(out, keys, EFFICIENCY_METHODS, options)
     rows = efficiency_rows(grid)
     provenance, warnings = grid_provenance(out, list(grid))
     meta = {
@@ -320,7 +310,7 @@ def reproduce_efficiency(
         "experiment": "efficiency",
         "trials": trials,
         "seed": seed,
-        "duration": options.get("duration"),
+        "duration": options.duration,
         "methods": EFFICIENCY_METHODS,
         "scenarios": {k: EFFICIENCY_SCENARIOS.get(k.rsplit("/", 1)[-1], "") for k in keys},
         "versions": versions(),
@@ -333,7 +323,7 @@ def reproduce_efficiency(
         from bullet_cbf.figures.efficiency import representative_figure
 
         paths |= representative_figure(
-            out, grid, keys, EFFICIENCY_METHODS, duration=options.get("duration")
+            out, grid, keys, EFFICIENCY_METHODS, duration=options.duration
         )
     return paths
 

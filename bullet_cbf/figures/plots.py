@@ -74,21 +74,17 @@ def read_trajectory(folder: Path) -> dict[str, dict[str, np.ndarray]]:
 def safety_radius(folder: Path, summary: dict[str, Any], ego: str) -> tuple[float, str]:
     """R_safe of the ego [m] and where it came from.
 
-    ``summary.json`` records it (``safety_radius``); for older folders the scenario copy
-    beside it (or the shipped scenario of that name) is read as plain TOML.  The scenario
-    is never *loaded*: validation imports its controller files, and plotting a folder
-    someone sent must not run their code.
+    ``summary.json`` records it (``safety_radius``); for older folders the run's
+    scenario file (:func:`~bullet_cbf.figures.folders.run_scenario_files`) is read as plain
+    TOML.  The scenario is never *loaded*: validation imports its controller files, and
+    plotting a folder someone sent must not run their code.
     """
     radii = summary.get("safety_radius")
     if isinstance(radii, dict) and _is_number(radii.get(ego)):
         return float(radii[ego]), "summary.json"
-    from bullet_cbf.paths import SCENARIOS_DIR
+    from bullet_cbf.figures.folders import run_scenario_files
 
-    candidates = [folder / "scenario.toml", folder.parent / "scenario.toml"]
-    name = summary.get("scenario")
-    if isinstance(name, str) and name.isidentifier():
-        candidates.append(SCENARIOS_DIR / f"{name}.toml")
-    for path in candidates:
+    for path, _ in run_scenario_files(folder, summary):
         radius = _radius_in_toml(path, ego)
         if radius is not None:
             return radius, path.name
@@ -358,6 +354,7 @@ def plot_folder(folder: Path, out: Path | None = None) -> list[Path]:
 
 def _plot_folder(folder: Path, out: Path) -> list[Path]:
     from bullet_cbf.batch import RESULTS, read_rows
+    from bullet_cbf.experiments.alpha_table.layout import form_folders
     from bullet_cbf.experiments.efficiency import load_grid
 
     if (folder / "trajectory.csv").exists():
@@ -367,17 +364,13 @@ def _plot_folder(folder: Path, out: Path) -> list[Path]:
         ident = manifest["identity"]
         method = (ident.get("controllers") or {}).get("ego") or "scenario controllers"
         return plot_completion({(ident["scenario"], method): read_rows(folder)}, out)
-    if (folder / "alpha_table.json").exists() and (folder / "trials" / RESULTS).exists():
+    forms = form_folders(folder)
+    if forms:  # one folder per barrier form, or one form's folder itself
         from bullet_cbf.experiments.alpha_table.figures import plot_errors
 
-        return plot_errors(read_rows(folder / "trials"), out)
-    forms = sorted(p.parent for p in folder.glob(f"*/trials/{RESULTS}"))
-    if forms and all((f.parent / "alpha_table.json").exists() for f in forms):
-        from bullet_cbf.experiments.alpha_table.figures import (
-            plot_errors,  # one table per barrier form
-        )
-
-        return [p for f in forms for p in plot_errors(read_rows(f), out / f.parent.name)]
+        if forms == [folder]:
+            return plot_errors(read_rows(folder / "trials"), out)
+        return [p for f in forms for p in plot_errors(read_rows(f / "trials"), out / f.name)]
     grid = load_grid(folder)
     if grid:
         written = plot_completion(grid, out)

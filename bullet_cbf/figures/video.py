@@ -94,24 +94,16 @@ def record(
 def _run_source(folder: Path) -> tuple[Any, int, dict[str, str], float | None, str]:
     """(scenario, seed, controllers, duration, label) of a ``bullet-cbf run`` folder.
 
-    The scenario is its ``scenario.toml`` copy (relative controller paths resolve where
-    the original file was, ``scenario_path``), else the original file, else the shipped
-    scenario of that name; the one whose text matches ``scenario_sha256``.
+    The scenario is the first of :func:`~bullet_cbf.figures.folders.run_scenario_files`
+    (its ``scenario.toml`` copy first) whose text matches ``scenario_sha256``.
     """
     from bullet_cbf import scenario
+    from bullet_cbf.figures.folders import run_scenario_files
     from bullet_cbf.figures.plots import PlotError
 
     summary = json.loads((folder / "summary.json").read_text())
     want = summary.get("scenario_sha256")
-    original = summary.get("scenario_path")
-    original = Path(original) if isinstance(original, str) else None
-    candidates: list[tuple[str | Path, Path | None]] = []
-    if (folder / "scenario.toml").is_file():
-        candidates.append((folder / "scenario.toml", original.parent if original else None))
-    if original is not None:
-        candidates.append((original, None))
-    if isinstance(summary.get("scenario"), str):
-        candidates.append((summary["scenario"], None))
+    candidates = run_scenario_files(folder, summary)
     for cand, base in candidates:
         try:
             sc = scenario.load(cand, base)
@@ -134,19 +126,14 @@ def _run_source(folder: Path) -> tuple[Any, int, dict[str, str], float | None, s
 
 
 def _batch_source(folder: Path, trial: int) -> tuple[Any, int, dict[str, str], float | None, str]:
-    from bullet_cbf import scenario
-    from bullet_cbf.batch import MANIFEST, SCENARIO_COPY, trial_seed
+    from bullet_cbf.batch import BatchError, folder_trial
     from bullet_cbf.figures.plots import PlotError
 
-    manifest = json.loads((folder / MANIFEST).read_text())
-    ident = manifest["identity"]
-    if not 0 <= trial < manifest["trials"]:
-        raise PlotError(f"--trial: {folder} has trials 0..{manifest['trials'] - 1}")
-    original = manifest.get("scenario_path")
-    base = Path(original).parent if isinstance(original, str) else None
-    sc = scenario.loads((folder / SCENARIO_COPY).read_text(), manifest["scenario_source"], base)
-    seed = trial_seed(ident["seed"], trial)
-    return sc, seed, ident["controllers"], ident["duration"], f"trial{trial}"
+    try:
+        got = folder_trial(folder, trial)
+    except BatchError as exc:
+        raise PlotError(str(exc)) from None
+    return got.scenario, got.seed, got.controllers, got.duration, f"trial{trial}"
 
 
 def video_of_folder(

@@ -6,7 +6,6 @@ The trial: :mod:`bullet_cbf.experiments.alpha_table.trial`."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -23,20 +22,14 @@ H_MAX = 4.0
 
 
 def _trial_from_folder(folder: Path, index: int) -> tuple[Any, int, float | None]:
-    """The base scenario, trial seed and duration of trial ``index`` of a batch folder."""
-    from bullet_cbf.batch import trial_seed
-    from bullet_cbf.scenario import from_text
+    """The base scenario, trial seed and duration of trial ``index`` of an alpha-table
+    folder (or its ``trials`` batch folder)."""
+    from bullet_cbf.batch import folder_trial
 
     folder = Path(folder)
-    if (folder / "trials" / "manifest.json").exists():
-        folder = folder / "trials"
-    manifest_path = folder / "manifest.json"
-    if not manifest_path.exists():
-        raise FileNotFoundError(f"{folder}: no manifest.json (not an alpha-table folder)")
-    manifest = json.loads(manifest_path.read_text())
-    ident = manifest["identity"]
-    base = from_text((folder / "scenario.toml").read_text(), manifest["scenario_source"])
-    return base, trial_seed(ident["seed"], index), ident["duration"]
+    trials = folder / "trials" if (folder / "trials" / "manifest.json").exists() else folder
+    got = folder_trial(trials, index)
+    return got.scenario, got.seed, got.duration
 
 
 def trial_figures(

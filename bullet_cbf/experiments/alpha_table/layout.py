@@ -2,12 +2,14 @@
 (:class:`TableLayout`), the base scenario (:func:`table_scenario`) and each trial's
 random draws and scenario (:func:`draw`, :func:`trial_scenario`).  The pace car it
 adds is :class:`bullet_cbf.experiments.alpha_table.trial.PaceCar` (named by that path
-in the scenario text, which batch folders store)."""
+in the scenario text, which batch folders store); the folders ``reproduce alpha-table``
+writes (:func:`form_folders`)."""
 
 from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -132,3 +134,16 @@ def trial_scenario(base: Any, seed: int, layout: TableLayout = LAYOUT) -> tuple[
         vehicles.append(v)
     spec = base.spec.model_copy(update={"vehicles": vehicles})
     return Scenario(spec, base.source, base.text), np.asarray(d["alpha"])
+
+
+def form_folders(folder: Path) -> list[Path]:
+    """The one-barrier-form folders (``alpha_table.json`` and ``trials/results.jsonl``) of
+    an alpha-table folder: ``[folder]`` when it is one, else its subfolders when all that
+    hold trials are ones (``reproduce alpha-table``'s OUT), else none."""
+    from bullet_cbf.batch.store import RESULTS
+
+    folder = Path(folder)
+    if (folder / "alpha_table.json").exists() and (folder / "trials" / RESULTS).exists():
+        return [folder]
+    found = sorted(p.parent.parent for p in folder.glob(f"*/trials/{RESULTS}"))
+    return found if found and all((f / "alpha_table.json").exists() for f in found) else []

@@ -5,17 +5,16 @@ runs the trials as a batch (``run_batch(task=batch_task)``: one resumable row pe
 in ``OUT/trials/results.jsonl``) and writes ``OUT/alpha_table.{md,csv,json}`` with the
 paper's columns (average and std of the MSE, all trials and the best 95 %) per method,
 the paper's values and our relative error, and Fig. 2a/2b of one representative trial
-into ``OUT/figures``.  The trial is :mod:`.trial` (its names are importable from here),
+into ``OUT/figures`` (``bullet-cbf plot OUT --fig2 [--trial N]`` draws them again, for any
+trial: :func:`rerun_figures`).  The trial is :mod:`.trial` (its names are importable from here),
 the figures :mod:`.figures`; how the trial is set up, what data each method sees and
 why: the README, "The α table (paper Table I)".
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from bullet_cbf.batch.options import BatchOptions
 from bullet_cbf.experiments.alpha_table.figures import trial_figures
 from bullet_cbf.experiments.alpha_table.layout import (
     LAYOUT,
@@ -31,6 +31,7 @@ from bullet_cbf.experiments.alpha_table.layout import (
     REFERENCE_KEYS,
     TableLayout,
     draw,
+    form_folders,
     table_scenario,
     trial_scenario,
 )
@@ -54,9 +55,9 @@ __all__ = [  # the trial's names stay importable from here (PaceCar: the scenari
     "batch_task",
     "draw",
     "estimate_all",
-    "main",
     "representative_trial",
     "reproduce_alpha_table",
+    "rerun_figures",
     "run_trial",
     "table_rows",
     "table_scenario",
@@ -220,48 +221,28 @@ ALPHA_FORMS = ("hocbf", "paper")
 
 def reproduce_alpha_table(
     out: Path,
-    trials: int = 200,
-    seed: int = 0,
-    workers: int | None = None,
-    backend: str = "local",
-    ray_address: str | None = None,
-    duration: float | None = None,
-    retry_failed: bool = False,
-    progress: bool = True,
+    options: BatchOptions | None = None,
     figures: bool = True,
     forms: tuple[str, ...] = ALPHA_FORMS,
 ) -> dict[str, Path]:
     """One table per barrier form: trials in ``out/<form>/trials``, the table in
-    ``out/<form>/alpha_table.*``, and both tables in ``out/alpha_table.md``."""
+    ``out/<form>/alpha_table.*``, and both tables in ``out/alpha_table.md``;
+    ``options.trials`` defaults to the paper's 200."""
     from bullet_cbf.sim.output import write_atomic
 
     out = Path(out)
+    options = (options or BatchOptions()).with_trials(200)
     paths: dict[str, Path] = {}
     parts = []
     for form in forms:
-        mine = _reproduce_form(
-            out / form, form, trials, seed, workers, backend, ray_address, duration,
-            retry_failed, progress, figures,
-        )  # fmt: skip
+        mine = _reproduce_form(out / form, form, options, figures)
         parts.append(mine["md"].read_text())
         paths |= {f"{form}_{k}": v for k, v in mine.items()}
     write_atomic(out / "alpha_table.md", "\n".join(parts))
     return {"md": out / "alpha_table.md"} | paths
 
 
-def _reproduce_form(
-    out: Path,
-    form: str,
-    trials: int,
-    seed: int,
-    workers: int | None,
-    backend: str,
-    ray_address: str | None,
-    duration: float | None,
-    retry_failed: bool,
-    progress: bool,
-    figures: bool,
-) -> dict[str, Path]:
+def _reproduce_form(out: Path, form: str, options: BatchOptions, figures: bool) -> dict[str, Path]:
     """Run (or resume) one form's trials into ``out/trials`` and write ``out/alpha_table.*``."""
     from bullet_cbf import scenario
     from bullet_cbf.batch import BatchError, git_commit, run_batch
@@ -272,19 +253,8 @@ def _reproduce_form(
         base = scenario.with_barrier(table_scenario(), form)
     except scenario.ScenarioError as exc:
         raise BatchError(str(exc)) from None
-    res = run_batch(
-        base,
-        trials,
-        out / "trials",
-        seed=seed,
-        duration=duration,
-        workers=workers,
-        backend=backend,
-        ray_address=ray_address,
-        retry_failed=retry_failed,
-        progress=progress,
-        task=batch_task,
-    )
+    trials, seed, duration = options.trials, options.seed, options.duration
+    res = run_batch(base, trials, out / "trials", task=batch_task, **options.run_kwargs())
     rows = [r for r in res.rows if r["index"] < trials]
     report, counts = table_rows(rows)
     meta = {
@@ -325,6 +295,30 @@ def representative_trial(rows: list[dict[str, Any]]) -> int | None:
     return int(ok[(len(ok) - 1) // 2]["index"])
 
 
+def rerun_figures(folder: Path, out: Path, trial: int | None = None) -> list[Path]:
+    """Fig. 2a/2b (:func:`trial_figures`, which re-runs the trial) of trial ``trial``
+    (default: :func:`representative_trial`) of an alpha-table folder into ``out``: one
+    barrier form's folder (``trials/``), or a reproduce folder, each form's into
+    ``out/<form>``.  Raises :class:`~bullet_cbf.batch.BatchError` naming the folder."""
+    from bullet_cbf.batch import RESULTS, BatchError, read_rows
+
+    folder, out = Path(folder), Path(out)
+    found = form_folders(folder)
+    if not found:
+        raise BatchError(
+            f"--fig2: {folder} is not an alpha-table folder (no alpha_table.json and "
+            f"trials/{RESULTS})"
+        )
+    forms = [(folder, out)] if found == [folder] else [(f, out / f.name) for f in found]
+    written: list[Path] = []
+    for form, dest in forms:
+        index = representative_trial(read_rows(form / "trials")) if trial is None else trial
+        if index is None:
+            raise BatchError(f"--fig2: {form} has no trial with an Ours w/CMS estimate")
+        written += trial_figures(form, index, dest)
+    return written
+
+
 def timing_share(folder: Path) -> dict[str, float] | None:
     """Share of the tick spent in learning, from ``folder/perf.json`` (this run's trials)."""
     path = Path(folder) / "perf.json"
@@ -341,57 +335,3 @@ def timing_share(folder: Path) -> dict[str, float] | None:
         "learning_ms_per_tick": 1e3 * sum(p["learning_s"] for p in perf) / ticks,
         "tick_ms": 1e3 * sum(p["tick_s"] for p in perf) / ticks,
     }
-
-
-# -- python -m bullet_cbf.experiments.alpha_table.table figures ... ----------------------------
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m bullet_cbf.experiments.alpha_table.table",
-        description="Fig. 2a/2b of alpha-table trials (each is re-run: same seed, same data).",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-    fig = sub.add_parser("figures", help="Fig. 2a and 2b of trials of a reproduce folder")
-    fig.add_argument(
-        "folders", nargs="*", type=Path, help="reproduce alpha-table OUT folders (or OUT/trials)"
-    )
-    fig.add_argument(
-        "--trial",
-        type=int,
-        action="append",
-        help="trial index (repeatable; default: the trial with the median Ours w/CMS error)",
-    )
-    fig.add_argument(
-        "--seed",
-        type=int,
-        action="append",
-        help="a fresh trial with this seed (no folder needed; repeatable)",
-    )
-    fig.add_argument("--duration", type=float, help="with --seed: simulated time [s]")
-    fig.add_argument("--out", type=Path, help="where to write (default: FOLDER/figures)")
-    args = parser.parse_args(argv)
-    if not args.folders and not args.seed:
-        parser.error("give a folder or --seed")
-    written: list[Path] = []
-    try:
-        for folder in args.folders:
-            from bullet_cbf.batch.store import read_rows
-
-            sub_folder = folder / "trials" if (folder / "trials").exists() else folder
-            picks = args.trial or [representative_trial(read_rows(sub_folder))]
-            for index in picks:
-                if index is None:
-                    raise FileNotFoundError(f"{folder}: no trial with an Ours w/CMS estimate")
-                written += trial_figures(folder, index, args.out or folder / "figures")
-        for seed in args.seed or []:
-            out = args.out or Path("runs") / "alpha-figures"
-            written += trial_figures(None, 0, out, seed=seed, duration=args.duration)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"alpha_table: error: {exc}", file=sys.stderr)
-        return 2
-    for p in written:
-        print(f"wrote {p}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

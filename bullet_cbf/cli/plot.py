@@ -1,0 +1,82 @@
+"""``bullet-cbf plot``: the figures of a run, batch or reproduce folder
+(:mod:`bullet_cbf.figures`), and the two that re-run a trial (``--video``, ``--fig2``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from bullet_cbf.cli.errors import UserError
+
+
+def add_plot_command(sub: argparse._SubParsersAction) -> None:
+    plot = sub.add_parser(
+        "plot",
+        help="paper-style figures of a run, batch or reproduce folder",
+        description="Figures into OUT (default FOLDER/figures), each as PNG (200 dpi) and "
+        "PDF. A run folder: control_deviation.png/.pdf, distance.png/.pdf, and with "
+        "causality.csv causality.png/.pdf. A batch or 'reproduce efficiency' folder: "
+        "completion_times.png/.pdf. A 'reproduce alpha-table' folder: alpha_errors.png/.pdf, "
+        "and with --fig2 Fig. 2a/2b (alpha_plane_trial<N>.png, alpha_time_trial<N>.png, "
+        "alpha_trace_trial<N>.csv). Plotting reads only the folder's files and never runs "
+        "its controllers; --video and --fig2 re-run a trial (running the scenario's "
+        "controllers).",
+    )
+    plot.add_argument(
+        "folder", type=Path, help="a run, batch or reproduce (efficiency, alpha-table) folder"
+    )
+    plot.add_argument("--out", type=Path, help="where to write (default: FOLDER/figures)")
+    plot.add_argument(
+        "--video",
+        action="store_true",
+        help="also an animated top-down GIF, <run>.gif or trial<N>.gif (re-runs the trial: "
+        "this runs the controllers the folder's scenario names)",
+    )
+    plot.add_argument(
+        "--fig2",
+        action="store_true",
+        help="also Fig. 2a/2b of a trial of an alpha-table folder (re-runs the trial: this "
+        "runs the controllers the folder's scenario names)",
+    )
+    plot.add_argument(
+        "--trial",
+        type=int,
+        help="which trial --video (of a batch folder; default 0) or --fig2 (default: the one "
+        "with the median Ours w/CMS error) re-runs",
+    )
+    plot.set_defaults(func=cmd_plot)
+
+
+def cmd_plot(args: argparse.Namespace) -> None:
+    from bullet_cbf.batch import BatchError
+    from bullet_cbf.figures import plots
+    from bullet_cbf.sim import output
+
+    out = args.out if args.out is not None else args.folder / output.FIGURES
+    try:
+        if not args.folder.is_dir():
+            raise plots.PlotError(f"{args.folder}: no such folder")
+        output.check_writable(out)
+        if args.fig2:  # before anything is written
+            from bullet_cbf.experiments.alpha_table.layout import form_folders
+
+            if not form_folders(args.folder):
+                raise plots.PlotError(f"--fig2: {args.folder} is not an alpha-table folder")
+        written = plots.plot_folder(args.folder, args.out)
+        if args.video:
+            from bullet_cbf.figures import video
+
+            trial = 0 if args.trial is None else args.trial
+            written.append(video.video_of_folder(args.folder, args.out, trial, announce=print))
+        if args.fig2:
+            from bullet_cbf.experiments.alpha_table.table import rerun_figures
+
+            print(
+                f"--fig2: re-running a trial of {args.folder}: this loads and runs the "
+                f"controllers its scenario names"
+            )
+            written += rerun_figures(args.folder, out, args.trial)
+    except (plots.PlotError, output.FolderError, BatchError) as exc:
+        raise UserError(str(exc)) from None
+    for path in written:
+        print(f"wrote {path}")
