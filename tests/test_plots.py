@@ -147,6 +147,16 @@ def test_plot_of_an_empty_folder_exits_2_with_one_message(
     assert len(msgs) == 1 and "nothing to plot" in msgs[0]
 
 
+def test_fig2_of_a_folder_that_is_no_alpha_table_exits_2_naming_the_option(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    code, _, err = run_cli(capsys, "plot", tmp_path, "--fig2")
+    assert code == 2
+    msgs = [line for line in err.splitlines() if line.startswith("bullet-cbf: error:")]
+    assert len(msgs) == 1 and "--fig2" in msgs[0] and "alpha-table" in msgs[0]
+    assert not (tmp_path / "figures").exists()
+
+
 # -- plotting never runs the folder's code ---------------------------------------------------
 EVIL = """
 from pathlib import Path
