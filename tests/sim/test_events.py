@@ -28,7 +28,7 @@ from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.scenario.events import EventSpec
 from bullet_cbf.sim import Simulation, events, output
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
 SEED = 0
 NEAR_MERGE_30 = {"type": "near_merge", "vehicle": "ego", "distance": 30.0}

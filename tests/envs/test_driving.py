@@ -38,7 +38,7 @@ from bullet_cbf.envs import ENV_IDS, CbfSafetyFilter, ScenarioEnv
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.scenario import ScenarioError, shipped_names
 
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]
 
 CASES = {
     "bullet_cbf/RampMerge-v0": {},

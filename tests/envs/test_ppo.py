@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "train_ppo.py"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "train_ppo.py"
 
 
 def _example():

@@ -34,7 +34,7 @@ from bullet_cbf.batch import BatchError, run_batch, trial, trial_seed
 from bullet_cbf.experiments import efficiency as experiments
 from bullet_cbf.sim import Simulation
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SHORT = 3.0
 """Duration of a test trial [s] (the cars are still approaching the merge)."""
 
