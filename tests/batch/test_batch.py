@@ -26,7 +26,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from bullet_cbf import batch, cli, scenario
@@ -101,12 +100,19 @@ def wait_for_rows(folder: Path, n: int, proc: subprocess.Popen, timeout: float =
 
 
 # -- seeds and rows -------------------------------------------------------------------------
+TRIAL_SEEDS_7 = [2083679832, 369571992, 1009178997, 3466196061]
+"""``trial_seed(7, i)`` for i = 0..3 as batch folders written so far hold them (pinned, so
+that a rerun resumes those folders with the same trials)."""
+
+
 def test_trial_seeds_come_from_the_batch_seed_and_the_index() -> None:
+    """Distinct uint32 seeds, the same on every call, none shared with the neighbouring
+    batch seeds' trials (as ``seed + index`` would share them), and the stored values."""
     seeds = [trial_seed(7, i) for i in range(50)]
-    assert len(set(seeds)) == 50
+    assert len(set(seeds)) == 50 and all(0 <= s < 2**32 for s in seeds)
     assert seeds == [trial_seed(7, i) for i in range(50)]
-    assert seeds[3] == int(np.random.SeedSequence([7, 3]).generate_state(1)[0])
-    assert trial_seed(8, 3) != seeds[3]
+    assert not set(seeds) & {trial_seed(b, i) for b in (6, 8) for i in range(50)}
+    assert seeds[: len(TRIAL_SEEDS_7)] == TRIAL_SEEDS_7
 
 
 def test_a_trial_row_is_the_run_of_its_seed_and_byte_stable() -> None:
