@@ -27,7 +27,7 @@ from observations import make_obs
 
 import bullet_cbf  # noqa: F401
 from bullet_cbf import scenario as scenario_mod
-from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN
+from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN, barrier
 from bullet_cbf.envs import CbfCertifier, CbfSafetyFilter, ScenarioEnv
 from bullet_cbf.qp import observation_rows, padded_alpha, solve_closed_form
 from bullet_cbf.sim import Simulation
@@ -146,18 +146,31 @@ def test_filter_sees_the_ego_estimates_not_the_truth():
     env.close()
 
 
+def _true_h(env: gym.Env) -> float:
+    """h of the ego and s1 at their true positions now (:func:`bullet_cbf.cbf.barrier`)."""
+    agents = env.unwrapped.sim.agents
+    ego, s1 = ((agents[v].state.x, agents[v].state.y) for v in ("ego", "s1"))
+    return float(barrier(ego, s1, R_SAFE))
+
+
 def _runs(sc, filtered: bool, seeds) -> list[dict]:
     out = []
     for seed in seeds:
         env = ScenarioEnv(sc)
         env = CbfSafetyFilter(env) if filtered else env
-        steps = run_episode(env, seed, lambda k: FULL_SPEED)
+        h0: list[float] = []
+
+        def full_speed(k: int, env: gym.Env = env, h0: list[float] = h0) -> np.ndarray:
+            if k == 0:  # called after the reset, before the first step: the spawn
+                h0.append(_true_h(env))
+            return FULL_SPEED
+
+        steps = run_episode(env, seed, full_speed)
         last = steps[-1][4]
         out.append(
             {
                 "seed": seed,
-                # the reset's min_distance is the true spawn distance to s1
-                "h0": (steps[0][4]["min_distance"] / R_SAFE) ** 2 - 1,
+                "h0": h0[0],
                 "collided": last["collision"]["count"] > 0,
                 "success": last["is_success"],
                 "off_road": last["off_road"],
