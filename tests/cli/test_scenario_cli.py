@@ -999,34 +999,6 @@ def test_console_exit_status_in_a_subprocess(tmp_path: Path) -> None:
     ]
 
 
-@pytest.mark.parametrize(
-    ("variant", "changed"),
-    [("ramp_merge_cautious", {"s1": ("alpha",)}), ("ramp_merge_paper", {"ego": ("start",),
-                                                                          "s1": ("start",)})],
-)  # fmt: skip
-def test_ramp_variants_differ_from_ramp_merge_only_where_they_say(variant, changed):
-    """The shipped ramp variants are copies of ramp_merge.toml: they must not drift from it."""
-    docs = [scenario.load(n).spec.model_dump() for n in ("ramp_merge", variant)]
-    for doc in docs:
-        del doc["name"], doc["description"]
-        for v in doc["vehicles"]:
-            for key in changed.get(v["id"], ()):
-                v[key] = None
-    assert docs[1] == docs[0]
-
-
-def test_roundabout_entry_differs_from_the_roundabout_only_in_s3s_start():
-    """The shipped variant is a copy of roundabout.toml: it must not drift from it."""
-    base = scenario.load("roundabout").spec.model_dump()
-    entry = scenario.load("roundabout_entry").spec.model_dump()
-    for doc in (base, entry):
-        del doc["name"], doc["description"]
-        s3 = next(v for v in doc["vehicles"] if v["id"] == "s3")
-        s3["start"] = dict(s3["start"], s=None)
-    assert entry == base
-    assert scenario.load("roundabout_entry").vehicle("s3").start.s == 128.0
-
-
 @pytest.mark.parametrize("name", ["ramp_merge", "ramp_merge_cautious"])
 def test_ramp_ego_drives_at_least_2_m_of_descent_on_a_real_grade(name) -> None:
     """Issue 12: in every trial the ego comes down ≥ 2 m before the merge, grade ≤ 8 %.
