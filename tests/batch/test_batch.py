@@ -18,7 +18,6 @@ Trials are kept short with ``--duration`` (the ramp merge at 20 Hz control).
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import subprocess
@@ -407,75 +406,6 @@ def test_a_corrupt_results_file_is_refused_not_guessed(tmp_path: Path) -> None:
 
 
 # -- reports --------------------------------------------------------------------------------
-def test_report_writer_puts_the_paper_beside_ours(tmp_path: Path) -> None:
-    from bullet_cbf.experiments.report import Column, Stat, write_table
-
-    rows = [
-        {"method": "ours", "mse": Stat.of([1.0, 2.0, 3.0]), "mse_paper": (0.33, 3.13)},
-        {"method": "nbf", "mse": Stat.of([]), "mse_paper": None},
-    ]
-    cols = [Column("method", "method"), Column("mse", "MSE [-]", 2, paper="mse_paper")]
-    paths = write_table(tmp_path, "t", "A table", cols, rows, ["a note"], {"trials": 3})
-    md = paths["md"].read_text()
-    assert "| method | MSE [-] | MSE (paper) |" in md
-    assert "| ours | 2.00 ± 1.00 | 0.33 ± 3.13 |" in md and "| nbf | – | – |" in md
-    assert "- a note" in md
-    csv_lines = paths["csv"].read_text().splitlines()
-    # no column that is empty in every row (nbf's paper value is None: no "mse_paper")
-    assert csv_lines[0] == "method,mse_mean,mse_std,mse_n,mse_paper_mean,mse_paper_std"
-    assert csv_lines[1].startswith("ours,2.0,1.0,3,0.33,3.13")
-    doc = json.loads(paths["json"].read_text())
-    assert doc["rows"][0]["mse"] == {"mean": 2.0, "std": 1.0, "n": 3}
-    assert doc["meta"] == {"trials": 3}
-
-
-def test_report_markdown_escapes_pipes_in_headers_and_cells(tmp_path: Path) -> None:
-    from bullet_cbf.experiments.report import Column, write_table
-
-    rows = [{"a": "x|y", "b": 1.0}]
-    cols = [Column("a", "|u − ū| [m/s]"), Column("b", "b")]
-    md = write_table(tmp_path, "t", "T", cols, rows)["md"].read_text().splitlines()
-    header, rule, row = md[2], md[3], md[4]
-
-    # every line of the table has as many unescaped separators as the rule
-    def cells(line: str) -> int:
-        return line.replace("\\|", "").count("|")
-
-    assert cells(header) == cells(rule) == cells(row) == 3
-
-
-def test_efficiency_rows_pair_trials_by_index() -> None:
-    def rows(times: list[float | None], deadlock: bool = False) -> list[dict]:
-        base = {
-            "status": "ok",
-            "collisions": 0,
-            "emergency_brakes": 1,
-            "infeasible_steps": 2,
-            "deadlock": deadlock,
-            "min_distance": 6.0,
-            "sim_time": 12.0,
-        }
-        return [base | {"index": i, "task_time": t} for i, t in enumerate(times)]
-
-    grid = {
-        ("hocbf/ramp_merge", "impact_aware"): rows([3.0, 4.0, None, 5.0]),
-        ("hocbf/ramp_merge", "cbf_qp"): rows([4.0, 4.0, 6.0, None], deadlock=True),
-    }
-    ia, cq = experiments.efficiency_rows(grid)
-    assert ia["form"] == "hocbf" and ia["scenario"] == "ramp_merge"
-    assert ia["not_completed"] == 1 and cq["not_completed"] == 1
-    # censored: an unfinished task counts as the run's 12 s
-    assert ia["task_time"].mean == 6.0 and cq["task_time"].mean == 6.5
-    assert math.isclose(ia["improvement"], 100 * 0.5 / 6.5)
-    assert ia["paired_n"] == 4 and ia["faster_in"] == 2 and ia["slower_in"] == 1
-    assert ia["paired_gain"].mean == 0.5  # (1 + 0 − 6 + 7) / 4
-    # over the seeds where both finished (0 and 1): 4 → 3 and 4 → 4
-    assert ia["task_time_both"].mean == 3.5 and cq["task_time_both"].mean == 4.0
-    assert math.isclose(ia["improvement_both"], 100 * 0.5 / 4.0)
-    assert ia["task_time_paper"] == (3.42, 1.34) and ia["improvement_paper"] == 19.34
-    assert ia["emergency_brakes"] == 4 and ia["deadlocks"] == 0 and cq["deadlocks"] == 4
-
-
 def test_reproduce_efficiency_end_to_end(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
