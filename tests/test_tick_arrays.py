@@ -79,14 +79,6 @@ def test_estimates_mapping_is_the_banks_estimates():
     assert est.get("nobody") is None and "nobody" not in est
 
 
-def test_gate_is_the_chi2_quantile():
-    from scipy.stats import chi2
-
-    from bullet_cbf.perception.filters import GATE
-
-    assert GATE == pytest.approx(chi2.ppf(0.999, 4), rel=1e-15)
-
-
 def test_importing_the_simulator_imports_no_scipy_or_filterpy():
     import subprocess
     import sys

@@ -23,7 +23,7 @@ when a CBF row demands it:
   A request beyond the box is *not* cut to it: to the low level the two are the
   same command (its speed reference moves by ≤ 0.15 m/s up / 0.4 m/s down per tick
   and stays within [u − 2.4, u + 1.5] m/s, so a command past an end of the box and
-  that end give the same wheel commands; ``tests/test_envs_safety.py`` checks it),
+  that end give the same wheel commands; ``tests/envs/test_safety.py`` checks it),
   and passing it keeps a filtered car identical to an unfiltered one wherever the
   filter does not intervene (the motion noise included).
 * ``"clipped"`` — the QP is feasible and a CBF row binds: s* is applied, the

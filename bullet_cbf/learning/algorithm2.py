@@ -35,7 +35,7 @@ from bullet_cbf.cbf import DEFAULT_Q, basis, constraint_value
 class LearningDefaults:
     """Algorithm 2's thresholds and the ridge weight (the paper gives none of them).
 
-    Tuned on the synthetic CBF-QP driver of ``tests/test_learning.py`` (α ∈ [0.5, 2] ×
+    Tuned on the synthetic CBF-QP driver of ``tests/learning/test_learning.py`` (α ∈ [0.5, 2] ×
     [0, 0.1] 1/s, 20 Hz, ḣ noise 0–0.4 1/s, exact and dilated masks): at or near the
     best median MSE for σ = 0.05–0.2 1/s, the noise expected from smoothed positions.
     """

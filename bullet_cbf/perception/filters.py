@@ -29,7 +29,7 @@ Two backends, in :mod:`bullet_cbf.perception.cores`, compute the same numbers
 equations stay checked against a maintained library) and ``"batched"`` (the same
 equations on stacked arrays over all pairs — the default, since one tick updates every
 (observer, target) pair and per-object Python calls would dominate; its cost is numpy's
-per-call overhead, so it keeps calls few).  ``tests/test_estimation.py`` checks that the
+per-call overhead, so it keeps calls few).  ``tests/perception/test_estimation.py`` checks that the
 two agree.
 """
 
@@ -54,7 +54,7 @@ Backend = Literal["batched", "filterpy"]
 GATE = 18.466826952903151
 """Mahalanobis² gate on the 4-D innovation: the χ² (4 dof) 99.9 % quantile [-]
 (``scipy.stats.chi2.ppf(0.999, 4)``, stated as a number so that importing the trackers
-does not import scipy.stats; ``tests/test_estimation.py`` checks it)."""
+does not import scipy.stats; ``tests/perception/test_estimation.py`` checks it)."""
 R_FLOOR_STD = np.array([0.01, 0.01, 0.01, 1e-3])
 """Floor on the measurement std of [x, y, v, ψ] [m, m, m/s, rad]."""
 INIT_YAW_RATE_STD = 0.5

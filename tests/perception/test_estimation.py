@@ -445,3 +445,11 @@ def test_unknown_noise_key_is_rejected() -> None:
     with pytest.raises(ValidationError) as info:
         NoiseParams(position_sdt=0.3)
     assert info.value.errors()[0]["loc"] == ("position_sdt",)
+
+
+def test_gate_is_the_chi2_quantile():
+    from scipy.stats import chi2
+
+    from bullet_cbf.perception.filters import GATE
+
+    assert GATE == pytest.approx(chi2.ppf(0.999, 4), rel=1e-15)
