@@ -82,7 +82,7 @@ VARIANTS = {
                 ' (barrier = "paper") the safety set is left\n# in 4 of 20 noise-free seeds'
                 " (tests/test_controllers_sim.py pins the\n# numbers); the acceleration-level"
                 " form keeps h ≥ 0.  The ego starts 0.8–1.4 m up\n# the descent: the descent"
-                " cannot reach closer to the merge point (bullet_cbf.track).\n",
+                " cannot reach closer to the merge point (bullet_cbf.world.track).\n",
             ),
             _name(
                 "ramp_merge",
