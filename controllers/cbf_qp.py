@@ -149,27 +149,32 @@ class CbfQp(Controller):
         active = rows & (a * x[:, None] - c <= par.active_tol * (1.0 + np.abs(c)))
         t_us = (time.perf_counter() - t0) * 1e6 / len(cars)
         ids = view.ids
+        by_name = sorted(range(len(ids)), key=ids.__getitem__)  # rows are named in sorted order
         out = []
-        for g in range(len(cars)):
+        # plain Python lists from here: per-element numpy indexing costs more than the maths
+        for g, (act, good, xg, nom, count) in enumerate(
+            zip(active.tolist(), ok.tolist(), x.tolist(), nominal.tolist(),
+                rows.sum(axis=1).tolist(), strict=True)
+        ):  # fmt: skip
             info = {
-                "nominal_speed": float(nominal[g]),
-                "n_constraints": int(np.count_nonzero(rows[g])),
-                "status": "closed form" if ok[g] else "empty interval",
+                "nominal_speed": nom,
+                "n_constraints": count,
+                "status": "closed form" if good else "empty interval",
                 "solve_time_us": t_us,
-                "infeasible": not ok[g],
+                "infeasible": not good,
             }
-            names = [ids[k] for k in np.flatnonzero(rows[g])]
-            if not ok[g]:
+            if not good:
                 m = rows[g]
+                names = [ids[k] for k in np.flatnonzero(m)]
                 speed, brake = fallback(a[g, m], c[g, m], float(lbx[g]), float(ubx[g]))
                 info["n_active"], info["active"] = _active(names, violated(a[g, m], c[g, m], speed))
                 info.update(speed=speed, emergency_brake=brake)
                 out.append(Decision(speed=speed, infeasible=True, emergency_brake=brake, info=info))
                 continue
-            speed = float(x[g])
-            info["n_active"], info["active"] = _active(ids, np.flatnonzero(active[g]))
-            info["speed"] = speed
-            out.append(Decision(speed=speed, infeasible=False, info=info))
+            names = [ids[k] for k in by_name if act[k]]
+            info["n_active"], info["active"] = len(names), ";".join(names)
+            info["speed"] = xg
+            out.append(Decision(speed=xg, infeasible=False, info=info))
         return out
 
 

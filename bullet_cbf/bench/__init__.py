@@ -27,6 +27,10 @@ def _loop(controllers: str | None, seconds: float, learning: bool = True) -> dic
         )
         sc = scenario.Scenario(spec, sc.source, sc.text + "\n# learning off")
     overrides = {v: controllers for v in sc.vehicle_ids} if controllers else None
+    # warm-up, not timed: the first CMS window imports scipy's kernels (≈ 0.5 s, once
+    # per process: a worker pays it in its first trial, not in every tick)
+    with Simulation(sc, seed=1, controllers=overrides, duration=2.0) as warm:
+        warm.run(keep=False)
     sim = Simulation(sc, seed=0, controllers=overrides, duration=seconds)
     with sim:
         t0 = time.perf_counter()
