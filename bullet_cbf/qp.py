@@ -19,15 +19,8 @@ AND the returned s must satisfy every row and bound within ``tol`` (scaled by
 1 + |c_k|, [1/s]).  The second check catches solvers that report success on a
 problem they have only approximately solved.
 
-Which conic plugin (measured by :mod:`bullet_cbf.bench.qp`, CasADi 3.8): the
-default is **DAQP** (dense dual active set, made for small dense QPs).  It was the
-fastest plugin and agreed with the closed form to 1e-14 on 20 000 random
-instances.  qpOASES (``solver="qpoases"``) is a little slower and, through CasADi,
-always hot-starts from the previous call: on a sequence of unrelated problems it
-returned "Successful return." with a feasible but *sub-optimal* s on 4 of 20 000
-instances (one off by 10 m/s) — a flaw no feasibility check can catch.  OSQP is
-slower and only ~1e-8 accurate; qrqp misses infeasibility now and then.  All of
-them cost 25–50 µs a call, most of it CasADi's call overhead, not the solve.
+The conic plugin: DAQP by default (README, "Benchmarks": why, measured against the
+other plugins by :mod:`bullet_cbf.bench.qp`).
 """
 
 from __future__ import annotations
@@ -349,14 +342,9 @@ def observation_rows(
 def tick_rows(
     view: TickArrays, cars: ArrayLike, alpha: ArrayLike, barrier: str, responsible: bool = True
 ) -> tuple[NDArray, NDArray, NDArray]:
-    """:func:`observation_rows` of several cars at once, from the tick's arrays.
-
-    Car ``view.ids[cars[g]]`` with α ``alpha[g]`` (shape (G, q)) against every car
-    k = 0..n−1 it tracks: returns (rows, a, c), each (G, n); ``rows[g, k]`` is False
-    where car g has no row for k (itself, untracked, or behind it with
-    ``responsible``), and there a = 0, c = −inf (a row every s satisfies).  Row for row
-    the same numbers as :func:`observation_rows`.
-    """
+    """:func:`observation_rows` of cars ``view.ids[cars[g]]`` (α ``alpha[g]``, (G, q)) at
+    once: (rows, a, c), each (G, n); where car g has no row for car k (itself, untracked,
+    behind it) ``rows[g, k]`` is False, a = 0 and c = −inf (a row every s satisfies)."""
     cars = np.asarray(cars, dtype=int)
     live, pos, vel, acc = view.estimates.dense()
     rows = live[cars].copy()

@@ -210,3 +210,14 @@ def test_batch_folders_from_before_the_layout_still_name_their_controller() -> N
     from bullet_cbf.experiments.alpha_table.trial import PaceCar
 
     assert control.resolve("bullet_cbf.alpha_table:PaceCar") is PaceCar
+
+
+def test_no_module_is_over_400_lines():
+    """A module that grows past 400 lines holds more than one idea: split it."""
+    package = Path(__file__).resolve().parents[1] / "bullet_cbf"
+    long = {
+        str(p.relative_to(package)): n
+        for p in package.rglob("*.py")
+        if (n := len(p.read_text(encoding="utf-8").splitlines())) > 400
+    }
+    assert not long, long

@@ -15,7 +15,7 @@ import numpy as np
 
 from bullet_cbf import control
 from bullet_cbf.cbf import unreachable
-from bullet_cbf.observation import Observation, SelfState
+from bullet_cbf.observation import Observation, SelfState, TickArrays
 from bullet_cbf.scenario import VehicleSpec
 from bullet_cbf.world.geometry import PathSample
 from bullet_cbf.world.lowlevel import LowLevel
@@ -182,6 +182,60 @@ class Agent:
         a.hard_brake = infeasible if brake is None else bool(brake)
         if a.override is not None:  # a scripted event drives this car (bullet_cbf.sim.events)
             a.cmd, a.hard_brake = a.override.command(sim, a)
+
+
+def tick_arrays(sim: Simulation) -> TickArrays:
+    """Every car's observation of this tick as arrays (what batched controllers read;
+    :meth:`~bullet_cbf.control.Controller.act_batch`)."""
+    agents = list(sim.agents.values())
+    own = np.array(
+        [(a.state.x, a.state.y, a.state.vx, a.state.vy, a.state.speed, a.sample.heading,
+          a.sample.curvature, min(a.nominal, a.limit), a.radius) for a in agents]
+    )  # fmt: skip
+    heading = own[:, 5]
+    return TickArrays(
+        t=sim.t,
+        dt=sim.dt,
+        ids=tuple(sim.ids),
+        position=own[:, 0:2],
+        velocity=own[:, 2:4],
+        speed=own[:, 4],
+        tangent=np.stack([np.cos(heading), np.sin(heading)], axis=1),
+        curvature=own[:, 6],
+        nominal_speed=own[:, 7],
+        alpha=tuple(a.alpha for a in agents),
+        safety_radius=own[:, 8],
+        barrier=tuple(a.barrier for a in agents),
+        speed_range=(0.0, sim.scenario.spec.defaults.speed_max),
+        estimates=sim.estimates,
+    )
+
+
+def decide_batches(sim: Simulation) -> dict[str, Any]:
+    """Run the batched controllers (:meth:`~bullet_cbf.control.Controller.batch_key`):
+    one call per group, within one time budget; each car's output (or the exception
+    of its group's call) by id."""
+    groups: dict[tuple, list[int]] = {}
+    agents = list(sim.agents.values())
+    for k, a in enumerate(agents):
+        key = a.controller.batch_key()
+        if key is not None:
+            groups.setdefault((type(a.controller), key, a.barrier), []).append(k)
+    if not groups:
+        return {}
+    view = tick_arrays(sim)
+    out: dict[str, Any] = {}
+    for (cls, _, _), cars in groups.items():
+        members = [agents[k] for k in cars]
+        try:
+            with control.time_budget(sim.controller_timeout):
+                res = cls.act_batch([a.controller for a in members], view, np.array(cars))
+            if len(res) != len(members):
+                raise ValueError(f"act_batch returned {len(res)} outputs for {len(members)} cars")
+        except (Exception, control.ControllerTimeout) as exc:
+            res = [exc] * len(members)
+        out.update((a.id, r) for a, r in zip(members, res, strict=True))
+    return out
 
 
 @dataclass

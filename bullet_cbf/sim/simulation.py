@@ -33,7 +33,7 @@ from bullet_cbf.perception.estimation import TrackerBank
 from bullet_cbf.perception.sensing import NoiseParams, Sensor
 from bullet_cbf.scenario import Scenario, check_controllers, check_seconds
 from bullet_cbf.sim import record
-from bullet_cbf.sim.agent import Agent, Hook, Tick
+from bullet_cbf.sim.agent import Agent, Hook, Tick, decide_batches, tick_arrays
 from bullet_cbf.sim.events import EventEngine
 from bullet_cbf.sim.online import OnlineLearning
 from bullet_cbf.world.lowlevel import LowLevel, LowLevelParams
@@ -221,56 +221,7 @@ class Simulation:
     def tick_arrays(self) -> TickArrays:
         """Every car's observation of this tick as arrays (what batched controllers read;
         :meth:`~bullet_cbf.control.Controller.act_batch`)."""
-        agents = list(self.agents.values())
-        own = np.array(
-            [(a.state.x, a.state.y, a.state.vx, a.state.vy, a.state.speed, a.sample.heading,
-              a.sample.curvature, min(a.nominal, a.limit), a.radius) for a in agents]
-        )  # fmt: skip
-        heading = own[:, 5]
-        return TickArrays(
-            t=self.t,
-            dt=self.dt,
-            ids=tuple(self.ids),
-            position=own[:, 0:2],
-            velocity=own[:, 2:4],
-            speed=own[:, 4],
-            tangent=np.stack([np.cos(heading), np.sin(heading)], axis=1),
-            curvature=own[:, 6],
-            nominal_speed=own[:, 7],
-            alpha=tuple(a.alpha for a in agents),
-            safety_radius=own[:, 8],
-            barrier=tuple(a.barrier for a in agents),
-            speed_range=(0.0, self.scenario.spec.defaults.speed_max),
-            estimates=self.estimates,
-        )
-
-    def _decide_batches(self) -> dict[str, Any]:
-        """Run the batched controllers (:meth:`~bullet_cbf.control.Controller.batch_key`):
-        one call per group, within one time budget; each car's output (or the exception
-        of its group's call) by id."""
-        groups: dict[tuple, list[int]] = {}
-        agents = list(self.agents.values())
-        for k, a in enumerate(agents):
-            key = a.controller.batch_key()
-            if key is not None:
-                groups.setdefault((type(a.controller), key, a.barrier), []).append(k)
-        if not groups:
-            return {}
-        view = self.tick_arrays()
-        out: dict[str, Any] = {}
-        for (cls, _, _), cars in groups.items():
-            members = [agents[k] for k in cars]
-            try:
-                with control.time_budget(self.controller_timeout):
-                    res = cls.act_batch([a.controller for a in members], view, np.array(cars))
-                if len(res) != len(members):
-                    raise ValueError(
-                        f"act_batch returned {len(res)} outputs for {len(members)} cars"
-                    )
-            except (Exception, control.ControllerTimeout) as exc:
-                res = [exc] * len(members)
-            out.update((a.id, r) for a, r in zip(members, res, strict=True))
-        return out
+        return tick_arrays(self)
 
     def observation(self, vehicle: str) -> Observation:
         """What ``vehicle``'s controller would be handed now: its odometry (the state
@@ -290,7 +241,7 @@ class Simulation:
         self.estimates = self.trackers.update(self.t, meas)
         t1 = clock()
         with control.alarm_handler(self.controller_timeout):  # budgets: once per tick
-            batched = self._decide_batches()
+            batched = decide_batches(self)
             for a in self.agents.values():
                 if a.id in batched:
                     a.settle(self, batched[a.id])
