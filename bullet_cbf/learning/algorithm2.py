@@ -271,13 +271,6 @@ class SequentialAlphaEstimator:
         """ᾱ = mean of D_jk [1/s], or None when nothing was accepted."""
         return _mean_std(self._dataset)[0]
 
-    def pooled(self) -> tuple[NDArray | None, NDArray | None, int]:
-        """(ᾱ_j, its per-component std, |D|) of the pooled accepted estimates in one pass
-        (:attr:`estimate` and :attr:`confidence` without the gate counts)."""
-        data = self.dataset
-        mean, std = _mean_std(data)
-        return mean, std, len(data)
-
     @property
     def confidence(self) -> AlphaConfidence:
         return AlphaConfidence(len(self._dataset), _mean_std(self._dataset)[1], self.counts)
