@@ -314,11 +314,11 @@ def _full_throttle(seed: int, filtered: bool) -> list[tuple]:
 
 
 def test_accel_goes_on_from_the_command_the_filter_applied():
-    """Seed 11: the filter has no safe command for a few ticks and applies the
+    """Seed 5: the filter has no safe command for a few ticks and applies the
     least-violating one (speeding up to clear s1).  The accel action is integrated from
     that command, not from 0: holding 0 made the ego brake from 22 m/s in front of s1
     once the QP was feasible again, and s1 ran into it."""
-    steps = _full_throttle(11, filtered=True)
+    steps = _full_throttle(5, filtered=True)
     reports = [s[4]["safety_filter"] for s in steps[1:]]
     assert any(r["reason"] == "infeasible_least_violation" for r in reports)
     step_up = 3.0 * 0.05  # accel_max · dt
