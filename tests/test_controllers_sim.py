@@ -300,8 +300,10 @@ def test_infeasible_qp_brakes_and_is_flagged():
 
 # -- claim 4: the log carries the constraint activity --------------------------------------
 def test_log_names_the_active_constraint():
-    """Claim 4: in a noise-free ramp trial (cbf_qp cars) ``active`` names the other car."""
-    seed = load_scenario("ramp_merge", True).spec.seed
+    """Claim 4: in a noise-free ramp trial (cbf_qp cars) ``active`` names the other car.
+    Seed 3: one whose cars constrain each other at the merge (9 rows; seeds 0–2 meet
+    with slack rows only)."""
+    seed = 3
     trial = run_trial("ramp_merge", True, seed, "cbf_qp")
     other = {"ego": "s1", "s1": "ego"}
     named = {"ego": 0, "s1": 0}

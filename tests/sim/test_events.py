@@ -67,7 +67,7 @@ def test_scripted_brake_fires_within_one_tick_and_decelerates_as_physics_allows(
     tick exceeds μg + 0.3 m/s².
     """
     brake = {"type": "brake", "vehicle": "s1", "deceleration": decel}
-    with Simulation(ramp([{"trigger": NEAR_MERGE_30, "action": brake}]), SEED) as sim:
+    with Simulation(ramp([{"trigger": NEAR_MERGE_30, "action": brake}], 4.0), SEED) as sim:
         merge = sim.agents["ego"].route.merge_s
         mu_g = events.friction_decel(sim.agents["s1"])
         ticks = sim.run()
@@ -229,7 +229,7 @@ def test_barrier_and_cms_triggers_fire_on_the_first_tick_their_condition_holds()
     evs = [
         {
             "name": "close",
-            "trigger": {"type": "barrier", "vehicles": ["ego", "s1"], "below": 1.5},
+            "trigger": {"type": "barrier", "vehicles": ["ego", "s1"], "below": 3.0},
             "action": {"type": "set_speed", "vehicle": "s1", "speed": 20.0},
         },
         {
@@ -239,7 +239,7 @@ def test_barrier_and_cms_triggers_fire_on_the_first_tick_their_condition_holds()
         },
     ]
     first_cms = []
-    with Simulation(ramp(evs, duration=3.0), SEED) as sim:
+    with Simulation(ramp(evs, duration=5.0), SEED) as sim:
         radius = sim.agents["ego"].radius
 
         def watch(s, tick):
@@ -251,7 +251,7 @@ def test_barrier_and_cms_triggers_fire_on_the_first_tick_their_condition_holds()
         ticks = sim.run()
     ego, s1 = rows_of(ticks, "ego"), rows_of(ticks, "s1")
     h = {t: barrier((ego[t]["x"], ego[t]["y"]), (s1[t]["x"], s1[t]["y"]), radius) for t in ego}
-    first_h = min(t for t in h if h[t] <= 1.5)
+    first_h = min(t for t in h if h[t] <= 3.0)  # seed 0 comes down to h = 2.76
     assert first_h > sim.dt, "h must start above the threshold (else the test shows nothing)"
     fired = {e["name"]: e["t"] for e in scripted(sim)}
     assert fired["close"] == pytest.approx(first_h)
