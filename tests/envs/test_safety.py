@@ -330,7 +330,7 @@ def test_accel_goes_on_from_the_command_the_filter_applied():
 
 @pytest.mark.slow
 def test_full_throttle_accel_filtered_never_collides_over_30_seeds():
-    """Measured: unfiltered, full throttle collides on 9 of seeds 0–29; filtered on none,
+    """Measured: unfiltered, full throttle collides on 7 of seeds 0–29; filtered on none,
     all 30 at the goal."""
     bare = [s for s in range(30) if _full_throttle(s, False)[-1][4]["collision"]["count"]]
     filtered = [_full_throttle(s, True)[-1][4] for s in range(30)]
