@@ -125,7 +125,9 @@ class Controller(ABC):
     ) -> list[float | Decision]:
         """What :meth:`act` would return for each car ``view.ids[cars[k]]``, driven by
         ``controllers[k]``, decided at once from the tick's arrays (:meth:`batch_key`)."""
-        raise NotImplementedError(f"{cls.__name__} does not decide in batches")
+        raise NotImplementedError(
+            f"{cls.__name__}.batch_key() returns a key, so the class must define act_batch"
+        )
 
 
 _LOADED: dict[Path, Any] = {}

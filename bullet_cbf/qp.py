@@ -12,15 +12,13 @@ with h > 0.  :class:`SpeedQp` builds a CasADi conic solver for this problem ONCE
 and re-solves it each tick with new numbers; :func:`solve_closed_form` solves the
 same problem exactly — the feasible set of a 1-D problem is an interval, so the
 answer is the unconstrained minimiser −g/h projected onto it.  The closed form is
-the reference of the tests and the documentation of what the solver must return.
+the reference of the tests and the documentation of what the solver must return;
+the conic plugin is DAQP by default (README, "Benchmarks", :mod:`bullet_cbf.bench.qp`).
 
 Feasibility is decided twice: the solver's own return status must be a success
 AND the returned s must satisfy every row and bound within ``tol`` (scaled by
 1 + |c_k|, [1/s]).  The second check catches solvers that report success on a
 problem they have only approximately solved.
-
-The conic plugin: DAQP by default (README, "Benchmarks": why, measured against the
-other plugins by :mod:`bullet_cbf.bench.qp`).
 """
 
 from __future__ import annotations
@@ -323,7 +321,7 @@ def observation_rows(
         return [], np.zeros(0), np.zeros(0)
     p = np.array([obs.others[k].position for k in ids], dtype=float)
     if responsible:
-        keep = ~behind(obs.me.position, obs.me.tangent, p)
+        keep = ahead(obs, p)
         ids, p = [k for k, f in zip(ids, keep, strict=True) if f], p[keep]
     if not ids:
         return [], np.zeros(0), np.zeros(0)
@@ -342,9 +340,8 @@ def observation_rows(
 def tick_rows(
     view: TickArrays, cars: ArrayLike, alpha: ArrayLike, barrier: str, responsible: bool = True
 ) -> tuple[NDArray, NDArray, NDArray]:
-    """:func:`observation_rows` of cars ``view.ids[cars[g]]`` (α ``alpha[g]``, (G, q)) at
-    once: (rows, a, c), each (G, n); where car g has no row for car k (itself, untracked,
-    behind it) ``rows[g, k]`` is False, a = 0 and c = −inf (a row every s satisfies)."""
+    """:func:`observation_rows` of cars ``view.ids[cars[g]]`` (α ``alpha[g]``) at once:
+    (rows, a, c), (G, n) each; no row of g for k (itself, untracked, behind) is False, 0, −inf."""
     cars = np.asarray(cars, dtype=int)
     live, pos, vel, acc = view.estimates.dense()
     rows = live[cars].copy()
@@ -390,6 +387,11 @@ def behind(p_i: ArrayLike, t_i: ArrayLike, p_k: ArrayLike) -> NDArray:
     d = np.asarray(p_k, dtype=float) - np.asarray(p_i, dtype=float)
     dist = np.maximum(np.linalg.norm(d, axis=-1), 1e-9)
     return np.sum(d * np.asarray(t_i, dtype=float), axis=-1) / dist < np.cos(BEHIND_ANGLE)
+
+
+def ahead(obs: Observation, p: ArrayLike) -> NDArray:
+    """The neighbours at positions ``p`` that the observing car keeps rows against."""
+    return ~behind(obs.me.position, obs.me.tangent, p)
 
 
 def active_ids(ids: list[str], idx: ArrayLike) -> tuple[int, str]:

@@ -149,7 +149,12 @@ class CbfQp(Controller):
         active = rows & (a * x[:, None] - c <= par.active_tol * (1.0 + np.abs(c)))
         t_us = (time.perf_counter() - t0) * 1e6 / len(cars)
         ids = view.ids
-        by_name = sorted(range(len(ids)), key=ids.__getitem__)  # rows are named in sorted order
+        by_name = sorted(range(len(ids)), key=ids.__getitem__)
+
+        def label(mask) -> tuple[int, str]:  # (count, ';'-joined ids): act() names in sorted order
+            names = [ids[k] for k in by_name if mask[k]]
+            return len(names), ";".join(names)
+
         out = []
         # plain Python lists from here: per-element numpy indexing costs more than the maths
         for g, (act, good, xg, nom, count) in enumerate(
@@ -165,20 +170,14 @@ class CbfQp(Controller):
             }
             if not good:
                 m = rows[g]
-                names = [ids[k] for k in np.flatnonzero(m)]
                 speed, brake = fallback(a[g, m], c[g, m], float(lbx[g]), float(ubx[g]))
-                info["n_active"], info["active"] = _active(names, violated(a[g, m], c[g, m], speed))
+                unmet = np.zeros(len(ids), dtype=bool)
+                unmet[np.flatnonzero(m)[violated(a[g, m], c[g, m], speed)]] = True
+                info["n_active"], info["active"] = label(unmet)
                 info.update(speed=speed, emergency_brake=brake)
                 out.append(Decision(speed=speed, infeasible=True, emergency_brake=brake, info=info))
                 continue
-            names = [ids[k] for k in by_name if act[k]]
-            info["n_active"], info["active"] = len(names), ";".join(names)
+            info["n_active"], info["active"] = label(act)
             info["speed"] = xg
             out.append(Decision(speed=xg, infeasible=False, info=info))
         return out
-
-
-def _active(ids: Sequence[str], idx) -> tuple[int, str]:
-    """:func:`~bullet_cbf.qp.active_ids`, named in sorted order (as :meth:`CbfQp.act` rows are)."""
-    n, names = active_ids(list(ids), idx)
-    return n, ";".join(sorted(names.split(";"))) if names else ""

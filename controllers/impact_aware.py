@@ -87,6 +87,7 @@ from bullet_cbf.qp import (
     Solver,
     SpeedQp,
     active_ids,
+    ahead,
     behind,
     command_bounds,
     fallback,
@@ -287,8 +288,7 @@ class ImpactAware(Controller):
         if par.constrain_behind or not every:
             ids, a, c = every, a_all, c_all
         else:  # observation_rows(obs, alpha_i): the same rows, those behind dropped
-            p = np.array([obs.others[k].position for k in every], dtype=float)
-            keep = ~behind(obs.me.position, obs.me.tangent, p)
+            keep = ahead(obs, [obs.others[k].position for k in every])
             ids, a, c = [k for k, f in zip(every, keep, strict=True) if f], a_all[keep], c_all[keep]
         row = {k: n for n, k in enumerate(every)}
         v_i = self._ego_speed_prediction(obs) * np.asarray(obs.me.tangent, dtype=float)

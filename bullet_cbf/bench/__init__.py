@@ -52,6 +52,7 @@ def _loop(controllers: str | None, seconds: float, learning: bool = True) -> dic
         "real_time_factor": sim.t / wall,
         "share": {k: v / wall for k, v in tm.items()},
         "sensing_over_physics": tm["sensing"] / tm["physics"],
+        "ms_per_tick": 1e3 * wall / sim.ticks,
         "control_ms_per_tick": 1e3 * tm["control"] / sim.ticks,
         "learning_share_of_tick": tm["learning"] / wall,
     }
@@ -73,10 +74,10 @@ def _import_seconds(module: str = "bullet_cbf.sim", repeats: int = 3) -> float:
     return statistics.median(times)
 
 
-def _side_by_side(seconds: float, repeats: int) -> dict[str, Any]:
+def _side_by_side(seconds: float, repeats: int) -> tuple[dict[str, Any], dict[str, Any]]:
     """Our full roundabout pipeline, bare physics and HighwayEnv's ``roundabout-v0``,
     measured alternately in this process (so that a change of machine load hits both):
-    the medians of the per-round ratios."""
+    the medians of the per-round ratios, and the first round's full :func:`_loop`."""
     import statistics
 
     from bullet_cbf.bench import highway
@@ -98,20 +99,18 @@ def _side_by_side(seconds: float, repeats: int) -> dict[str, Any]:
     out["full_pipeline_over_bare_physics"] = statistics.median(
         o["loop_over_bare"] for _, o in rounds
     )
-    out["full_pipeline_ms_per_tick"] = statistics.median(
-        1e3 * o["wall_s"] / (o["steps"] / 3) for _, o in rounds
-    )
-    return out
+    out["full_pipeline_ms_per_tick"] = statistics.median(o["ms_per_tick"] for _, o in rounds)
+    return out, rounds[0][1]
 
 
 TARGETS = {
-    "full_pipeline_over_highway_env": 0.75,
-    "nominal_loop_over_bare_physics": 0.65,
-    "full_pipeline_over_bare_physics": 0.45,
-    "two_workers_over_one": 1.8,
+    "full_pipeline_over_highway_env": (">=", 0.75),
+    "nominal_loop_over_bare_physics": (">=", 0.65),
+    "full_pipeline_over_bare_physics": (">=", 0.45),
+    "two_workers_over_one": (">=", 1.8),
+    "import_bullet_cbf_sim_s": ("<=", 0.6),
 }
-"""Targets of the one-tick-as-arrays work (issue 15), on the 2-core reference machine;
-``import_bullet_cbf_sim_s`` has its own (≤ 0.6 s)."""
+"""Targets of the one-tick-as-arrays work (issue 15), on the 2-core reference machine."""
 
 
 def bench(quick: bool = False) -> dict[str, Any]:
@@ -130,12 +129,11 @@ def bench(quick: bool = False) -> dict[str, Any]:
             "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
         },
         "roundabout_nominal": _loop("nominal", seconds, learning=False),
-        "roundabout_scenario_controllers": _loop(None, seconds),
-        "qp": bench_qp.bench(n=300 if quick else 2000),
-        "estimation": bench_estimation.bench(),
     }
-    side = _side_by_side(seconds, repeats=1 if quick else 3)
+    side, out["roundabout_scenario_controllers"] = _side_by_side(seconds, 1 if quick else 3)
     out["side_by_side"] = side
+    out["qp"] = bench_qp.bench(n=300 if quick else 2000)
+    out["estimation"] = bench_estimation.bench()
     out["causality"] = bench_causality.bench()
     # Roundabout trials (8 cars, 20 s) as users run them; 16 of them make the pool's
     # start-up (≈ 2 s: a spawned interpreter imports pybullet and CasADi) a small part
@@ -149,14 +147,11 @@ def bench(quick: bool = False) -> dict[str, Any]:
         "nominal_loop_over_bare_physics": out["roundabout_nominal"]["loop_over_bare"],
         "full_pipeline_over_bare_physics": side["full_pipeline_over_bare_physics"],
         "two_workers_over_one": out["batch"]["speedup_2_over_1"],
+        "import_bullet_cbf_sim_s": out["import_bullet_cbf_sim_s"],
     }
-    out["ratios"] = {
-        k: {"value": v, "target": TARGETS[k], "met": None if v is None else v >= TARGETS[k]}
-        for k, v in ratios.items()
-    }
-    out["ratios"]["import_bullet_cbf_sim_s"] = {
-        "value": out["import_bullet_cbf_sim_s"],
-        "target": 0.6,
-        "met": out["import_bullet_cbf_sim_s"] <= 0.6,
-    }
+    out["ratios"] = {}
+    for k, v in ratios.items():
+        sense, target = TARGETS[k]
+        met = None if v is None else (v >= target if sense == ">=" else v <= target)
+        out["ratios"][k] = {"value": v, "target": f"{sense} {target}", "met": met}
     return out

@@ -14,7 +14,7 @@ def bench(seconds: float = 60.0, seed: int = 0) -> dict[str, Any]:
     IDLE meta-action for ``seconds`` of simulated time (resets not timed), or why not."""
     try:
         import gymnasium as gym
-        import highway_env  # noqa: F401  (registers the ids)
+        import highway_env  # registers the ids
     except ImportError as exc:
         return {"missing": f"highway-env is not installed ({exc}); pip install 'bullet-cbf[bench]'"}
     with warnings.catch_warnings():
@@ -35,10 +35,8 @@ def bench(seconds: float = 60.0, seed: int = 0) -> dict[str, Any]:
             env.reset(seed=seed + steps)
     vehicles = len(env.unwrapped.road.vehicles)
     env.close()
-    import highway_env as he
-
     return {
-        "version": getattr(he, "__version__", None),
+        "version": getattr(highway_env, "__version__", None),
         "env": "roundabout-v0",
         "simulation_frequency_hz": cfg["simulation_frequency"],
         "policy_frequency_hz": cfg["policy_frequency"],

@@ -226,7 +226,8 @@ class Estimates(Mapping[str, dict[str, Estimate]]):
     """
 
     def __init__(self, bank: TrackerBank, idx, pos, vel, cov, acc) -> None:
-        self._bank, self._idx = bank, idx
+        self._bank = bank
+        self._oi, self._tj = bank._oi[idx], bank._tj[idx]  # observer, target of each row
         self._pos, self._vel, self._cov, self._acc = pos, vel, cov, acc
         self._dicts: dict[str, dict[str, Estimate]] = {}
         self._dense: tuple[NDArray, NDArray, NDArray, NDArray] | None = None
@@ -237,8 +238,8 @@ class Estimates(Mapping[str, dict[str, Estimate]]):
             bank = self._bank
             i = bank.observer_index[observer]  # KeyError for an unknown observer (Mapping)
             out = {}
-            for k in np.flatnonzero(bank._oi[self._idx] == i).tolist():
-                target = bank.targets[bank._tj[self._idx[k]]]
+            for k in np.flatnonzero(self._oi == i).tolist():
+                target = bank.targets[self._tj[k]]
                 out[target] = Estimate(
                     target, self._pos[k], self._vel[k], self._cov[k], self._acc[k]
                 )
@@ -263,10 +264,9 @@ class Estimates(Mapping[str, dict[str, Estimate]]):
             shape = (len(bank.observers), len(bank.targets))
             live = np.zeros(shape, dtype=bool)
             arrays = [np.full((*shape, 2), np.nan) for _ in range(3)]
-            oi, tj = bank._oi[self._idx], bank._tj[self._idx]
-            live[oi, tj] = True
+            live[self._oi, self._tj] = True
             for out, src in zip(arrays, (self._pos, self._vel, self._acc), strict=True):
-                out[oi, tj] = src
+                out[self._oi, self._tj] = src
                 out.flags.writeable = False
             live.flags.writeable = False
             self._dense = (live, *arrays)

@@ -78,6 +78,12 @@ class Agent:
     def id(self) -> str:
         return self.spec.id
 
+    @property
+    def cruise(self) -> float:
+        """The nominal speed capped by the curvature limit at ``s`` [m/s] (what the
+        controller is asked to follow)."""
+        return min(self.nominal, self.limit)
+
     def goal_s(self) -> float:
         end = self.route.length - ROUTE_END_MARGIN
         if self.route.merge_s is None:
@@ -108,10 +114,10 @@ class Agent:
             vehicle=a.id,
             me=me,
             others=sim.estimates[a.id],
-            nominal_speed=min(a.nominal, limit),
+            nominal_speed=a.cruise,
             alpha=a.alpha,
             safety_radius=a.radius,
-            speed_range=(0.0, sim.scenario.spec.defaults.speed_max),
+            speed_range=sim.speed_range,
             barrier=a.barrier,
             learned=sim.learned if a.id == sim.observer else {},
             causality=sim.causality if a.id == sim.observer else {},
@@ -175,7 +181,7 @@ class Agent:
                 if len(sim.infeasible_onsets) < ONSETS_KEPT:
                     sim.infeasible_onsets.append({"t": round(sim.t, 4), "vehicle": a.id})
         a.emergency = infeasible
-        a.cmd = min(max(speed, 0.0), sim.scenario.spec.defaults.speed_max)
+        a.cmd = min(max(speed, 0.0), sim.speed_range[1])
         a.unreachable = not infeasible and unreachable(
             a.barrier, a.state.speed, a.cmd, sim.dt, sim.lowlevel_params.decel_max
         )
@@ -190,7 +196,7 @@ def tick_arrays(sim: Simulation) -> TickArrays:
     agents = list(sim.agents.values())
     own = np.array(
         [(a.state.x, a.state.y, a.state.vx, a.state.vy, a.state.speed, a.sample.heading,
-          a.sample.curvature, min(a.nominal, a.limit), a.radius) for a in agents]
+          a.sample.curvature, a.cruise, a.radius) for a in agents]
     )  # fmt: skip
     heading = own[:, 5]
     return TickArrays(
@@ -206,7 +212,7 @@ def tick_arrays(sim: Simulation) -> TickArrays:
         alpha=tuple(a.alpha for a in agents),
         safety_radius=own[:, 8],
         barrier=tuple(a.barrier for a in agents),
-        speed_range=(0.0, sim.scenario.spec.defaults.speed_max),
+        speed_range=sim.speed_range,
         estimates=sim.estimates,
     )
 

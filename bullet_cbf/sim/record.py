@@ -33,7 +33,7 @@ def trajectory_row(sim: Simulation, a: Agent) -> dict[str, Any]:
         "steer": a.steer,
         "route_s": a.s,
         "lateral": a.lateral,
-        "nominal_speed": a.info.get("nominal_speed", min(a.nominal, a.limit)),
+        "nominal_speed": a.info.get("nominal_speed", a.cruise),
         "infeasible": int(a.emergency),
         "off_road": int(a.off_road),
     }

@@ -70,6 +70,8 @@ class Simulation:
         """Wall-time budget of one controller call [s] (see :func:`control.time_budget`)."""
         self.lowlevel_params = lowlevel or LowLevelParams()
         self.noise = scenario.noise
+        self.speed_range = (0.0, scenario.spec.defaults.speed_max)
+        """Admissible commands along the route [m/s], every car."""
         self.prior_alpha = np.asarray(scenario.spec.defaults.alpha, dtype=float)
         """The one prior α of the drivers [1/s] (``[defaults] alpha``): the learner's
         starting point and the impact-aware ego's ᾱ of a car it has not learned."""
