@@ -21,7 +21,7 @@ from __future__ import annotations
 import gc
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -123,7 +123,8 @@ class Simulation:
         self.sensor = Sensor(self.noise, seeds.rng(self.seed, "sensing"))
         self.motion_rng = seeds.rng(self.seed, "motion")
         self.trackers = TrackerBank(self.noise, self.ids, self.ids)
-        self.estimates: dict[str, dict[str, Estimate]] = {i: {} for i in self.ids}
+        self.estimates: Mapping[str, dict[str, Estimate]] = {i: {} for i in self.ids}
+        """Each car's estimates of the others (a TrackerBank's Estimates once a tick has run)."""
         self.t = 0.0
         self.ticks = 0
         self.timing = dict.fromkeys(
