@@ -46,4 +46,46 @@ def import_pybullet() -> ModuleType:
     return sys.modules["pybullet"]
 
 
-from bullet_cbf import envs as envs  # noqa: E402  (registers the gymnasium ids)
+def _register_envs_when_gymnasium_loads() -> None:
+    """``import bullet_cbf`` registers the gymnasium ids (:data:`bullet_cbf.envs.ENV_IDS`)
+    without importing gymnasium, which costs a batch worker ~0.2 s it never uses:
+    the ids are registered now if gymnasium is loaded, else right after it loads
+    (an import hook that removes itself), so ``import bullet_cbf`` then
+    ``gymnasium.make("bullet_cbf/...")`` works in either order."""
+    import importlib
+    import importlib.util
+    import sys
+
+    if "gymnasium" in sys.modules:
+        importlib.import_module("bullet_cbf.envs")
+        return
+
+    class AfterGymnasium:  # a meta path finder (importlib.abc costs 50 ms to import)
+        def find_spec(self, name, path, target=None):
+            if name != "gymnasium":
+                return None
+            sys.meta_path.remove(self)
+            spec = importlib.util.find_spec(name)  # by the finders after this one
+            if spec is not None and spec.loader is not None:
+                run = spec.loader.exec_module
+
+                def exec_module(module):
+                    run(module)
+                    importlib.import_module("bullet_cbf.envs")  # registers the ids
+
+                spec.loader.exec_module = exec_module  # this spec's own loader object
+            return spec
+
+    if not any(type(f).__name__ == "AfterGymnasium" for f in sys.meta_path):
+        sys.meta_path.insert(0, AfterGymnasium())
+
+
+def __getattr__(name: str) -> ModuleType:
+    if name == "envs":  # `bullet_cbf.envs` without importing it first
+        import importlib
+
+        return importlib.import_module("bullet_cbf.envs")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+_register_envs_when_gymnasium_loads()

@@ -79,13 +79,13 @@ def test_estimates_mapping_is_the_banks_estimates():
     assert est.get("nobody") is None and "nobody" not in est
 
 
-def test_importing_the_simulator_imports_no_scipy_or_filterpy():
+def test_importing_the_simulator_imports_no_scipy_filterpy_or_gymnasium():
     import subprocess
     import sys
 
     code = (
         "import sys, bullet_cbf.sim; "
-        "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'filterpy'}))"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'filterpy', 'gymnasium'}))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -60,18 +60,25 @@ def headless(monkeypatch):
 def test_every_registered_id_is_tested_and_import_stays_light():
     ours = {k for k in gym.registry if k.startswith("bullet_cbf/")}
     assert ours == set(ENV_IDS) == set(CASES)
-    code = (
-        "import sys, gymnasium, bullet_cbf; "
-        "print(' '.join(sorted(k for k in gymnasium.registry if k.startswith('bullet_cbf/')))); "
-        "print('pybullet' in sys.modules, 'casadi' in sys.modules, 'pettingzoo' in sys.modules)"
-    )
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    for first in ("gymnasium, bullet_cbf", "bullet_cbf, gymnasium"):  # either order registers
+        code = (
+            f"import sys; import {first}; "
+            "print(' '.join(sorted(k for k in gymnasium.registry if k.startswith('bullet_cbf/'))));"
+            "print('pybullet' in sys.modules, 'casadi' in sys.modules, 'pettingzoo' in sys.modules)"
+        )
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+        )
+        ids, heavy = out.stdout.strip().splitlines()
+        assert ids.split() == sorted(ENV_IDS), first  # registered by `import bullet_cbf` alone
+        assert heavy == "False False False"  # registering does not import the simulator
+    # and `import bullet_cbf` alone does not import gymnasium (a batch worker never uses it)
+    code = "import sys, bullet_cbf; print('gymnasium' in sys.modules)"
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
     )
-    ids, heavy = out.stdout.strip().splitlines()
-    assert ids.split() == sorted(ENV_IDS)  # registered by `import bullet_cbf` alone
-    assert heavy == "False False False"  # registering does not import the simulator
+    assert out.stdout.strip() == "False"
 
 
 @pytest.mark.parametrize(
