@@ -1,0 +1,30 @@
+"""numba for the tick's hot kernels: one decorator, compiled on first call, cached on disk.
+
+A tick is a few dozen operations on arrays of 8 cars; in numpy each one costs its
+call overhead more than its arithmetic, so the hot loops (the drivers' CBF rows and
+intervals, the ego's lookahead, the trackers) are numba kernels.  They are
+written as plain loops doing the arithmetic of their numpy references in the same
+order, with ``fastmath`` off (no reassociation, no fused multiply-add), so the
+results are the same every run; powers are products (``h*h*h``), not ``pow``, so
+that they do not depend on which libm or SIMD routine a machine has.
+
+The kernels live in modules that only the tick imports (``import bullet_cbf.sim``
+does not load numba, ~1 s), and are compiled once per machine: ``cache=True``
+writes the machine code next to the source (``__pycache__``) or, when that is not
+writable, under numba's user cache (``NUMBA_CACHE_DIR`` chooses another place).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numba
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def kernel(fn: F) -> F:
+    """``numba.njit`` as every kernel of the project uses it: cached on disk, numpy's
+    error model (x/0 is inf or nan, as in numpy, not an exception), no fast-math."""
+    return numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")(fn)
