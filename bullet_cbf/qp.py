@@ -8,17 +8,18 @@ route tangent, so each tick solves
            a_k s ≥ c_k,  k = 1..n           (CBF rows, [1/s]; see
                                              :func:`bullet_cbf.cbf.speed_constraint_rows`)
 
-with h > 0.  :class:`SpeedQp` builds a CasADi conic solver for this problem ONCE
-and re-solves it each tick with new numbers; :func:`solve_closed_form` solves the
-same problem exactly — the feasible set of a 1-D problem is an interval, so the
-answer is the unconstrained minimiser −g/h projected onto it.  The closed form is
-the reference of the tests and the documentation of what the solver must return;
-the conic plugin is DAQP by default (README, "Benchmarks", :mod:`bullet_cbf.bench.qp`).
+with h > 0.  :class:`SpeedQp` builds a CasADi conic solver for this problem ONCE and
+re-solves it each tick with new numbers; :func:`solve_closed_form` solves the same problem
+exactly — the feasible set of a 1-D problem is an interval, so the answer is the
+unconstrained minimiser −g/h projected onto it.  The closed form is the reference of the
+tests and the documentation of what the solver must return; the conic plugin is DAQP by
+default (README, "Benchmarks", :mod:`bullet_cbf.bench.qp`).  Many cars' rows and intervals
+at once are numba kernels (:mod:`bullet_cbf.kernels`).
 
 Feasibility is decided twice: the solver's own return status must be a success
 AND the returned s must satisfy every row and bound within ``tol`` (scaled by
-1 + |c_k|, [1/s]).  The second check catches solvers that report success on a
-problem they have only approximately solved.
+1 + |c_k|, [1/s]).  The second check catches solvers that report success on a problem
+they have only approximately solved.
 """
 
 from __future__ import annotations
@@ -33,7 +34,15 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from bullet_cbf.cbf import DEFAULT_Q, hocbf_rows, speed_box, speed_constraint_rows
+from bullet_cbf.cbf import (
+    DEFAULT_Q,
+    HOCBF_BETA,
+    HOCBF_GAMMA,
+    SPEED_LOOP_GAIN,
+    hocbf_rows,
+    speed_box,
+    speed_constraint_rows,
+)
 from bullet_cbf.control import ControllerError
 from bullet_cbf.observation import Observation, TickArrays
 
@@ -116,16 +125,9 @@ def feasible_intervals(
     |a_k| ≤ ``zero`` [1/m] does not depend on s: satisfied (c_k ≤ 0; c_k = −inf
     is a disabled row) or the set is empty, returned as (inf, −inf).
     """
-    a = np.asarray(a, dtype=float)
-    c = np.asarray(c, dtype=float)
-    flat = np.abs(a) <= zero
-    ratio = np.divide(c, a, out=np.zeros_like(c), where=~flat)
-    lo = np.max(np.where(a > zero, ratio, -np.inf), axis=-1, initial=-np.inf)
-    hi = np.min(np.where(a < -zero, ratio, np.inf), axis=-1, initial=np.inf)
-    empty = np.any(flat & (c > 0.0), axis=-1)
-    lo = np.where(empty, np.inf, np.maximum(lo, lbx))
-    hi = np.where(empty, -np.inf, np.minimum(hi, ubx))
-    return lo, hi
+    from bullet_cbf import kernels  # a loop over rows (numba): numpy's calls cost more
+
+    return kernels.feasible_intervals(a, c, lbx, ubx, zero)
 
 
 def feasible_interval(a: ArrayLike, c: ArrayLike, lbx: float, ubx: float) -> tuple[float, float]:
@@ -341,24 +343,17 @@ def tick_rows(
     view: TickArrays, cars: ArrayLike, alpha: ArrayLike, barrier: str, responsible: bool = True
 ) -> tuple[NDArray, NDArray, NDArray]:
     """:func:`observation_rows` of cars ``view.ids[cars[g]]`` (α ``alpha[g]``) at once:
-    (rows, a, c), (G, n) each; no row of g for k (itself, untracked, behind) is False, 0, −inf."""
-    cars = np.asarray(cars, dtype=int)
+    (rows, a, c), (G, n) each; no row of g for k (itself, untracked, behind) is False, 0, −inf.
+    One pass of the numba kernel :func:`bullet_cbf.kernels.tick_rows` (same arithmetic)."""
+    from bullet_cbf import kernels
+
     live, pos, vel, acc = view.estimates.dense()
-    rows = live[cars].copy()
-    p_i, t_i = view.position[cars][:, None, :], view.tangent[cars][:, None, :]
-    p = np.where(rows[..., None], pos[cars], p_i + t_i)  # untracked: a harmless stand-in
-    if responsible:
-        rows &= ~behind(p_i, t_i, p)
-    v = np.where(rows[..., None], vel[cars], 0.0)
-    radius = view.safety_radius[cars]
-    alpha = np.asarray(alpha, dtype=float)[:, None, :]
-    if barrier == "paper":
-        a, c = speed_constraint_rows(p_i, t_i, p, v, alpha, radius)
-    else:
-        acc_k = np.where(rows[..., None], acc[cars], 0.0)
-        u, kap = view.speed[cars][:, None], view.curvature[cars][:, None]  # like p_i: (G, 1)
-        a, c, _ = hocbf_rows(p_i, t_i, u, kap, p, v, acc_k, alpha, radius)
-    return rows, np.where(rows, a, 0.0), np.where(rows, c, -np.inf)
+    return kernels.tick_rows(
+        barrier != "paper", responsible, np.asarray(cars, dtype=np.int64), live, pos, vel, acc,
+        view.position, view.tangent, view.speed, view.curvature, view.safety_radius,
+        np.ascontiguousarray(alpha, dtype=float), BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA,
+        SPEED_LOOP_GAIN,
+    )  # fmt: skip
 
 
 def command_bounds(obs: Observation, barrier: str | None = None) -> tuple[float, float]:
@@ -370,6 +365,7 @@ def command_bounds(obs: Observation, barrier: str | None = None) -> tuple[float,
 
 BEHIND_ANGLE = np.radians(110.0)
 """Neighbours whose bearing from a car's heading exceeds this are *behind* it [rad]."""
+BEHIND_COS = float(np.cos(BEHIND_ANGLE))
 
 
 def behind(p_i: ArrayLike, t_i: ArrayLike, p_k: ArrayLike) -> NDArray:
@@ -386,7 +382,7 @@ def behind(p_i: ArrayLike, t_i: ArrayLike, p_k: ArrayLike) -> NDArray:
     """
     d = np.asarray(p_k, dtype=float) - np.asarray(p_i, dtype=float)
     dist = np.maximum(np.linalg.norm(d, axis=-1), 1e-9)
-    return np.sum(d * np.asarray(t_i, dtype=float), axis=-1) / dist < np.cos(BEHIND_ANGLE)
+    return np.sum(d * np.asarray(t_i, dtype=float), axis=-1) / dist < BEHIND_COS
 
 
 def ahead(obs: Observation, p: ArrayLike) -> NDArray:

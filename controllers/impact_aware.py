@@ -74,21 +74,22 @@ from pydantic import Field, field_validator, model_validator
 
 from bullet_cbf.cbf import (
     DEFAULT_Q,
+    HOCBF_BETA,
+    HOCBF_GAMMA,
+    SPEED_LOOP_GAIN,
     barrier,
     barrier_rate,
     basis,
-    hocbf_rows,
-    rate_affine_in_speed,
     speed_box,
 )
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.observation import Observation
 from bullet_cbf.qp import (
+    BEHIND_COS,
     Solver,
     SpeedQp,
     active_ids,
     ahead,
-    behind,
     command_bounds,
     fallback,
     feasible_intervals,
@@ -210,6 +211,8 @@ class ImpactAware(Controller):
         predicted velocity [m/s].  Vectorised over targets: one target's problem
         is a handful of numbers, so Python loops would cost more than the QP.
         """
+        from bullet_cbf import kernels  # numba, loaded by the first tick
+
         par, r = self.params, obs.safety_radius
         ids = sorted(obs.others)
         # Nodes at t_f under constant velocity: 0 is the ego, then every neighbour.
@@ -233,35 +236,19 @@ class ImpactAware(Controller):
         t_j = v_j / np.where(known, speed_j, 1.0)[:, None]
         s_max = par.target_max_speed or obs.speed_range[1]
         form = self.target_barrier(obs)
-        if form == "paper":
-            a, b = rate_affine_in_speed(p_j[:, None], t_j[:, None], pos[None], vel[None], r)
-            h = barrier(p_j[:, None], pos[None], r)
-            c = -b - np.einsum("jkq,jq->jk", basis(h, par.q), alphas)
-        else:
-            # the target's turn from its estimated acceleration, κ = (v × a)/|v|³; the
-            # other nodes keep their estimated accelerations (the ego's: none, it is
-            # predicted at constant speed)
-            acc = np.array([np.zeros(2)] + [obs.others[k].acceleration for k in ids], dtype=float)
-            a_j = acc[col]
-            cross = v_j[:, 0] * a_j[:, 1] - v_j[:, 1] * a_j[:, 0]
-            curv = np.where(known, cross / np.maximum(speed_j, 1e-9) ** 3, 0.0)
-            a, c, _ = hocbf_rows(
-                p_j[:, None],
-                t_j[:, None],
-                speed_j[:, None],
-                curv[:, None],
-                pos[None],
-                vel[None],
-                acc[None],
-                alphas[:, None, :],
-                r,
-            )
+        # the target's turn from its estimated acceleration, κ = (v × a)/|v|³; the other
+        # nodes keep their estimated accelerations (the ego's: none, it is predicted at
+        # constant speed).  The rows are hocbf_rows / speed_constraint_rows of the target,
+        # none against itself or the cars behind it, like every CBF-QP driver (numba kernel).
+        acc = np.array([np.zeros(2)] + [obs.others[k].acceleration for k in ids], dtype=float)
+        a_j = acc[col]
+        cross = v_j[:, 0] * a_j[:, 1] - v_j[:, 1] * a_j[:, 0]
+        curv = np.where(known, cross / np.maximum(speed_j, 1e-9) ** 3, 0.0)
+        a, c = kernels.target_rows(
+            form != "paper", p_j, t_j, speed_j, curv, col, pos, vel, acc, alphas,
+            float(r) ** 2, BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA, SPEED_LOOP_GAIN,
+        )  # fmt: skip
         lbx, ubx = speed_box(form, speed_j, 0.0, s_max)
-        rows = np.arange(len(targets))
-        a[rows, col], c[rows, col] = 0.0, -np.inf  # a car has no row against itself
-        # the target, like every CBF-QP driver, ignores the cars behind it
-        back = behind(p_j[:, None], t_j[:, None], pos[None])
-        a[back], c[back] = 0.0, -np.inf
         lo, hi = feasible_intervals(a, c, lbx, ubx)
         infeasible = known & (lo > hi)
         # Without the ego's row: if feasible, the ego alone can restore feasibility,

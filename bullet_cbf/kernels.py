@@ -1,0 +1,174 @@
+"""numba kernels of :mod:`bullet_cbf.cbf` and :mod:`bullet_cbf.qp`: the CBF rows of many
+cars at once, the "behind" mask and the feasible intervals of the 1-D QPs.
+
+Each kernel does, element by element, the arithmetic of its numpy reference in the
+same order (:func:`bullet_cbf.cbf.hocbf_rows`, :func:`~bullet_cbf.cbf.speed_constraint_rows`,
+:func:`bullet_cbf.qp.behind`, :func:`bullet_cbf.qp.feasible_intervals`); the one
+difference is that the odd powers of the basis H(h) are products, not ``pow`` (see
+:mod:`bullet_cbf.jit`), which changes the last digit of some rows.  Tests hold the two
+to 1e-12.  Imported only by the tick (the first call compiles, or loads the disk cache).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bullet_cbf.jit import kernel
+
+
+@kernel
+def _kappa(h, w):  # α·H(h), H = [h, h³, …]; and α·H'(h), H' = [1, 3h², …]
+    value = 0.0
+    slope = 0.0
+    odd = h  # h^(2j+1)
+    even = 1.0  # h^(2j)
+    for j in range(w.shape[0]):
+        if j == 0:
+            value = odd * w[0]
+            slope = (2 * j + 1) * even * w[0]
+        else:
+            value += odd * w[j]
+            slope += (2 * j + 1) * even * w[j]
+        even = even * h * h
+        odd = odd * h * h
+    return value, slope
+
+
+@kernel
+def _row(hocbf, pi0, pi1, t0, t1, u, kap, pk0, pk1, vk0, vk1, ak0, ak1, w, rr, beta, gamma, gain):
+    """One row (a, c, ψ) of car i against k; ψ is ḣ + α·H(h) (also for the paper form)."""
+    d0 = pi0 - pk0
+    d1 = pi1 - pk1
+    h = (d0 * d0 + d1 * d1 - rr) / rr
+    kappa, slope = _kappa(h, w)
+    if not hocbf:  # speed_constraint_rows: a s ≥ c with ḣ = a s + b
+        a = 2.0 * (d0 * t0 + d1 * t1) / rr
+        b = -2.0 * (d0 * vk0 + d1 * vk1) / rr
+        return a, -b - kappa, 0.0
+    dv0 = u * t0 - vk0
+    dv1 = u * t1 - vk1
+    h_dot = 2.0 * (d0 * dv0 + d1 * dv1) / rr
+    value = h_dot + kappa
+    uuk = u * u * kap
+    af0 = -gain * u * t0 + uuk * -t1 - ak0  # a_i without the command's share, minus a_k
+    af1 = -gain * u * t1 + uuk * t0 - ak1
+    h_ddot_free = 2.0 * ((dv0 * dv0 + dv1 * dv1) + (d0 * af0 + d1 * af1)) / rr
+    psi_dot_free = h_ddot_free + slope * h_dot
+    a = 2.0 * gain * (d0 * t0 + d1 * t1) / rr
+    c = -psi_dot_free - beta * value - gamma * (value * value * value)
+    return a, c, value
+
+
+@kernel
+def _behind(pi0, pi1, t0, t1, pk0, pk1, cos_limit):
+    d0 = pk0 - pi0
+    d1 = pk1 - pi1
+    dist = max(np.sqrt(d0 * d0 + d1 * d1), 1e-9)
+    return (d0 * t0 + d1 * t1) / dist < cos_limit
+
+
+@kernel
+def target_rows(
+    hocbf, p_j, t_j, speed_j, curv_j, col, pos, vel, acc, alpha, rr, cos_limit, beta, gamma, gain
+):  # fmt: skip
+    """The rows (a, c), (J, N), of the CBF-QPs that targets j at p_j, t_j (J, 2) with α_j
+    (J, q) solve against nodes k at pos, vel, acc (N, 2) (the impact-aware lookahead);
+    none (0, −inf) against itself (node col[j]) and against the nodes behind it."""
+    n_j, n = p_j.shape[0], pos.shape[0]
+    a = np.zeros((n_j, n))
+    c = np.full((n_j, n), -np.inf)
+    for j in range(n_j):
+        pj0, pj1, t0, t1 = p_j[j, 0], p_j[j, 1], t_j[j, 0], t_j[j, 1]
+        for k in range(n):
+            if k == col[j] or _behind(pj0, pj1, t0, t1, pos[k, 0], pos[k, 1], cos_limit):
+                continue
+            a[j, k], c[j, k], _ = _row(
+                hocbf, pj0, pj1, t0, t1, speed_j[j], curv_j[j], pos[k, 0], pos[k, 1],
+                vel[k, 0], vel[k, 1], acc[k, 0], acc[k, 1], alpha[j], rr, beta, gamma, gain,
+            )  # fmt: skip
+    return a, c
+
+
+@kernel
+def tick_rows(
+    hocbf, responsible, cars, live, pos, vel, acc, position, tangent, speed, curvature, radius,
+    alpha, cos_limit, beta, gamma, gain,
+):  # fmt: skip
+    """:func:`bullet_cbf.qp.tick_rows` in one pass: (rows, a, c), (G, n); a pair with no
+    row (itself, untracked, behind) is False, 0, −inf."""
+    g_n, n = cars.shape[0], live.shape[1]
+    keep = np.zeros((g_n, n), dtype=np.bool_)
+    a = np.zeros((g_n, n))
+    c = np.full((g_n, n), -np.inf)
+    for g in range(g_n):
+        i = cars[g]
+        pi0, pi1 = position[i, 0], position[i, 1]
+        t0, t1 = tangent[i, 0], tangent[i, 1]
+        rr = radius[i] * radius[i]
+        for k in range(n):
+            if not live[i, k]:
+                continue
+            pk0, pk1 = pos[i, k, 0], pos[i, k, 1]
+            if responsible and _behind(pi0, pi1, t0, t1, pk0, pk1, cos_limit):
+                continue
+            keep[g, k] = True
+            a[g, k], c[g, k], _ = _row(
+                hocbf, pi0, pi1, t0, t1, speed[i], curvature[i], pk0, pk1,
+                vel[i, k, 0], vel[i, k, 1], acc[i, k, 0], acc[i, k, 1], alpha[g], rr,
+                beta, gamma, gain,
+            )  # fmt: skip
+    return keep, a, c
+
+
+def feasible_intervals(a, c, lbx, ubx, zero: float):
+    """:func:`intervals` of rows along the last axis of a and c, problems along the
+    leading ones (lbx and ubx broadcast to them)."""
+    a, c = np.asarray(a, dtype=float), np.asarray(c, dtype=float)
+    if a.ndim == 1:
+        return interval(a, c, float(lbx), float(ubx), zero)
+    lead = a.shape[:-1]
+    flat = (int(np.prod(lead)), a.shape[-1])  # not -1: n may be 0
+    lbx, ubx = (_boxes(b, lead, flat[0]) for b in (lbx, ubx))
+    a, c = np.ascontiguousarray(a).reshape(flat), np.ascontiguousarray(c).reshape(flat)
+    lo, hi = intervals(a, c, lbx, ubx, zero)
+    return lo.reshape(lead), hi.reshape(lead)
+
+
+def _boxes(b, lead: tuple[int, ...], size: int) -> np.ndarray:
+    if np.ndim(b) == 0:
+        return np.full(size, b, dtype=float)
+    b = np.asarray(b, dtype=float)
+    if b.shape != lead:
+        b = np.broadcast_to(b, lead)
+    return np.ascontiguousarray(b).reshape(size)
+
+
+@kernel
+def interval(a, c, lbx, ubx, zero):
+    """{s ∈ [lbx, ubx] : a_k s ≥ c_k ∀k} of one problem, (lo, hi); lo > hi ⇒ empty."""
+    low, high, empty = -np.inf, np.inf, False
+    for k in range(a.shape[0]):
+        ak, ck = a[k], c[k]
+        if abs(ak) <= zero:
+            empty = empty or ck > 0.0
+            continue
+        r = ck / ak
+        if ak > zero and (r > low or r != r):  # np.max: a nan wins
+            low = r if low == low else low
+        elif ak < -zero and (r < high or r != r):
+            high = r if high == high else high
+    if empty:
+        return np.inf, -np.inf
+    return (low if (low > lbx or low != low) else lbx), (
+        high if (high < ubx or high != high) else ubx
+    )
+
+
+@kernel
+def intervals(a, c, lbx, ubx, zero):
+    """:func:`interval` of each problem g of (G, n) rows, in its box [lbx[g], ubx[g]]."""
+    lo = np.empty(a.shape[0])
+    hi = np.empty(a.shape[0])
+    for g in range(a.shape[0]):
+        lo[g], hi[g] = interval(a[g], c[g], lbx[g], ubx[g], zero)
+    return lo, hi
