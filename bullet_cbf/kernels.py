@@ -6,7 +6,15 @@ same order (:func:`bullet_cbf.cbf.hocbf_rows`, :func:`~bullet_cbf.cbf.speed_cons
 :func:`bullet_cbf.qp.behind`, :func:`bullet_cbf.qp.feasible_intervals`); the one
 difference is that the odd powers of the basis H(h) are products, not ``pow`` (see
 :mod:`bullet_cbf.jit`), which changes the last digit of some rows.  Tests hold the two
-to 1e-12.  Imported only by the tick (the first call compiles, or loads the disk cache).
+to 1e-12.
+
+Importing this module compiles every kernel for the argument types the tick passes
+(or loads them from the disk cache, :mod:`bullet_cbf.jit`): a :class:`~bullet_cbf.sim.Simulation`
+imports it when it is made, so that no compilation happens inside a controller's
+time budget on the first tick (where it would run out the budget on a cold cache and
+make the first run of a machine differ from the next).  Every call site passes writable
+C-contiguous arrays (:func:`c_array`), so these are the only types; a test checks that
+a run compiles nothing more.
 """
 
 from __future__ import annotations
@@ -68,6 +76,19 @@ def _behind(pi0, pi1, t0, t1, pk0, pk1, cos_limit):
 
 
 @kernel
+def car_rows(hocbf, p_i, t_i, u, kap, p, v, acc, alpha, rr, beta, gamma, gain):
+    """The rows (a, c), (n,), of one car at p_i, t_i (2,) against neighbours (n, 2)."""
+    a = np.empty(p.shape[0])
+    c = np.empty(p.shape[0])
+    for k in range(p.shape[0]):
+        a[k], c[k], _ = _row(
+            hocbf, p_i[0], p_i[1], t_i[0], t_i[1], u, kap, p[k, 0], p[k, 1], v[k, 0], v[k, 1],
+            acc[k, 0], acc[k, 1], alpha, rr, beta, gamma, gain,
+        )  # fmt: skip
+    return a, c
+
+
+@kernel
 def target_rows(
     hocbf, p_j, t_j, speed_j, curv_j, col, pos, vel, acc, alpha, rr, cos_limit, beta, gamma, gain
 ):  # fmt: skip
@@ -125,11 +146,11 @@ def feasible_intervals(a, c, lbx, ubx, zero: float):
     leading ones (lbx and ubx broadcast to them)."""
     a, c = np.asarray(a, dtype=float), np.asarray(c, dtype=float)
     if a.ndim == 1:
-        return interval(a, c, float(lbx), float(ubx), zero)
+        return interval(c_array(a), c_array(c), float(lbx), float(ubx), zero)
     lead = a.shape[:-1]
     flat = (int(np.prod(lead)), a.shape[-1])  # not -1: n may be 0
     lbx, ubx = (_boxes(b, lead, flat[0]) for b in (lbx, ubx))
-    a, c = np.ascontiguousarray(a).reshape(flat), np.ascontiguousarray(c).reshape(flat)
+    a, c = c_array(a).reshape(flat), c_array(c).reshape(flat)
     lo, hi = intervals(a, c, lbx, ubx, zero)
     return lo.reshape(lead), hi.reshape(lead)
 
@@ -140,7 +161,7 @@ def _boxes(b, lead: tuple[int, ...], size: int) -> np.ndarray:
     b = np.asarray(b, dtype=float)
     if b.shape != lead:
         b = np.broadcast_to(b, lead)
-    return np.ascontiguousarray(b).reshape(size)
+    return c_array(b).reshape(size)
 
 
 @kernel
@@ -172,3 +193,24 @@ def intervals(a, c, lbx, ubx, zero):
     for g in range(a.shape[0]):
         lo[g], hi[g] = interval(a[g], c[g], lbx[g], ubx[g], zero)
     return lo, hi
+
+
+def c_array(x, dtype=float) -> np.ndarray:
+    """x as a writable C-contiguous array: the one layout the kernels are compiled for."""
+    return np.require(x, dtype=dtype, requirements="CW")
+
+
+def _warm() -> None:
+    """Compile (or load) every kernel for the types of the tick (see the module doc)."""
+    f2, f3 = np.zeros((1, 2)), np.zeros((1, 1, 2))
+    w, one, idx = np.ones((1, 2)), np.ones(1), np.zeros(1, dtype=np.int64)
+    consts = (5.0, 0.1, 2.0)
+    live = np.ones((1, 1), dtype=np.bool_)
+    tick_rows(True, True, idx, live, f3, f3, f3, f2, f2, one, one, one, w, -0.3, *consts)
+    car_rows(True, f2[0], f2[0], 1.0, 0.0, f2, f2, f2, w[0], 1.0, *consts)
+    target_rows(True, f2, f2, one, one, idx, f2, f2, f2, w, 1.0, -0.3, *consts)
+    feasible_intervals(one, one, 0.0, 1.0, 1e-12)
+    feasible_intervals(f2, f2, one, one, 1e-12)
+
+
+_warm()

@@ -39,9 +39,7 @@ from bullet_cbf.cbf import (
     HOCBF_BETA,
     HOCBF_GAMMA,
     SPEED_LOOP_GAIN,
-    hocbf_rows,
     speed_box,
-    speed_constraint_rows,
 )
 from bullet_cbf.control import ControllerError
 from bullet_cbf.observation import Observation, TickArrays
@@ -327,15 +325,17 @@ def observation_rows(
         ids, p = [k for k, f in zip(ids, keep, strict=True) if f], p[keep]
     if not ids:
         return [], np.zeros(0), np.zeros(0)
+    from bullet_cbf import kernels  # the rows of cbf.hocbf_rows / speed_constraint_rows
+
     v = np.array([obs.others[k].velocity for k in ids], dtype=float)
     me, form = obs.me, obs.barrier if barrier is None else barrier
-    if form == "paper":
-        a, c = speed_constraint_rows(me.position, me.tangent, p, v, alpha, obs.safety_radius)
-    else:
-        acc = np.array([obs.others[k].acceleration for k in ids], dtype=float)
-        a, c, _ = hocbf_rows(
-            me.position, me.tangent, me.speed, me.curvature, p, v, acc, alpha, obs.safety_radius
-        )
+    hocbf = form != "paper"
+    acc = np.array([obs.others[k].acceleration for k in ids], dtype=float) if hocbf else v
+    a, c = kernels.car_rows(
+        hocbf, kernels.c_array(me.position), kernels.c_array(me.tangent), float(me.speed),
+        float(me.curvature), p, v, acc, kernels.c_array(alpha), float(obs.safety_radius) ** 2,
+        HOCBF_BETA, HOCBF_GAMMA, SPEED_LOOP_GAIN,
+    )  # fmt: skip
     return ids, a, c
 
 
@@ -347,11 +347,12 @@ def tick_rows(
     One pass of the numba kernel :func:`bullet_cbf.kernels.tick_rows` (same arithmetic)."""
     from bullet_cbf import kernels
 
-    live, pos, vel, acc = view.estimates.dense()
+    live, *dense = view.estimates.dense()
+    arrays = (kernels.c_array(x) for x in (*dense, view.position, view.tangent, view.speed,
+              view.curvature, view.safety_radius, alpha))  # fmt: skip
     return kernels.tick_rows(
-        barrier != "paper", responsible, np.asarray(cars, dtype=np.int64), live, pos, vel, acc,
-        view.position, view.tangent, view.speed, view.curvature, view.safety_radius,
-        np.ascontiguousarray(alpha, dtype=float), BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA,
+        barrier != "paper", responsible, kernels.c_array(cars, np.int64),
+        kernels.c_array(live, np.bool_), *arrays, BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA,
         SPEED_LOOP_GAIN,
     )  # fmt: skip
 

@@ -244,9 +244,11 @@ class ImpactAware(Controller):
         a_j = acc[col]
         cross = v_j[:, 0] * a_j[:, 1] - v_j[:, 1] * a_j[:, 0]
         curv = np.where(known, cross / np.maximum(speed_j, 1e-9) ** 3, 0.0)
+        arrays = (kernels.c_array(x) for x in (p_j, t_j, speed_j, curv))
         a, c = kernels.target_rows(
-            form != "paper", p_j, t_j, speed_j, curv, col, pos, vel, acc, alphas,
-            float(r) ** 2, BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA, SPEED_LOOP_GAIN,
+            form != "paper", *arrays, kernels.c_array(col, np.int64), pos, vel, acc,
+            kernels.c_array(alphas), float(r) ** 2, BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA,
+            SPEED_LOOP_GAIN,
         )  # fmt: skip
         lbx, ubx = speed_box(form, speed_j, 0.0, s_max)
         lo, hi = feasible_intervals(a, c, lbx, ubx)

@@ -59,6 +59,9 @@ class Simulation:
             scenario = scenario.with_controllers(controllers)
         check_seconds(duration, "duration")
         check_seconds(controller_timeout, "controller_timeout")
+        # numba's kernels are compiled (or loaded) now, not inside a controller's budget
+        import bullet_cbf.kernels  # noqa: F401
+
         self.scenario = scenario
         self.gui = gui
         self.duration = duration if duration is not None else scenario.spec.duration

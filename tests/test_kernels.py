@@ -1,0 +1,160 @@
+"""The numba kernels (:mod:`bullet_cbf.kernels`) compute what their numpy references do.
+
+The references are the vectorised numpy functions of :mod:`bullet_cbf.cbf` and
+:mod:`bullet_cbf.qp` (and, for the intervals, the numpy code the kernel replaced,
+kept here).  Agreement is to rounding (1e-12 relative): the kernels' odd powers are
+products where numpy calls ``pow``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bullet_cbf import kernels
+from bullet_cbf.cbf import (
+    HOCBF_BETA,
+    HOCBF_GAMMA,
+    SPEED_LOOP_GAIN,
+    hocbf_rows,
+    speed_constraint_rows,
+)
+from bullet_cbf.qp import BEHIND_COS, behind, feasible_intervals
+
+CONSTANTS = (HOCBF_BETA, HOCBF_GAMMA, SPEED_LOOP_GAIN)
+
+
+def close(x, y) -> bool:
+    x, y = np.asarray(x), np.asarray(y)
+    both_inf = np.isinf(x) & np.isinf(y) & (np.sign(x) == np.sign(y))
+    scale = 1.0 + np.abs(np.where(both_inf, 0.0, y))
+    return bool(np.all(both_inf | (np.abs(np.where(both_inf, 0.0, x - y)) <= 1e-12 * scale)))
+
+
+def random_car(rng: np.random.Generator, n: int, q: int = 2):
+    heading = rng.uniform(-np.pi, np.pi)
+    return dict(
+        p_i=rng.normal(0, 20, 2),
+        t_i=np.array([np.cos(heading), np.sin(heading)]),
+        u=rng.uniform(0, 15),
+        kap=rng.normal(0, 0.05),
+        p=rng.normal(0, 20, (n, 2)),
+        v=rng.normal(0, 8, (n, 2)),
+        acc=rng.normal(0, 2, (n, 2)),
+        alpha=rng.uniform(0.01, 2.0, q),
+        radius=rng.uniform(3, 8),
+    )
+
+
+@pytest.mark.parametrize("q", [1, 2, 3])
+def test_one_cars_rows_are_the_numpy_rows_in_both_forms(q):
+    rng = np.random.default_rng(q)
+    for _ in range(50):
+        x = random_car(rng, 7, q)
+        args = (x["p_i"], x["t_i"], x["u"], x["kap"], x["p"], x["v"], x["acc"], x["alpha"])
+        a, c, _ = hocbf_rows(*args, x["radius"])
+        ka, kc = kernels.car_rows(True, *args, x["radius"] ** 2, *CONSTANTS)
+        assert close(ka, a) and close(kc, c)
+        a, c = speed_constraint_rows(x["p_i"], x["t_i"], x["p"], x["v"], x["alpha"], x["radius"])
+        ka, kc = kernels.car_rows(False, *args, x["radius"] ** 2, *CONSTANTS)
+        assert close(ka, a) and close(kc, c)
+
+
+def test_the_lookaheads_target_rows_are_the_numpy_rows_without_self_and_behind():
+    rng = np.random.default_rng(7)
+    for hocbf in (True, False):
+        for _ in range(30):
+            nodes, targets = 8, 3
+            pos, vel, acc = (rng.normal(0, s, (nodes, 2)) for s in (20, 8, 2))
+            col = rng.choice(np.arange(1, nodes), targets, replace=False)
+            p_j, v_j = pos[col], vel[col]
+            speed = np.hypot(v_j[:, 0], v_j[:, 1])
+            t_j = v_j / speed[:, None]
+            curv = rng.normal(0, 0.05, targets)
+            alphas = rng.uniform(0.01, 2.0, (targets, 2))
+            radius = 5.0
+            if hocbf:
+                a, c, _ = hocbf_rows(
+                    p_j[:, None], t_j[:, None], speed[:, None], curv[:, None], pos[None],
+                    vel[None], acc[None], alphas[:, None, :], radius,
+                )  # fmt: skip
+            else:
+                a, c = speed_constraint_rows(
+                    p_j[:, None], t_j[:, None], pos[None], vel[None], alphas[:, None, :], radius
+                )
+            a[np.arange(targets), col], c[np.arange(targets), col] = 0.0, -np.inf
+            back = behind(p_j[:, None], t_j[:, None], pos[None])
+            a[back], c[back] = 0.0, -np.inf
+            ka, kc = kernels.target_rows(
+                hocbf, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, radius**2, BEHIND_COS,
+                *CONSTANTS,
+            )  # fmt: skip
+            assert close(ka, a) and close(kc, c)
+
+
+def numpy_intervals(a, c, lbx, ubx, zero=1e-12):
+    """The numpy feasible_intervals that the kernel replaced."""
+    a, c = np.asarray(a, dtype=float), np.asarray(c, dtype=float)
+    flat = np.abs(a) <= zero
+    ratio = np.divide(c, a, out=np.zeros_like(c), where=~flat)
+    lo = np.max(np.where(a > zero, ratio, -np.inf), axis=-1, initial=-np.inf)
+    hi = np.min(np.where(a < -zero, ratio, np.inf), axis=-1, initial=np.inf)
+    empty = np.any(flat & (c > 0.0), axis=-1)
+    lo = np.where(empty, np.inf, np.maximum(lo, lbx))
+    hi = np.where(empty, -np.inf, np.minimum(hi, ubx))
+    return lo, hi
+
+
+def test_intervals_are_numpys_with_flat_disabled_empty_and_nan_rows():
+    rng = np.random.default_rng(3)
+    a = rng.normal(0, 1, (4, 5, 6))
+    c = rng.normal(0, 5, (4, 5, 6))
+    a[0, :, 0] = 0.0  # flat rows: satisfied (c ≤ 0) or the set is empty (c > 0)
+    c[0, :3, 0], c[0, 3:, 0] = -1.0, 1.0
+    a[1, :, 1], c[1, :, 1] = 0.0, -np.inf  # disabled rows
+    c[2, 0, 2] = np.nan  # a nan row poisons its problem, as in numpy
+    a[2, 1, 3] = np.nan
+    lbx = rng.uniform(-5, 0, (4, 5))
+    for box in ((lbx, 20.0), (-1.0, 20.0), (lbx, lbx + 3.0)):
+        lo, hi = feasible_intervals(a, c, *box)
+        ref_lo, ref_hi = numpy_intervals(a, c, *box)
+        assert lo.shape == ref_lo.shape == (4, 5)
+        np.testing.assert_array_equal(lo, ref_lo)  # max, min and one division: exact
+        np.testing.assert_array_equal(hi, ref_hi)
+    # one problem, and problems with no rows at all
+    lo, hi = feasible_intervals(a[3, 0], c[3, 0], 0.0, 20.0)
+    assert (lo, hi) == tuple(float(x) for x in numpy_intervals(a[3, 0], c[3, 0], 0.0, 20.0))
+    lo, hi = feasible_intervals(np.zeros((3, 0)), np.zeros((3, 0)), np.zeros(3), 9.0)
+    np.testing.assert_array_equal(lo, np.zeros(3))
+    np.testing.assert_array_equal(hi, np.full(3, 9.0))
+
+
+def test_the_kernels_are_not_imported_with_the_simulator():
+    """Loading numba costs ~1 s: `import bullet_cbf.sim` (a batch worker's start) leaves it
+    to the first tick (see also tests/test_tick_arrays.py)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, bullet_cbf.sim; "
+        "print('numba' in sys.modules, 'bullet_cbf.kernels' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
+
+
+def test_a_run_compiles_no_kernel_beyond_the_warm_up():
+    """Every call site passes the warmed-up types, so nothing compiles inside a
+    controller's time budget (a cold cache would run it out on the first tick)."""
+    from bullet_cbf import scenario
+    from bullet_cbf.sim import Simulation
+
+    dispatchers = [getattr(kernels, n) for n in dir(kernels) if not n.startswith("_")]
+    dispatchers = [d for d in dispatchers if hasattr(d, "signatures")]
+    before = {d.__name__: len(d.signatures) for d in dispatchers}
+    for name in ("roundabout", "ramp_merge_paper"):
+        with Simulation(scenario.load(name), seed=2, duration=2.0) as sim:
+            sim.run(keep=False)
+        assert not sim.controller_errors
+    assert {d.__name__: len(d.signatures) for d in dispatchers} == before
+    assert all(before.values())
