@@ -142,6 +142,8 @@ def bench(quick: bool = False) -> dict[str, Any]:
     # Env steps/s with random actions (one env, and AsyncVectorEnv with 2 workers).
     out["envs"] = bench_envs.bench(quick)
     out["import_bullet_cbf_sim_s"] = _import_seconds()
+    # what a worker pays once more, at its first Simulation: numba and the cached kernels
+    out["import_kernels_s"] = _import_seconds("bullet_cbf.kernels")
     ratios = {
         "full_pipeline_over_highway_env": side.get("full_pipeline_over_highway_env"),
         "nominal_loop_over_bare_physics": out["roundabout_nominal"]["loop_over_bare"],
