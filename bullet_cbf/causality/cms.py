@@ -222,9 +222,7 @@ def _loo_residuals(features: NDArray, every_point: bool, Y: NDArray, ridge: floa
         if info == 0:
             Linv, info = dtrtri(L, lower=1, overwrite_c=1)
         if info != 0:
-            raise np.linalg.LinAlgError(
-                f"Gram matrix not positive definite; raise 'ridge' ({ridge})"
-            )
+            raise np.linalg.LinAlgError(_not_positive_definite(ridge))
         C = Linv.T @ (Linv @ Y)
         return C / np.einsum("ij,ij->j", Linv, Linv)[:, None]
     # PRESS via QR of the augmented system [A; √λ I]: H = Q₁Q₁ᵀ with Q₁ the top n rows,
@@ -261,7 +259,42 @@ def cms_index_batch(sources: ArrayLike, target: ArrayLike, **options: Any) -> ND
 
 def cms_rows(S: NDArray, u: NDArray, opts: CmsOptions) -> NDArray:
     """Core of :func:`cms_index_batch` on validated, finite (P, T) and (T,) arrays (the
-    online monitor's per-tick call: its windows are checked already)."""
+    online monitor's per-tick call: its windows are checked already).
+
+    With centres at every point (the default) one numba kernel does it all
+    (:func:`bullet_cbf.causality.kernels.cms_rows_rippa`, equal to the numpy path
+    :func:`_cms_rows_numpy` to rounding); K < n fixed centres take the numpy path."""
+    out = np.zeros(S.shape[0])
+    if S.shape[0] == 0:
+        return out
+    n = u.shape[-1] - (opts.embedding - 1) * opts.delay
+    if opts.centres is not None and opts.centres < n:
+        return _cms_rows_numpy(S, u, opts)
+    from bullet_cbf.causality import kernels  # here: import bullet_cbf.sim loads no numba
+
+    status = kernels.cms_rows_rippa(
+        np.ascontiguousarray(S, dtype=float),
+        np.ascontiguousarray(u, dtype=float),
+        int(opts.embedding),
+        int(opts.delay),
+        bool(opts.standardize),
+        0.0 if opts.width == "median" else float(opts.width),
+        float(opts.ridge),
+        float(opts.sigma),
+        _CONSTANT_RTOL,
+        out,
+    )
+    if status != kernels.OK:
+        raise np.linalg.LinAlgError(_not_positive_definite(opts.ridge))
+    return out
+
+
+def _not_positive_definite(ridge: float) -> str:
+    return f"Gram matrix not positive definite; raise 'ridge' ({ridge})"
+
+
+def _cms_rows_numpy(S: NDArray, u: NDArray, opts: CmsOptions) -> NDArray:
+    """:func:`cms_rows` in numpy for any options (the kernel's reference in the tests)."""
     out = np.zeros(S.shape[0])
     if S.shape[0] == 0:
         return out

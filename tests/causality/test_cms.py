@@ -201,3 +201,50 @@ def test_batch_equals_individual_calls(options: dict) -> None:
     single = [cms_index(s, u, **options) for s in sources]
     np.testing.assert_allclose(batch, single, rtol=1e-12, atol=0.0)
     assert batch[-1] == 0.0
+
+
+# --- the numba kernel equals the numpy path --------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"embedding": 2, "delay": 2}, {"width": 0.7, "ridge": 1e-2}, {"standardize": False}],
+)
+def test_kernel_equals_numpy_path_on_random_windows(options: dict) -> None:
+    from bullet_cbf.causality.cms import _cms_rows_numpy, cms_rows, make_options
+
+    opts = make_options(**options)
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        p, t = int(rng.integers(1, 8)), int(rng.integers(opts.min_window, 60))
+        sources = rng.normal(size=(p, t)).cumsum(axis=1) if seed % 2 else rng.normal(size=(p, t))
+        target = rng.normal(size=t).cumsum()
+        sources[0] = 3.0 if seed % 5 == 0 else sources[0]  # a constant row scores 0
+        fast = cms_rows(sources, target, opts)
+        np.testing.assert_allclose(fast, _cms_rows_numpy(sources, target, opts), rtol=1e-10)
+        assert fast.tobytes() == cms_rows(sources, target, opts).tobytes()  # deterministic
+
+
+@pytest.mark.parametrize(
+    "target", [np.zeros(30), np.tile([0.0, 1.0], 15), np.tile([1.0, 2.0, 2.0], 10)]
+)
+def test_kernel_special_windows_match_numpy(target: np.ndarray) -> None:
+    """Constant target, and embeddings with repeated points (the median's special cases)."""
+    from bullet_cbf.causality.cms import _cms_rows_numpy, cms_rows, make_options
+
+    opts = make_options()
+    sources = np.random.default_rng(3).normal(size=(3, 30))
+    np.testing.assert_allclose(
+        cms_rows(sources, target, opts), _cms_rows_numpy(sources, target, opts), rtol=1e-10
+    )
+
+
+def test_singular_gram_matrix_raises_linalg_error_on_both_paths() -> None:
+    from bullet_cbf.causality.cms import _cms_rows_numpy, cms_rows, make_options
+
+    opts = make_options(ridge=1e-20)
+    target = np.tile([0.0, 1.0, 2.0, 5.0], 8)  # delay vectors repeat: Φ is singular
+    sources = np.random.default_rng(0).normal(size=(2, 32))
+    for path in (cms_rows, _cms_rows_numpy):
+        with pytest.raises(np.linalg.LinAlgError, match="not positive definite; raise 'ridge'"):
+            path(sources, target, opts)
