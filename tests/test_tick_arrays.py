@@ -80,12 +80,14 @@ def test_estimates_mapping_is_the_banks_estimates():
 
 
 def test_importing_the_simulator_imports_no_scipy_filterpy_or_gymnasium():
+    """Nor numba (~1 s): the tick's kernels are imported by the methods that call them."""
     import subprocess
     import sys
 
     code = (
         "import sys, bullet_cbf.sim; "
-        "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'filterpy', 'gymnasium'}))"
+        "print(sorted({m.split('.')[0] for m in sys.modules}"
+        " & {'scipy', 'filterpy', 'gymnasium', 'numba'}))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -24,7 +24,6 @@ from bullet_cbf.perception.filters import (
     residual,
     state_add,
 )
-from bullet_cbf.perception.sensing import wrap_angle
 
 if TYPE_CHECKING:
     from filterpy.kalman import KalmanFilter, UnscentedKalmanFilter
@@ -48,6 +47,28 @@ def _cholesky(m: NDArray) -> tuple[NDArray, NDArray]:
         except np.linalg.LinAlgError:
             ok[k] = False
     return chol, ok
+
+
+PD_MARGIN = 1e-6
+"""det of the unit-diagonal scaled P above which a factorisation certifies that numpy's
+Cholesky accepts P (``kernels.cholesky_verdicts``); below it numpy decides."""
+
+
+def _positive_definite(p: NDArray, idx: NDArray) -> NDArray:
+    """Which P of rows idx are finite and positive definite, as ``_cholesky`` decides:
+    a numba kernel for the clear cases, numpy's LAPACK for the near-singular ones."""
+    from bullet_cbf.perception import kernels  # numba: loaded by the first tick
+
+    verdict = np.empty(len(idx), dtype=np.int8)
+    undecided = kernels.cholesky_verdicts(p, idx, PD_MARGIN, verdict)
+    ok = verdict > 0
+    for i in np.flatnonzero(verdict < 0).tolist() if undecided else ():
+        try:
+            np.linalg.cholesky(p[idx[i]])
+            ok[i] = True
+        except np.linalg.LinAlgError:
+            pass
+    return ok
 
 
 def _require_pd(p: NDArray) -> None:
@@ -81,20 +102,11 @@ class _Batched:
         R diagonal ⇒ the joint update equals four scalar updates in sequence (no matrix
         inverse), and Σ νⱼ²/sⱼ of the sequential innovations is exactly yᵀS⁻¹y.
         """
-        x, p = self.x[idx], self.p[idx]
-        d2 = np.zeros(len(x))
-        for j in range(4):
-            nu = z[:, j] - x[:, j]
-            if j == 3:
-                nu = wrap_angle(nu)
-            s = p[:, j, j] + r[..., j, j]
-            k = p[:, :, j] / s[:, None]
-            x = x + k * nu[:, None]
-            p = p - (k[:, :, None] * k[:, None, :]) * s[:, None, None]
-            d2 += nu * nu / s
-        x[:, 3] = wrap_angle(x[:, 3])
-        accept = d2 <= GATE
-        _store(self, idx, accept, x, p)
+        from bullet_cbf.perception import kernels  # numba: loaded by the first tick
+
+        rows = r[None] if r.ndim == 2 else r
+        accept = np.empty(len(idx), dtype=bool)
+        kernels.kalman_update(self.x, self.p, idx, z, rows, r.ndim == 3, GATE, accept)
         return accept
 
 
@@ -102,11 +114,13 @@ class _BatchedEkf(_Batched):
     """filterpy's ExtendedKalmanFilter on stacked arrays: x ← f(x), P ← F P Fᵀ + Q."""
 
     def predict(self, idx: NDArray, dt: float) -> NDArray:
-        x, p = self.x[idx], self.p[idx]
-        _, ok = _cholesky(p)  # a non-positive-definite P ⇒ reset, as for the UKF
-        f = ctrv_jacobian(x, dt)
-        q = ctrv_process_noise(x[:, 3], dt, self.model.params)
-        self.x[idx], self.p[idx] = ctrv_fx(x, dt), f @ p @ f.transpose(0, 2, 1) + q
+        from bullet_cbf.perception import kernels  # numba: loaded by the first tick
+
+        ok = _positive_definite(self.p, idx)  # a non-positive-definite P ⇒ reset, as for the UKF
+        params = self.model.params
+        kernels.ctrv_ekf_predict(
+            self.x, self.p, idx, float(dt), params.accel_std**2, params.yaw_accel_std**2
+        )
         return ~ok
 
 

@@ -160,9 +160,11 @@ class TrackerBank:
                 good, zm, r = good[old], zm[old], _rows(r, old)
             self._correct(t, good, zm, r)
 
+        from bullet_cbf.perception import kernels  # numba: loaded by the first tick
+
         x, p = self.core.x, self.core.p
-        diag = np.diagonal(p, axis1=1, axis2=2)
-        sane = np.isfinite(x).all(1) & np.isfinite(p).all((1, 2)) & (diag > 0).all(1)
+        sane = np.empty(len(x), dtype=bool)
+        kernels.sane_rows(x, p, sane)  # finite x and P, positive variances
         broken = self.live & ~sane
         stale = self.live & sane & (self.last < t - self.params.track_timeout)
         self.stats["resets"] += int(np.count_nonzero(broken))
@@ -188,9 +190,7 @@ class TrackerBank:
 
     def _estimates(self) -> Estimates:
         idx = np.flatnonzero(self.live)
-        x = self.core.x[idx]
-        pos, vel, cov = self.model.report(x, self.core.p[idx])
-        acc = self.model.acceleration(x)
+        pos, vel, cov, acc = self.model.estimates(self.core.x, self.core.p, idx)
         for a in (pos, vel, cov, acc):
             a.flags.writeable = False  # estimates are shared views: keep them immutable
         return Estimates(self, idx, pos, vel, cov, acc)

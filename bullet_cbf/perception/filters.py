@@ -195,6 +195,16 @@ class CtrvModel:
         turn, yaw = x[:, 4] * x[:, 2], x[:, 3]  # ω v [m/s²], heading [rad]
         return np.stack([-turn * np.sin(yaw), turn * np.cos(yaw)], axis=1)
 
+    def estimates(self, x: NDArray, p: NDArray, idx: NDArray) -> tuple[NDArray, ...]:
+        """:meth:`report` and :meth:`acceleration` of rows idx of x (n, 5), p (n, 5, 5),
+        in one numba kernel (the tick's)."""
+        from bullet_cbf.perception import kernels  # numba: loaded by the first tick
+
+        pos, vel, acc = (np.empty((len(idx), 2)) for _ in range(3))
+        cov = np.empty((len(idx), 4, 4))
+        kernels.ctrv_report(x, p, idx, pos, vel, cov, acc)
+        return pos, vel, cov, acc
+
 
 class CvModel:
     """The same for the constant-velocity model on [x, y, vx, vy]."""
@@ -229,6 +239,10 @@ class CvModel:
     def acceleration(self, x: NDArray) -> NDArray:
         """Zero (m, 2) [m/s²]: the constant-velocity model has no acceleration."""
         return np.zeros((len(x), 2))
+
+    def estimates(self, x: NDArray, p: NDArray, idx: NDArray) -> tuple[NDArray, ...]:
+        """:meth:`report` and :meth:`acceleration` of rows idx of x (n, 4), p (n, 4, 4)."""
+        return (*self.report(x[idx], p[idx]), self.acceleration(x[idx]))
 
     def matrices(self, dt: float) -> tuple[NDArray, NDArray]:
         """F and Q over dt [s] (filterpy's discrete white-noise acceleration), cached."""

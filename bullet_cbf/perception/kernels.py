@@ -1,0 +1,231 @@
+"""numba kernels of the trackers: the CTRV extended filter's predict, the Kalman update of
+the batched CTRV backends (:mod:`bullet_cbf.perception.cores`), the CTRV report and the
+bank's sanity test (:mod:`bullet_cbf.perception.estimation`).
+
+Each kernel is a loop over the (observer, target) pairs doing, on the bank's stacked x
+(n, dim) and P (n, dim, dim) (in place where it steps them), the arithmetic of the numpy
+code it replaced (``ctrv_fx``, ``ctrv_jacobian``, ``ctrv_process_noise``,
+``CtrvModel.report`` / ``acceleration`` of :mod:`bullet_cbf.perception.filters`,
+``wrap_angle``) in the same order, so the results equal numpy's to rounding: the small
+matrix products are summed left to right (BLAS may group or fuse them) and sin/cos are
+libm's (numpy may use SIMD ones).  ``tests/perception/test_kernels.py`` holds the two to
+1e-12.  numpy's Cholesky test of positive definiteness is kept exactly: the kernel
+certifies the clear cases and leaves the near-singular ones to numpy
+(:func:`cholesky_verdicts`).  Imported only by the tick (numba costs ~1 s to import).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from bullet_cbf.jit import kernel
+
+_TWO_PI = 2.0 * np.pi
+_INV_TWO_PI = 0.5 / np.pi
+_INV_PI = 1.0 / np.pi
+
+
+@kernel
+def _wrap(a):
+    """``sensing.wrap_angle`` of one angle."""
+    return a - _TWO_PI * np.rint(a * _INV_TWO_PI)
+
+
+@kernel
+def _sinc_of(half):
+    """``np.sinc(half / π)`` as numpy computes it: sin(y)/y of y = π (half/π), 1 at 0."""
+    y = np.pi * (half * _INV_PI)
+    if y == 0.0:
+        return 1.0  # numpy: sin(eps)/eps, exactly 1
+    return math.sin(y) / y
+
+
+@kernel
+def cholesky_verdicts(p, idx, certain, out):
+    """Which P of rows idx ``np.linalg.cholesky`` accepts: ``out[i]`` is 1 if P is finite
+    and positive definite by a margin, 0 if it is not finite, −1 if numpy must decide;
+    returns how many are −1.
+
+    The margin: the lower Cholesky factorisation meets pivots dⱼ > 0 with
+    Π dⱼ/Pⱼⱼ = det(H) > ``certain``, H = D^-½ P D^-½ (unit diagonal, so λ_max(H) ≤ n and
+    λ_min(H) ≥ det(H)/nⁿ⁻¹).  A factorisation in floating point succeeds when
+    λ_min(H) exceeds a small multiple of n² ε (Demmel), so with ``certain`` ≫ nⁿ⁻¹ n² ε
+    numpy's LAPACK accepts P whatever order it sums in; only near-singular or
+    indefinite P (a broken track, rare) are left to numpy.
+    """
+    n = p.shape[1]
+    low = np.zeros((n, n))
+    undecided = 0
+    for i in range(idx.size):
+        m = p[idx[i]]
+        out[i] = 1
+        for a in range(n):
+            for b in range(n):
+                if not math.isfinite(m[a, b]):
+                    out[i] = 0
+        if out[i] == 0:
+            continue
+        det = 1.0
+        for j in range(n):
+            d = m[j, j]
+            for k in range(j):
+                d -= low[j, k] * low[j, k]
+            if not d > 0.0:
+                det = 0.0
+                break
+            det *= d / m[j, j]
+            d = math.sqrt(d)
+            low[j, j] = d
+            for r in range(j + 1, n):
+                e = m[r, j]
+                for k in range(j):
+                    e -= low[r, k] * low[j, k]
+                low[r, j] = e / d
+        if not det > certain:
+            out[i] = -1
+            undecided += 1
+    return undecided
+
+
+@kernel
+def ctrv_ekf_predict(x, p, idx, dt, accel_var, yaw_var):
+    """EKF predict of rows idx over dt [s]: x ← f(x), P ← F P Fᵀ + Q with F = ∂f/∂x and
+    Q of the prior heading (σ_a² = accel_var, σ_ω̇² = yaw_var)."""
+    hd = 0.5 * dt
+    h = 0.5 * dt * dt
+    f = np.eye(5)
+    q = np.zeros((5, 5))
+    fp = np.empty((5, 5))
+    g = np.empty(3)
+    for i in range(idx.size):
+        k = idx[i]
+        s = x[k]
+        pk = p[k]
+        v, psi = s[2], s[3]
+        # the Jacobian (filters.ctrv_jacobian)
+        half = s[4] * hd
+        mid = psi + half
+        c, sn = math.cos(mid), math.sin(mid)
+        sinc = _sinc_of(half)
+        if abs(half) < 1e-3:  # d sinc/dh = (cos h − sinc h)/h cancels: the series
+            dsinc = half * (half * half / 30.0 - 1.0 / 3.0)
+        else:
+            dsinc = (math.cos(half) - sinc) / half
+        step = v * dt * sinc
+        f[0, 2], f[1, 2] = dt * sinc * c, dt * sinc * sn
+        f[0, 3], f[1, 3] = -step * sn, step * c
+        dchord = v * dt * hd * dsinc
+        f[0, 4] = dchord * c + hd * f[0, 3]
+        f[1, 4] = dchord * sn + hd * f[1, 3]
+        f[3, 4] = dt
+        # the process noise (filters.ctrv_process_noise) of the prior heading
+        g[0], g[1], g[2] = h * math.cos(psi), h * math.sin(psi), dt
+        for a in range(3):
+            for b in range(3):
+                q[a, b] = accel_var * (g[a] * g[b])
+        q[3, 3], q[4, 4] = yaw_var * h * h, yaw_var * dt * dt
+        q[3, 4] = q[4, 3] = yaw_var * h * dt
+        # the transition (filters.ctrv_fx), with the same chord
+        s[0] += step * c
+        s[1] += step * sn
+        s[3] = mid + half
+        # P ← (F P) Fᵀ + Q
+        for a in range(5):
+            for b in range(5):
+                acc = 0.0
+                for e in range(5):
+                    acc += f[a, e] * pk[e, b]
+                fp[a, b] = acc
+        for a in range(5):
+            for b in range(5):
+                acc = 0.0
+                for e in range(5):
+                    acc += fp[a, e] * f[b, e]
+                pk[a, b] = acc + q[a, b]
+
+
+@kernel
+def kalman_update(x, p, idx, z, r, per_row, gate, accept):
+    """Kalman update of rows idx with z[i] = s[:4] and diagonal R (``r[i]`` if per_row
+    else ``r[0]``), as four scalar updates in sequence (``cores._Batched.update``); a row
+    whose Mahalanobis² Σ νⱼ²/sⱼ exceeds gate keeps its prior (``accept[i]`` False)."""
+    n = x.shape[1]
+    xs = np.empty(n)
+    ps = np.empty((n, n))
+    kv = np.empty(n)
+    for i in range(idx.size):
+        row = idx[i]
+        ri = i if per_row else 0
+        for a in range(n):
+            xs[a] = x[row, a]
+            for b in range(n):
+                ps[a, b] = p[row, a, b]
+        d2 = 0.0
+        for j in range(4):
+            nu = z[i, j] - xs[j]
+            if j == 3:
+                nu = _wrap(nu)
+            s = ps[j, j] + r[ri, j, j]
+            for a in range(n):
+                kv[a] = ps[a, j] / s
+            for a in range(n):
+                xs[a] = xs[a] + kv[a] * nu
+            for a in range(n):
+                for b in range(n):
+                    ps[a, b] = ps[a, b] - (kv[a] * kv[b]) * s
+            d2 += nu * nu / s
+        xs[3] = _wrap(xs[3])
+        accept[i] = d2 <= gate
+        if accept[i]:
+            for a in range(n):
+                x[row, a] = xs[a]
+                for b in range(n):
+                    p[row, a, b] = ps[a, b]
+
+
+@kernel
+def ctrv_report(x, p, idx, pos, vel, cov, acc):
+    """``CtrvModel.report`` and ``CtrvModel.acceleration`` of rows idx: position,
+    velocity (v cos ψ, v sin ψ), J P Jᵀ of (x, y, vx, vy) and the turn ω v ⊥ heading."""
+    jac = np.zeros((4, 5))
+    jac[0, 0] = jac[1, 1] = 1.0
+    jp = np.empty((4, 5))
+    for i in range(idx.size):
+        s = x[idx[i]]
+        pk = p[idx[i]]
+        c, sn, v = math.cos(s[3]), math.sin(s[3]), s[2]
+        jac[2, 2], jac[2, 3] = c, -v * sn
+        jac[3, 2], jac[3, 3] = sn, v * c
+        pos[i, 0], pos[i, 1] = s[0], s[1]
+        vel[i, 0], vel[i, 1] = v * c, v * sn
+        for a in range(4):
+            for b in range(5):
+                t = 0.0
+                for e in range(5):
+                    t += jac[a, e] * pk[e, b]
+                jp[a, b] = t
+        for a in range(4):
+            for b in range(4):
+                t = 0.0
+                for e in range(5):
+                    t += jp[a, e] * jac[b, e]
+                cov[i, a, b] = t
+        turn = s[4] * s[2]
+        acc[i, 0], acc[i, 1] = -turn * sn, turn * c
+
+
+@kernel
+def sane_rows(x, p, out):
+    """``out[k]``: x[k] and P[k] finite and every variance P[k]ᵢᵢ > 0."""
+    n = x.shape[1]
+    for k in range(x.shape[0]):
+        ok = True
+        for a in range(n):
+            if not (math.isfinite(x[k, a]) and p[k, a, a] > 0.0):
+                ok = False
+            for b in range(n):
+                if not math.isfinite(p[k, a, b]):
+                    ok = False
+        out[k] = ok

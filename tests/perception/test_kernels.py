@@ -1,0 +1,140 @@
+"""The numba kernels of the batched CTRV trackers equal the numpy code they replaced.
+
+The numpy reference below is that code, verbatim (``_BatchedEkf.predict`` and
+``_Batched.update`` before :mod:`bullet_cbf.perception.kernels`); both run on the
+measurements of a roundabout trial, tampered with so that tracks are gated, reset,
+slow (per-row R) and broken (a non-positive-definite P).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bullet_cbf import scenario
+from bullet_cbf.perception import cores, kernels
+from bullet_cbf.perception.cores import _BatchedEkf, _BatchedUkf, _cholesky, _store
+from bullet_cbf.perception.estimation import TrackerBank
+from bullet_cbf.perception.filters import GATE, ctrv_fx, ctrv_jacobian, ctrv_process_noise
+from bullet_cbf.perception.sensing import Measurements, NoiseParams, wrap_angle
+from bullet_cbf.sim import Simulation
+
+
+def _numpy_update(self, idx, z, r):
+    x, p = self.x[idx], self.p[idx]
+    d2 = np.zeros(len(x))
+    for j in range(4):
+        nu = z[:, j] - x[:, j]
+        if j == 3:
+            nu = wrap_angle(nu)
+        s = p[:, j, j] + r[..., j, j]
+        k = p[:, :, j] / s[:, None]
+        x = x + k * nu[:, None]
+        p = p - (k[:, :, None] * k[:, None, :]) * s[:, None, None]
+        d2 += nu * nu / s
+    x[:, 3] = wrap_angle(x[:, 3])
+    accept = d2 <= GATE
+    _store(self, idx, accept, x, p)
+    return accept
+
+
+def _numpy_predict(self, idx, dt):
+    x, p = self.x[idx], self.p[idx]
+    _, ok = _cholesky(p)
+    f = ctrv_jacobian(x, dt)
+    q = ctrv_process_noise(x[:, 3], dt, self.model.params)
+    self.x[idx], self.p[idx] = ctrv_fx(x, dt), f @ p @ f.transpose(0, 2, 1) + q
+    return ~ok
+
+
+class _NumpyEkf(_BatchedEkf):
+    predict, update = _numpy_predict, _numpy_update
+
+
+class _NumpyUkf(_BatchedUkf):
+    update = _numpy_update
+
+
+REPORTED = ("position", "velocity", "covariance", "acceleration")
+"""The arrays of an ``Estimates``, in ``report`` + ``acceleration`` order."""
+
+
+@pytest.fixture(scope="module")
+def trial() -> tuple[list[str], NoiseParams, list[Measurements]]:
+    """Eight cars' measurements of each other, 8 s of the roundabout."""
+    seen: list[Measurements] = []
+    with Simulation(scenario.load("roundabout"), seed=3, duration=8.0) as sim:
+        sim.hooks.append(lambda s, tick: seen.append(s.last_measurements))
+        sim.run(keep=False)
+        return list(sim.ids), sim.noise, seen
+
+
+def _tampered(k: int, m: Measurements) -> Measurements:
+    z = m.z.copy()
+    z[0, 1, 0] += 30.0 if k == 40 else 0.0  # gated
+    z[1, 2, :2] += 40.0 if 60 <= k < 70 else 0.0  # gated, then reset
+    z[2, 3, 2] *= 0.02 if 80 <= k < 83 else 1.0  # slow: per-row R
+    z[3, 4, 3] += np.pi if k == 90 else 0.0  # a heading innovation of ±π
+    return Measurements(m.t, z, m.status)
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ukf"])
+def test_kernels_equal_the_numpy_trackers_on_a_trial(monkeypatch, trial, kind) -> None:
+    ids, noise, seen = trial
+    params = NoiseParams(**{**noise.model_dump(), "filter": kind})
+    ref = _NumpyEkf if kind == "ekf" else _NumpyUkf
+    banks = {"numba": TrackerBank(params, ids, ids)}
+    monkeypatch.setitem(cores.CORES, (kind, "batched"), ref)
+    banks["numpy"] = TrackerBank(params, ids, ids)
+    assert type(banks["numpy"].core) is ref and type(banks["numba"].core) is not ref
+    worst = dict.fromkeys(("x", "p", *REPORTED), 0.0)
+
+    def compare(key: str, u: np.ndarray, v: np.ndarray) -> None:
+        """Largest |u − v| relative to the largest |v| of its matrix (P, covariance) or of
+        its component this tick (x, position, velocity, acceleration)."""
+        assert u.shape == v.shape
+        if v.ndim == 3:
+            u, v = (w.reshape(len(w), w.shape[1] * w.shape[2]).T for w in (u, v))  # by matrix
+        scale, err = np.abs(v).max(axis=0, initial=0.0), np.abs(u - v).max(axis=0, initial=0.0)
+        assert (err[scale == 0] == 0).all()
+        worst[key] = max(worst[key], float((err[scale > 0] / scale[scale > 0]).max(initial=0)))
+
+    a, b = banks["numba"], banks["numpy"]
+    for k, m in enumerate(seen):
+        m = _tampered(k, m)
+        if k == 100:  # a broken covariance: both reset it
+            for bank in banks.values():
+                bank.core.p[bank._pair[(ids[4], ids[5])]] = -np.eye(5)
+        fast, _ = a.update(m.t, m), b.update(m.t, m)
+        assert np.array_equal(a.live, b.live) and np.array_equal(a.epoch, b.epoch)
+        compare("x", a.core.x[a.live], b.core.x[b.live])
+        compare("p", a.core.p[a.live], b.core.p[b.live])
+        x, p = b.core.x[b.live], b.core.p[b.live]  # the numpy report of the numpy tracks
+        ref = (*b.model.report(x, p), b.model.acceleration(x))
+        got = (fast._pos, fast._vel, fast._cov, fast._acc)
+        for key, u, v in zip(REPORTED, got, ref, strict=True):
+            compare(key, u, v)
+    assert a.stats == b.stats and min(a.stats["gated"], a.stats["resets"]) >= 1
+    assert max(worst.values()) < 1e-12, worst
+
+
+def test_positive_definite_is_numpys_cholesky_verdict() -> None:
+    """Positive definite, indefinite, singular (rounding decides), badly scaled, broken."""
+    rng = np.random.default_rng(0)
+    cases = [np.eye(5), -np.eye(5), np.zeros((5, 5)), np.diag([1, 1, 1, 1, 0.0])]
+    for _ in range(2000):
+        a = rng.normal(size=(5, 5)) * np.exp(3.0 * rng.normal(size=5))[:, None]
+        rank = np.ones(5)
+        rank[rng.integers(5, size=rng.integers(3))] = 0.0
+        cases += [a @ a.T, a + a.T, a @ np.diag(rank) @ a.T]
+    for bad in (np.nan, np.inf, -np.inf):
+        m = np.eye(5)
+        m[2, 3] = bad
+        cases.append(m)
+    p = np.array(cases)
+    certain = np.empty(len(p), dtype=np.int8)
+    kernels.cholesky_verdicts(p, np.arange(len(p)), cores.PD_MARGIN, certain)
+    want = _cholesky(p)[1]
+    assert np.array_equal(cores._positive_definite(p, np.arange(len(p))), want)
+    assert (want[certain == 1]).all() and not want[certain == 0].any()
+    assert (certain == 1).sum() > 1000 and (certain == -1).sum() > 1000  # both paths ran
