@@ -19,6 +19,8 @@ a run compiles nothing more.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from bullet_cbf.jit import kernel
@@ -111,6 +113,64 @@ def target_rows(
 
 
 @kernel
+def _speed_box(hocbf, u, lo, hi, down, up):  # cbf.speed_box of one car; down, up [m/s]
+    u = max(u, 0.0)
+    if not hocbf:
+        return lo, hi
+    low = min(max(u - down, lo), hi)
+    return low, min(max(u + up, low), hi)
+
+
+@kernel
+def lookahead(
+    hocbf, pos, vel, acc, col, alphas, rr, min_speed, s_max, cos_limit, beta, gamma, gain,
+    down, up,
+):  # fmt: skip
+    """The impact-aware lookahead (``ImpactAware.lookahead``) of targets at nodes col (J,):
+    nodes at t_f, pos, vel, acc (N, 2), the ego first; ᾱ_j (J, q).  Returns m_j [1/s], the
+    target's QP predicted infeasible, and the ego's deficit d_j [1/s], (J,) each."""
+    n_j = col.shape[0]
+    m = np.empty(n_j)
+    infeasible = np.zeros(n_j, dtype=np.bool_)
+    deficit = np.zeros(n_j)
+    p_j = np.empty((n_j, 2))
+    t_j = np.empty((n_j, 2))
+    speed = np.empty(n_j)
+    curv = np.empty(n_j)
+    for j in range(n_j):
+        k = col[j]
+        d0, d1 = pos[0, 0] - pos[k, 0], pos[0, 1] - pos[k, 1]
+        h = (d0 * d0 + d1 * d1 - rr) / rr
+        f = 2.0 * (d0 * (vel[0, 0] - vel[k, 0]) + d1 * (vel[0, 1] - vel[k, 1])) / rr
+        f = f + _kappa(h, alphas[j])[0]
+        m[j] = min(f, 0.0)
+        # the target's own CBF-QP in its decision s_j along its heading, its turn from its
+        # estimated acceleration, κ = (v × a)/|v|³
+        p_j[j, 0], p_j[j, 1] = pos[k, 0], pos[k, 1]
+        speed[j] = np.hypot(vel[k, 0], vel[k, 1])
+        known = speed[j] >= max(min_speed, 1e-9)
+        norm = speed[j] if known else 1.0
+        t_j[j, 0], t_j[j, 1] = vel[k, 0] / norm, vel[k, 1] / norm
+        cross = vel[k, 0] * acc[k, 1] - vel[k, 1] * acc[k, 0]
+        cube = max(speed[j], 1e-9)
+        curv[j] = cross / (cube * cube * cube) if known else 0.0
+    a, c = target_rows(
+        hocbf, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, rr, cos_limit, beta, gamma, gain
+    )
+    for j in range(n_j):
+        lbx, ubx = _speed_box(hocbf, speed[j], 0.0, s_max, down, up)
+        lo, hi = interval(a[j], c[j], lbx, ubx, 1e-12)
+        infeasible[j] = speed[j] >= max(min_speed, 1e-9) and lo > hi
+        # without the ego's row: if feasible, the ego alone can restore feasibility, and
+        # d_j is its row's shortfall at the target's best remaining speed
+        lo_r, hi_r = interval(a[j, 1:], c[j, 1:], lbx, ubx, 1e-12)
+        best = min(max(hi_r if a[j, 0] > 0.0 else lo_r, lbx), ubx)
+        if infeasible[j] and lo_r <= hi_r:
+            deficit[j] = max(c[j, 0] - a[j, 0] * best, 0.0)
+    return m, infeasible, deficit
+
+
+@kernel
 def tick_rows(
     hocbf, responsible, cars, live, pos, vel, acc, position, tangent, speed, curvature, radius,
     alpha, cos_limit, beta, gamma, gain,
@@ -148,7 +208,7 @@ def feasible_intervals(a, c, lbx, ubx, zero: float):
     if a.ndim == 1:
         return interval(c_array(a), c_array(c), float(lbx), float(ubx), zero)
     lead = a.shape[:-1]
-    flat = (int(np.prod(lead)), a.shape[-1])  # not -1: n may be 0
+    flat = (math.prod(lead), a.shape[-1])  # not -1: n may be 0
     lbx, ubx = (_boxes(b, lead, flat[0]) for b in (lbx, ubx))
     a, c = c_array(a).reshape(flat), c_array(c).reshape(flat)
     lo, hi = intervals(a, c, lbx, ubx, zero)
@@ -196,8 +256,13 @@ def intervals(a, c, lbx, ubx, zero):
 
 
 def c_array(x, dtype=float) -> np.ndarray:
-    """x as a writable C-contiguous array: the one layout the kernels are compiled for."""
-    return np.require(x, dtype=dtype, requirements="CW")
+    """x as a writable C-contiguous array: the one layout the kernels are compiled for
+    (x itself when it is one; np.require costs 10 µs a call)."""
+    if type(x) is np.ndarray and x.dtype == dtype:
+        flags = x.flags
+        if flags.c_contiguous and flags.writeable:
+            return x
+    return np.array(x, dtype=dtype, order="C")
 
 
 def _warm() -> None:
@@ -209,6 +274,7 @@ def _warm() -> None:
     tick_rows(True, True, idx, live, f3, f3, f3, f2, f2, one, one, one, w, -0.3, *consts)
     car_rows(True, f2[0], f2[0], 1.0, 0.0, f2, f2, f2, w[0], 1.0, *consts)
     target_rows(True, f2, f2, one, one, idx, f2, f2, f2, w, 1.0, -0.3, *consts)
+    lookahead(True, f2, f2, f2, idx, w, 1.0, 0.5, 20.0, -0.3, *consts, 3.5, 1.5)
     feasible_intervals(one, one, 0.0, 1.0, 1e-12)
     feasible_intervals(f2, f2, one, one, 1e-12)
 

@@ -76,11 +76,9 @@ from bullet_cbf.cbf import (
     DEFAULT_Q,
     HOCBF_BETA,
     HOCBF_GAMMA,
+    MODEL_ACCEL,
+    MODEL_DECEL,
     SPEED_LOOP_GAIN,
-    barrier,
-    barrier_rate,
-    basis,
-    speed_box,
 )
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.observation import Observation
@@ -92,7 +90,6 @@ from bullet_cbf.qp import (
     ahead,
     command_bounds,
     fallback,
-    feasible_intervals,
     observation_rows,
     padded_alpha,
     violated,
@@ -220,46 +217,22 @@ class ImpactAware(Controller):
         pos = np.array([obs.me.position] + [obs.others[k].position for k in ids], dtype=float)
         pos = pos + par.t_f * vel
         col = np.array([1 + ids.index(j) for j in targets])
-        p_j, v_j = pos[col], vel[col]
 
-        # m_j = min{ḣ_ij + ᾱ_j·H(h_ij), 0} at t_f (h, ḣ symmetric in i, j).
-        h_ij = barrier(pos[0], p_j, r)
-        f = barrier_rate(pos[0], p_j, vel[0], v_j, r)
-        f = f + np.einsum("jq,jq->j", basis(h_ij, par.q), alphas)
-        m = np.minimum(f, 0.0)
-
-        # The target's own predicted CBF-QP in ITS decision s_j along its heading:
-        # rows of target j against every node k ≠ j (row 0: the ego, whose
-        # predicted velocity is a fixed term there), s_j in its command bounds.
-        speed_j = np.hypot(v_j[:, 0], v_j[:, 1])
-        known = speed_j >= max(par.min_target_speed, 1e-9)
-        t_j = v_j / np.where(known, speed_j, 1.0)[:, None]
-        s_max = par.target_max_speed or obs.speed_range[1]
-        form = self.target_barrier(obs)
-        # the target's turn from its estimated acceleration, κ = (v × a)/|v|³; the other
-        # nodes keep their estimated accelerations (the ego's: none, it is predicted at
-        # constant speed).  The rows are hocbf_rows / speed_constraint_rows of the target,
-        # none against itself or the cars behind it, like every CBF-QP driver (numba kernel).
+        # m_j = min{ḣ_ij + ᾱ_j·H(h_ij), 0} at t_f (h, ḣ symmetric in i, j); then the
+        # target's own predicted CBF-QP in ITS decision s_j along its heading: rows of
+        # target j against every node k ≠ j not behind it (row 0: the ego, whose predicted
+        # velocity is a fixed term there), s_j in its command bounds.  The other nodes keep
+        # their estimated accelerations (the ego's: none, it is predicted at constant
+        # speed).  One numba kernel, the arithmetic of cbf.hocbf_rows / speed_constraint_rows,
+        # cbf.speed_box and qp.feasible_intervals.
         acc = np.array([np.zeros(2)] + [obs.others[k].acceleration for k in ids], dtype=float)
-        a_j = acc[col]
-        cross = v_j[:, 0] * a_j[:, 1] - v_j[:, 1] * a_j[:, 0]
-        curv = np.where(known, cross / np.maximum(speed_j, 1e-9) ** 3, 0.0)
-        arrays = (kernels.c_array(x) for x in (p_j, t_j, speed_j, curv))
-        a, c = kernels.target_rows(
-            form != "paper", *arrays, kernels.c_array(col, np.int64), pos, vel, acc,
-            kernels.c_array(alphas), float(r) ** 2, BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA,
-            SPEED_LOOP_GAIN,
+        return kernels.lookahead(
+            self.target_barrier(obs) != "paper", pos, vel, acc, kernels.c_array(col, np.int64),
+            kernels.c_array(alphas), float(r) ** 2, float(par.min_target_speed),
+            float(par.target_max_speed or obs.speed_range[1]), BEHIND_COS, HOCBF_BETA,
+            HOCBF_GAMMA, SPEED_LOOP_GAIN, MODEL_DECEL / SPEED_LOOP_GAIN,
+            MODEL_ACCEL / SPEED_LOOP_GAIN,
         )  # fmt: skip
-        lbx, ubx = speed_box(form, speed_j, 0.0, s_max)
-        lo, hi = feasible_intervals(a, c, lbx, ubx)
-        infeasible = known & (lo > hi)
-        # Without the ego's row: if feasible, the ego alone can restore feasibility,
-        # and d_j is its row's shortfall at the target's best remaining speed.
-        lo_r, hi_r = feasible_intervals(a[:, 1:], c[:, 1:], lbx, ubx)
-        best = np.clip(np.where(a[:, 0] > 0.0, hi_r, lo_r), lbx, ubx)
-        fixable = infeasible & (lo_r <= hi_r)
-        deficit = np.where(fixable, np.maximum(c[:, 0] - a[:, 0] * best, 0.0), 0.0)
-        return m, infeasible, deficit
 
     def target_barrier(self, obs: Observation) -> str:
         """The barrier form the ego assumes for its targets (``target_barrier``)."""

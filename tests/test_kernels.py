@@ -158,3 +158,57 @@ def test_a_run_compiles_no_kernel_beyond_the_warm_up():
         assert not sim.controller_errors
     assert {d.__name__: len(d.signatures) for d in dispatchers} == before
     assert all(before.values())
+
+
+def numpy_lookahead(hocbf, pos, vel, acc, col, alphas, radius, min_speed, s_max):
+    """The numpy ImpactAware.lookahead that the kernel replaced (nodes at t_f given)."""
+    from bullet_cbf.cbf import barrier, barrier_rate, basis, speed_box
+
+    form = "hocbf" if hocbf else "paper"
+    p_j, v_j = pos[col], vel[col]
+    h_ij = barrier(pos[0], p_j, radius)
+    f = barrier_rate(pos[0], p_j, vel[0], v_j, radius)
+    m = np.minimum(f + np.einsum("jq,jq->j", basis(h_ij, alphas.shape[1]), alphas), 0.0)
+    speed_j = np.hypot(v_j[:, 0], v_j[:, 1])
+    known = speed_j >= max(min_speed, 1e-9)
+    t_j = v_j / np.where(known, speed_j, 1.0)[:, None]
+    a_j = acc[col]
+    cross = v_j[:, 0] * a_j[:, 1] - v_j[:, 1] * a_j[:, 0]
+    curv = np.where(known, cross / np.maximum(speed_j, 1e-9) ** 3, 0.0)
+    a, c = kernels.target_rows(
+        hocbf, p_j, t_j, speed_j, curv, col, pos, vel, acc, alphas, radius**2, BEHIND_COS,
+        *CONSTANTS,
+    )  # fmt: skip
+    lbx, ubx = speed_box(form, speed_j, 0.0, s_max)
+    lo, hi = feasible_intervals(a, c, lbx, ubx)
+    infeasible = known & (lo > hi)
+    lo_r, hi_r = feasible_intervals(a[:, 1:], c[:, 1:], lbx, ubx)
+    best = np.clip(np.where(a[:, 0] > 0.0, hi_r, lo_r), lbx, ubx)
+    fixable = infeasible & (lo_r <= hi_r)
+    deficit = np.where(fixable, np.maximum(c[:, 0] - a[:, 0] * best, 0.0), 0.0)
+    return m, infeasible, deficit
+
+
+def test_the_lookahead_kernel_is_the_numpy_lookahead():
+    from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL
+
+    rng = np.random.default_rng(11)
+    seen_infeasible = 0
+    for hocbf in (True, False):
+        for trial in range(200):
+            nodes, targets = 8, 4
+            pos = rng.normal(0, 12, (nodes, 2))
+            vel, acc = rng.normal(0, 8, (nodes, 2)), rng.normal(0, 3, (nodes, 2))
+            vel[3] = 0.0  # a target too slow to have a heading
+            col = np.sort(rng.choice(np.arange(1, nodes), targets, replace=False))
+            alphas = rng.uniform(0.01, 2.0, (targets, 2))
+            args = (hocbf, pos, vel, acc, col, alphas, 5.0, 0.5, 20.0)
+            ref = numpy_lookahead(*args)
+            got = kernels.lookahead(
+                *args[:6], 25.0, 0.5, 20.0, BEHIND_COS, *CONSTANTS,
+                MODEL_DECEL / SPEED_LOOP_GAIN, MODEL_ACCEL / SPEED_LOOP_GAIN,
+            )  # fmt: skip
+            assert close(got[0], ref[0]) and close(got[2], ref[2]), trial
+            np.testing.assert_array_equal(got[1], ref[1])
+            seen_infeasible += int(ref[1].sum())
+    assert seen_infeasible > 20  # the draws reach the infeasible branch, not only free roads
