@@ -16,6 +16,7 @@ writable, under numba's user cache (``NUMBA_CACHE_DIR`` chooses another place).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -28,3 +29,28 @@ def kernel(fn: F) -> F:
     """``numba.njit`` as every kernel of the project uses it: cached on disk, numpy's
     error model (x/0 is inf or nan, as in numpy, not an exception), no fast-math."""
     return numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")(fn)
+
+
+@kernel
+def cholesky(m, low):
+    """low ← L, the lower Cholesky factor of m (LLᵀ = m; lower triangles; ``low`` may be
+    ``m`` itself).  Returns (positive definite, det(m)/Π mⱼⱼ): False as soon as a pivot is
+    ≤ 0 or NaN (LAPACK potrf's test); the scaled determinant is that of m with a unit
+    diagonal (the trackers' margin, :func:`bullet_cbf.perception.kernels.cholesky_verdicts`).
+    Shared by the CMS closed form and the trackers."""
+    det = 1.0
+    for j in range(m.shape[0]):
+        d = m[j, j]
+        for k in range(j):
+            d -= low[j, k] * low[j, k]
+        if not d > 0.0:
+            return False, 0.0
+        det *= d / m[j, j]
+        d = math.sqrt(d)
+        low[j, j] = d
+        for r in range(j + 1, m.shape[0]):
+            e = m[r, j]
+            for k in range(j):
+                e -= low[r, k] * low[j, k]
+            low[r, j] = e / d
+    return True, det

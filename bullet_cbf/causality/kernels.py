@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bullet_cbf.jit import kernel
+from bullet_cbf.jit import cholesky, kernel
 
 OK = 0
 NOT_POSITIVE_DEFINITE = 1
@@ -122,19 +122,8 @@ def _cholesky_inverse(g, inv):
     """inv ← L⁻¹ of G = LLᵀ (lower triangle of g used, overwritten by L); False if G is
     not positive definite (a pivot ≤ 0 or NaN, LAPACK potrf's test)."""
     n = g.shape[0]
-    for j in range(n):
-        d = g[j, j]
-        for k in range(j):
-            d -= g[j, k] * g[j, k]
-        if not d > 0.0:
-            return False
-        d = np.sqrt(d)
-        g[j, j] = d
-        for i in range(j + 1, n):
-            s = g[i, j]
-            for k in range(j):
-                s -= g[i, k] * g[j, k]
-            g[i, j] = s / d
+    if not cholesky(g, g)[0]:
+        return False
     for j in range(n):
         inv[j, j] = 1.0 / g[j, j]
         for i in range(j + 1, n):

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from bullet_cbf.jit import kernel
+from bullet_cbf.jit import cholesky, kernel
 
 _TWO_PI = 2.0 * np.pi
 _INV_TWO_PI = 0.5 / np.pi
@@ -40,6 +40,25 @@ def _sinc_of(half):
     if y == 0.0:
         return 1.0  # numpy: sin(eps)/eps, exactly 1
     return math.sin(y) / y
+
+
+@kernel
+def sandwich(a, b, ab, out):
+    """out ← (a b) aᵀ for a (r, n), b (n, n), with ab (r, n) as the workspace (``out`` may
+    be ``b``: it is written after b is read)."""
+    r, n = a.shape
+    for i in range(r):
+        for j in range(n):
+            acc = 0.0
+            for e in range(n):
+                acc += a[i, e] * b[e, j]
+            ab[i, j] = acc
+    for i in range(r):
+        for j in range(r):
+            acc = 0.0
+            for e in range(n):
+                acc += ab[i, e] * a[j, e]
+            out[i, j] = acc
 
 
 @kernel
@@ -67,22 +86,7 @@ def cholesky_verdicts(p, idx, certain, out):
                     out[i] = 0
         if out[i] == 0:
             continue
-        det = 1.0
-        for j in range(n):
-            d = m[j, j]
-            for k in range(j):
-                d -= low[j, k] * low[j, k]
-            if not d > 0.0:
-                det = 0.0
-                break
-            det *= d / m[j, j]
-            d = math.sqrt(d)
-            low[j, j] = d
-            for r in range(j + 1, n):
-                e = m[r, j]
-                for k in range(j):
-                    e -= low[r, k] * low[j, k]
-                low[r, j] = e / d
+        _, det = cholesky(m, low)  # det = 0 when a pivot fails
         if not det > certain:
             out[i] = -1
             undecided += 1
@@ -132,18 +136,10 @@ def ctrv_ekf_predict(x, p, idx, dt, accel_var, yaw_var):
         s[1] += step * sn
         s[3] = mid + half
         # P ← (F P) Fᵀ + Q
+        sandwich(f, pk, fp, pk)
         for a in range(5):
             for b in range(5):
-                acc = 0.0
-                for e in range(5):
-                    acc += f[a, e] * pk[e, b]
-                fp[a, b] = acc
-        for a in range(5):
-            for b in range(5):
-                acc = 0.0
-                for e in range(5):
-                    acc += fp[a, e] * f[b, e]
-                pk[a, b] = acc + q[a, b]
+                pk[a, b] += q[a, b]
 
 
 @kernel
@@ -200,18 +196,7 @@ def ctrv_report(x, p, idx, pos, vel, cov, acc):
         jac[3, 2], jac[3, 3] = sn, v * c
         pos[i, 0], pos[i, 1] = s[0], s[1]
         vel[i, 0], vel[i, 1] = v * c, v * sn
-        for a in range(4):
-            for b in range(5):
-                t = 0.0
-                for e in range(5):
-                    t += jac[a, e] * pk[e, b]
-                jp[a, b] = t
-        for a in range(4):
-            for b in range(4):
-                t = 0.0
-                for e in range(5):
-                    t += jp[a, e] * jac[b, e]
-                cov[i, a, b] = t
+        sandwich(jac, pk, jp, cov[i])
         turn = s[4] * s[2]
         acc[i, 0], acc[i, 1] = -turn * sn, turn * c
 
