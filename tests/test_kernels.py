@@ -27,8 +27,8 @@ CONSTANTS = (HOCBF_BETA, HOCBF_GAMMA, SPEED_LOOP_GAIN)
 def close(x, y) -> bool:
     x, y = np.asarray(x), np.asarray(y)
     both_inf = np.isinf(x) & np.isinf(y) & (np.sign(x) == np.sign(y))
-    scale = 1.0 + np.abs(np.where(both_inf, 0.0, y))
-    return bool(np.all(both_inf | (np.abs(np.where(both_inf, 0.0, x - y)) <= 1e-12 * scale)))
+    x, y = np.where(both_inf, 0.0, x), np.where(both_inf, 0.0, y)  # inf − inf is no error
+    return bool(np.all(both_inf | (np.abs(x - y) <= 1e-12 * (1.0 + np.abs(y)))))
 
 
 def random_car(rng: np.random.Generator, n: int, q: int = 2):
