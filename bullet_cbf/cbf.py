@@ -77,18 +77,10 @@ over from βψ above ψ ≈ √(β/γ) ≈ 7 1/s, where the condition would othe
 most (on seeds 0–19, two CBF-QP-ego configurations dip to −0.004 and −0.011: README)."""
 
 
-def _r2(radius: ArrayLike) -> float | NDArray:
-    """R² [m²]; an array of radii (one per problem) gets a trailing axis so that it
-    broadcasts against the neighbours' axis."""
-    if np.ndim(radius) == 0:
-        return float(radius) ** 2
-    return np.asarray(radius, dtype=float)[..., None] ** 2
-
-
 def barrier(p_j: ArrayLike, p_k: ArrayLike, radius: float) -> NDArray:
     """Scaled barrier h_jk = (|p_j − p_k|² − R²)/R² [-]; positions in m, (..., 2)."""
     d = np.asarray(p_j, dtype=float) - np.asarray(p_k, dtype=float)
-    r2 = _r2(radius)
+    r2 = float(radius) ** 2
     return (np.sum(d * d, axis=-1) - r2) / r2
 
 
@@ -136,7 +128,7 @@ def rate_affine_in_speed(
     a = 2 (p_j − p_k)·t_j / R² [1/m], b = −2 (p_j − p_k)·v_k / R² [1/s].
     """
     d = np.asarray(p_j, dtype=float) - np.asarray(p_k, dtype=float)
-    r2 = _r2(radius)
+    r2 = float(radius) ** 2
     a = 2.0 * np.sum(d * np.asarray(t_j, dtype=float), axis=-1) / r2
     b = -2.0 * np.sum(d * np.asarray(v_k, dtype=float), axis=-1) / r2
     return a, b
@@ -204,8 +196,7 @@ def hocbf_rows(
     ψ̇ is affine in s: a = 2 k_v d·t_i / R² [1/(m s)], and c = −(ψ̇ − a s) − βψ − γψ³
     [1/s²].  Neighbours run along the last-but-one axis of p_k, v_k, a_k (…, n, 2);
     car i's arguments broadcast against them (speed and curvature with a trailing
-    axis added).  α [1/s] has shape (q,) or broadcasts to (…, n, q); the radius R [m]
-    is a number or one per problem (shape …).
+    axis added).  α [1/s] has shape (q,) or broadcasts to (…, n, q).
     β, γ and k_v default to :data:`HOCBF_BETA`, :data:`HOCBF_GAMMA` and
     :data:`SPEED_LOOP_GAIN`.  Returns a, c and ψ [1/s], shape (…, n).
     """
@@ -219,7 +210,7 @@ def hocbf_rows(
     n_i = np.stack([-t_i[..., 1], t_i[..., 0]], axis=-1)
     v_i = u * t_i
     dv = v_i - np.asarray(v_k, dtype=float)
-    r2 = _r2(radius)
+    r2 = float(radius) ** 2
     h = (np.sum(d * d, axis=-1) - r2) / r2
     h_dot = 2.0 * np.sum(d * dv, axis=-1) / r2
     weights = np.asarray(alpha, dtype=float)  # (q,) or broadcastable to (…, n, q)

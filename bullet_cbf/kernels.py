@@ -28,19 +28,13 @@ from bullet_cbf.jit import kernel
 
 @kernel
 def _kappa(h, w):  # α·H(h), H = [h, h³, …]; and α·H'(h), H' = [1, 3h², …]
-    value = 0.0
-    slope = 0.0
-    odd = h  # h^(2j+1)
-    even = 1.0  # h^(2j)
-    for j in range(w.shape[0]):
-        if j == 0:
-            value = odd * w[0]
-            slope = (2 * j + 1) * even * w[0]
-        else:
-            value += odd * w[j]
-            slope += (2 * j + 1) * even * w[j]
+    value, slope = h * w[0], w[0]  # numpy's sums start from the first term, not from 0
+    odd, even = h, 1.0  # h^(2j+1), h^(2j)
+    for j in range(1, w.shape[0]):
         even = even * h * h
         odd = odd * h * h
+        value += odd * w[j]
+        slope += (2 * j + 1) * even * w[j]
     return value, slope
 
 
@@ -131,6 +125,7 @@ def lookahead(
     target's QP predicted infeasible, and the ego's deficit d_j [1/s], (J,) each."""
     n_j = col.shape[0]
     m = np.empty(n_j)
+    known = np.empty(n_j, dtype=np.bool_)  # fast enough to have a heading
     infeasible = np.zeros(n_j, dtype=np.bool_)
     deficit = np.zeros(n_j)
     p_j = np.empty((n_j, 2))
@@ -148,19 +143,19 @@ def lookahead(
         # estimated acceleration, κ = (v × a)/|v|³
         p_j[j, 0], p_j[j, 1] = pos[k, 0], pos[k, 1]
         speed[j] = np.hypot(vel[k, 0], vel[k, 1])
-        known = speed[j] >= max(min_speed, 1e-9)
-        norm = speed[j] if known else 1.0
+        known[j] = speed[j] >= max(min_speed, 1e-9)
+        norm = speed[j] if known[j] else 1.0
         t_j[j, 0], t_j[j, 1] = vel[k, 0] / norm, vel[k, 1] / norm
         cross = vel[k, 0] * acc[k, 1] - vel[k, 1] * acc[k, 0]
         cube = max(speed[j], 1e-9)
-        curv[j] = cross / (cube * cube * cube) if known else 0.0
+        curv[j] = cross / (cube * cube * cube) if known[j] else 0.0
     a, c = target_rows(
         hocbf, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, rr, cos_limit, beta, gamma, gain
     )
     for j in range(n_j):
         lbx, ubx = _speed_box(hocbf, speed[j], 0.0, s_max, down, up)
         lo, hi = interval(a[j], c[j], lbx, ubx, 1e-12)
-        infeasible[j] = speed[j] >= max(min_speed, 1e-9) and lo > hi
+        infeasible[j] = known[j] and lo > hi
         # without the ego's row: if feasible, the ego alone can restore feasibility, and
         # d_j is its row's shortfall at the target's best remaining speed
         lo_r, hi_r = interval(a[j, 1:], c[j, 1:], lbx, ubx, 1e-12)

@@ -205,10 +205,10 @@ class ImpactAware(Controller):
         """Per target j, at t_f: m_j [1/s], target QP predicted infeasible, ego deficit d_j [1/s].
 
         ``alphas``: ᾱ_j per target, (len(targets), q) [1/s]; ``v_i``: the ego's
-        predicted velocity [m/s].  Vectorised over targets: one target's problem
-        is a handful of numbers, so Python loops would cost more than the QP.
+        predicted velocity [m/s].  One numba kernel over the targets
+        (:func:`bullet_cbf.kernels.lookahead`; a Simulation loads it when it is made).
         """
-        from bullet_cbf import kernels  # numba, loaded by the first tick
+        from bullet_cbf import kernels
 
         par, r = self.params, obs.safety_radius
         ids = sorted(obs.others)

@@ -129,20 +129,6 @@ def test_intervals_are_numpys_with_flat_disabled_empty_and_nan_rows():
     np.testing.assert_array_equal(hi, np.full(3, 9.0))
 
 
-def test_the_kernels_are_not_imported_with_the_simulator():
-    """Loading numba costs ~1 s: `import bullet_cbf.sim` (a batch worker's start) leaves it
-    to the first tick (see also tests/test_tick_arrays.py)."""
-    import subprocess
-    import sys
-
-    code = (
-        "import sys, bullet_cbf.sim; "
-        "print('numba' in sys.modules, 'bullet_cbf.kernels' in sys.modules)"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["False", "False"]
-
-
 def test_a_run_compiles_no_kernel_beyond_the_warm_up():
     """Every call site passes the warmed-up types, so nothing compiles inside a
     controller's time budget (a cold cache would run it out on the first tick)."""

@@ -80,7 +80,7 @@ def test_estimates_mapping_is_the_banks_estimates():
 
 
 def test_importing_the_simulator_imports_no_scipy_filterpy_or_gymnasium():
-    """Nor numba (~1 s): the tick's kernels are imported by the methods that call them."""
+    """Nor numba (~1 s): a Simulation loads the tick's kernels when it is made."""
     import subprocess
     import sys
 

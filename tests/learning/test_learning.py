@@ -119,11 +119,17 @@ def test_monotonicity_gate_resets_on_negative_alpha():
     assert est.counts.reset_monotonicity == est.counts.resets == 1
 
 
-def test_constraint_gate_resets_on_large_residual():
-    h, h_dot = active_series(n=60)
+def fed_all_but_the_last(n: int = 60):
+    """(estimator, h, ḣ): an estimator fed every active sample but the last."""
+    h, h_dot = active_series(n=n)
     est = SequentialAlphaEstimator(ridge=0.0)
     for hi, hdi in zip(h[:-1], h_dot[:-1], strict=True):
         est.update(hi, hdi, True)
+    return est, h, h_dot
+
+
+def test_constraint_gate_resets_on_large_residual():
+    est, h, h_dot = fed_all_but_the_last()
     n_before = len(est.dataset)
     out = est.update(h[-1], h_dot[-1] + 3.0 * DEFAULTS.delta_c, True)
     assert out.status is UpdateStatus.RESET and out.failed == ("constraint",)
@@ -133,10 +139,7 @@ def test_constraint_gate_resets_on_large_residual():
 
 
 def test_interaction_gate_keeps_near_boundary_estimates_only():
-    h, h_dot = active_series(n=60)
-    est = SequentialAlphaEstimator(ridge=0.0)
-    for hi, hdi in zip(h[:-1], h_dot[:-1], strict=True):
-        est.update(hi, hdi, True)
+    est, h, h_dot = fed_all_but_the_last()
     n_before = len(est.dataset)
     offset = 0.5 * (DEFAULTS.delta_f + DEFAULTS.delta_c)  # valid, but not f̂ ≈ 0
     out = est.update(h[-1], h_dot[-1] + offset, True)
