@@ -46,18 +46,18 @@ def _sinc_of(half):
 def sandwich(a, b, ab, out):
     """out ← (a b) aᵀ for a (r, n), b (n, n), with ab (r, n) as the workspace (``out`` may
     be ``b``: it is written after b is read)."""
-    r, n = a.shape
-    for i in range(r):
-        for j in range(n):
+    _times_transpose(a, b.T, ab)  # a b = a (bᵀ)ᵀ
+    _times_transpose(ab, a, out)
+
+
+@kernel
+def _times_transpose(x, y, out):
+    """out ← x yᵀ, each entry summed left to right."""
+    for i in range(x.shape[0]):
+        for j in range(y.shape[0]):
             acc = 0.0
-            for e in range(n):
-                acc += a[i, e] * b[e, j]
-            ab[i, j] = acc
-    for i in range(r):
-        for j in range(r):
-            acc = 0.0
-            for e in range(n):
-                acc += ab[i, e] * a[j, e]
+            for e in range(x.shape[1]):
+                acc += x[i, e] * y[j, e]
             out[i, j] = acc
 
 
