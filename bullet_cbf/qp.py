@@ -72,16 +72,8 @@ Solver = Literal["daqp", "qpoases", "osqp", "qrqp"]
 
 DEFAULT_SOLVER: Solver = "daqp"
 
-_DAQP_EXIT = {
-    1: "optimal",
-    2: "soft optimal",
-    -1: "infeasible",
-    -2: "cycling",
-    -3: "unbounded",
-    -4: "iteration limit",
-    -5: "nonconvex",
-    -6: "overdetermined",
-}
+_DAQP_EXIT = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
+              -4: "iteration limit", -5: "nonconvex", -6: "overdetermined"}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -203,8 +195,9 @@ class SpeedQp:
     room (rare: neighbours are limited to sensing range).
 
     The conic is wrapped in a CasADi Function of ONE packed parameter vector
-    [h, g, a (n), c (n), lbx, ubx]: one numpy → DM conversion per call instead of
-    seven halves the Python-side overhead (measured in :mod:`bullet_cbf.bench.qp`).
+    [h, g, a (n), c (n), lbx, ubx], evaluated through a FunctionBuffer bound to that
+    numpy vector and a result array: no conversion to and from DM per call (≈ 10 µs
+    against ≈ 70 µs for ``Function.__call__``; the same numbers and stats, tests/test_qp.py).
     """
 
     def __init__(self, max_rows: int = 16, solver: str = DEFAULT_SOLVER, tol: float = 1e-6) -> None:
@@ -239,15 +232,18 @@ class SpeedQp:
                 ubx=p[3 + 2 * rows],
             )
             self._fn = ca.Function("speed_qp_packed", [p], [sol["x"]])
-            self._buf = np.zeros(2 * rows + 4)
+            self._buf, self._out = np.zeros(2 * rows + 4), np.zeros(1)
+            self._fbuf, self._eval = self._fn.buffer()
+            self._fbuf.set_arg(0, memoryview(self._buf))
+            self._fbuf.set_res(0, memoryview(self._out))
             # qpOASES allocates (and prints its banner) on the first evaluation:
             # do it here, silenced, so that no tick pays the one-off cost.
             self.solve(2.0, 0.0, np.zeros(0), np.zeros(0), 0.0, 1.0)
 
-    def solve(
+    def _pack(
         self, h: float, g: float, a: ArrayLike, c: ArrayLike, lbx: float, ubx: float
-    ) -> QpResult:
-        """Solve min ½h s² + g s s.t. lbx ≤ s ≤ ubx, a_k s ≥ c_k; see :class:`QpResult`."""
+    ) -> tuple[NDArray, NDArray]:
+        """Write one problem into the parameter vector (more rows than room: rebuild)."""
         a = np.asarray(a, dtype=float).ravel()
         c = np.asarray(c, dtype=float).ravel()
         n = a.size
@@ -255,21 +251,26 @@ class SpeedQp:
             self._build(max(n, 2 * self.max_rows))
         self.last_problem = (h, g, a, c, lbx, ubx)
         rows, buf = self.max_rows, self._buf
-        t0 = time.perf_counter()
         buf[0], buf[1] = h, g
         buf[2 : 2 + n] = a
         buf[2 + n : 2 + rows] = 0.0
         buf[2 + rows : 2 + rows + n] = c
         buf[2 + rows + n : 2 + 2 * rows] = PAD_ROW_BOUND
         buf[2 + 2 * rows], buf[3 + 2 * rows] = lbx, ubx
-        try:
-            x = float(self._fn(buf))
-        except RuntimeError:
-            # qpOASES' failure flag makes the wrapping Function raise on an
-            # infeasible QP (error_on_fail only covers direct calls); the
-            # solver's stats are still filled in.
-            x = np.nan
-        stats = self._fn.stats()
+        return a, c
+
+    def solve(
+        self, h: float, g: float, a: ArrayLike, c: ArrayLike, lbx: float, ubx: float
+    ) -> QpResult:
+        """Solve min ½h s² + g s s.t. lbx ≤ s ≤ ubx, a_k s ≥ c_k; see :class:`QpResult`."""
+        t0 = time.perf_counter()
+        a, c = self._pack(h, g, a, c, lbx, ubx)
+        n = a.size
+        self._eval()
+        # qpOASES' failure flag fails the wrapping Function on an infeasible QP (error_on_fail
+        # covers direct calls only; ``self._fn`` would raise); its stats are still filled in
+        x = float(self._out[0]) if self._fbuf.ret() == 0 else np.nan
+        stats = self._fbuf.stats()
         t_us = (time.perf_counter() - t0) * 1e6
         ok = bool(stats.get("success", False))
         # Verify on the result: the solver's word is necessary, not sufficient.

@@ -134,8 +134,14 @@ def test_a_run_compiles_no_kernel_beyond_the_warm_up():
     controller's time budget (a cold cache would run it out on the first tick)."""
     from bullet_cbf import scenario
     from bullet_cbf.sim import Simulation
+    from bullet_cbf.world import kernels as world_kernels
 
-    dispatchers = [getattr(kernels, n) for n in dir(kernels) if not n.startswith("_")]
+    dispatchers = [
+        getattr(module, n)
+        for module in (kernels, world_kernels)
+        for n in dir(module)
+        if not n.startswith("_")
+    ]
     dispatchers = [d for d in dispatchers if hasattr(d, "signatures")]
     before = {d.__name__: len(d.signatures) for d in dispatchers}
     for name in ("roundabout", "ramp_merge_paper"):

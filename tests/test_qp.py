@@ -10,6 +10,7 @@ from bullet_cbf import control
 from bullet_cbf.cbf import barrier, barrier_rate, kappa, speed_constraint_rows
 from bullet_cbf.observation import LearnedAlpha, Observation
 from bullet_cbf.qp import (
+    SOLVER_OPTIONS,
     SpeedQp,
     command_bounds,
     fallback,
@@ -78,6 +79,39 @@ def test_more_rows_than_room_rebuilds():
     a, c = np.ones(5), np.array([1.0, 2.0, 3.0, 4.0, 5.0])
     res = qp.solve(2.0, 0.0, a, c, 0.0, 25.0)
     assert res.feasible and res.x == pytest.approx(5.0) and qp.max_rows >= 5
+
+
+@pytest.mark.parametrize("solver", sorted(SOLVER_OPTIONS))
+def test_buffered_evaluation_is_the_function_call(solver):
+    """``SpeedQp`` evaluates its Function through a FunctionBuffer; the same problems
+    through ``Function.__call__`` (which raises where the buffer's flag is set) give the
+    same solutions and stats, bit for bit, feasible and infeasible alike."""
+    rng = np.random.default_rng(1)
+    buffered, called = SpeedQp(max_rows=8, solver=solver), SpeedQp(max_rows=8, solver=solver)
+    failed = 0
+    for _ in range(300):
+        n = int(rng.integers(0, 9))
+        a, c = rng.normal(size=n), rng.normal(scale=5.0, size=n)
+        h, g = 2.0, -2.0 * rng.uniform(0.0, 20.0)
+        res = buffered.solve(h, g, a, c, 0.0, 25.0)
+        called._pack(h, g, a, c, 0.0, 25.0)
+        try:
+            x = float(called._fn(called._buf))
+        except RuntimeError:
+            x = np.nan
+        failed += np.isnan(x)
+        raised = buffered._fbuf.ret() != 0
+        assert raised == np.isnan(x)
+        if not raised:
+            assert x == buffered._out[0]
+            assert res.x == min(max(x, 0.0), 25.0) or not res.feasible
+        ours, theirs = buffered._fbuf.stats(), called._fn.stats()
+        assert (ours["success"], ours["return_status"]) == (
+            theirs["success"],
+            theirs["return_status"],
+        )
+    if solver == "qpoases":
+        assert failed > 0  # the raising path was exercised
 
 
 @pytest.mark.parametrize("solver", ["daqp", "qpoases"])

@@ -287,6 +287,9 @@ class TargetAlphaLearner:
         self.target = target
         self.params = LearningDefaults(q=q, **params)  # type: ignore[arg-type]
         self._estimators: dict[Hashable, SequentialAlphaEstimator] = {}
+        self._pooled: tuple[int, NDArray | None, NDArray | None] = (0, None, None)
+        """(|D|, ᾱ_j, std) of the last :meth:`pooled`: the pairs' datasets only grow,
+        so an unchanged size is an unchanged pool."""
 
     def estimator(self, neighbour: Hashable) -> SequentialAlphaEstimator:
         """The estimator of pair (target, neighbour), created on first use."""
@@ -316,9 +319,14 @@ class TargetAlphaLearner:
     def pooled(self) -> tuple[NDArray | None, NDArray | None, int]:
         """(ᾱ_j, its per-component std, |D|) of the pooled accepted estimates in one pass
         (:attr:`estimate` and :attr:`confidence` without the gate counts)."""
-        data = self.dataset
-        mean, std = _mean_std(data)
-        return mean, std, len(data)
+        n = sum(len(est._dataset) for est in self._estimators.values())
+        if n != self._pooled[0]:
+            mean, std = _mean_std(self.dataset)
+            for a in (mean, std):
+                a.flags.writeable = False  # shared by every tick until the pool grows
+            self._pooled = (n, mean, std)
+        _, mean, std = self._pooled
+        return mean, std, n
 
     @property
     def confidence(self) -> AlphaConfidence:

@@ -174,15 +174,14 @@ class OnlineLearning:
         u = None
         if est_j is not None:
             u = est_j.speed
-            for k in self.neighbours:
-                if k == self.observer:
-                    p_k = own_position
-                elif k in estimates:
-                    p_k = estimates[k].position
-                else:
-                    h_now[k] = None
-                    continue
-                h_now[k] = float(barrier(est_j.position, p_k, self.radius))
+            seen = [k for k in self.neighbours if k == self.observer or k in estimates]
+            if seen:  # one barrier call for all (row by row the same sums)
+                p_k = [own_position if k == self.observer else estimates[k].position for k in seen]
+                h = barrier(est_j.position, p_k, self.radius).tolist()
+                h_seen = dict(zip(seen, h, strict=True))
+            else:
+                h_seen = {}
+            h_now = {k: h_seen.get(k) for k in self.neighbours}
         else:
             h_now = dict.fromkeys(self.neighbours)
         index = self.monitor.update(t, u, h_now)

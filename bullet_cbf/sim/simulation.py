@@ -60,7 +60,8 @@ class Simulation:
         check_seconds(duration, "duration")
         check_seconds(controller_timeout, "controller_timeout")
         # numba's kernels are compiled (or loaded) now, not inside a controller's budget
-        import bullet_cbf.kernels  # noqa: F401
+        import bullet_cbf.kernels
+        import bullet_cbf.world.kernels  # noqa: F401
 
         self.scenario = scenario
         self.gui = gui
@@ -209,9 +210,7 @@ class Simulation:
         """True states, route progress and the pair distances: once per tick."""
         for a in self.agents.values():
             a.state = a.car.state()
-            a.s, a.lateral = a.route.path.locate((a.state.x, a.state.y), a.s)
-            a.sample = a.route.path.sample(a.s)
-            a.limit = a.low.speed_limit(a.s)
+            a.s, a.lateral, a.sample, a.limit = a.low.follow(a.state.x, a.state.y, a.s)
         xy = np.array([(a.state.x, a.state.y) for a in self.agents.values()])
         i, j = self._pair_index
         self._pair_distances = np.hypot(*(xy[i] - xy[j]).T)

@@ -60,6 +60,10 @@ def join(*pieces: NDArray) -> NDArray:
     return np.vstack(out)
 
 
+LOCATE_WINDOW = 6.0
+"""How far :meth:`Path.locate` walks from its hint [m] (cars move < 2 m a control tick)."""
+
+
 @dataclass(frozen=True)
 class PathSample:
     """A point of a path: position [m], heading [rad], curvature [1/m], grade [-]."""
@@ -96,6 +100,13 @@ class Path:
         self.grade = np.gradient(self.z, self.ds)
         # Python lists make the scalar look-ups of the per-tick hot path cheap.
         self._cols = [c.tolist() for c in (self.xy[:, 0], self.xy[:, 1], self.z, self.heading)]
+        self.columns = tuple(
+            np.ascontiguousarray(c, dtype=float)
+            for c in (self.xy[:, 0], self.xy[:, 1], self.z, self.heading, self.curvature,
+                      self.grade, self.s)
+        )  # fmt: skip
+        """(x, y, z, heading, curvature, grade, s) per sample as C arrays: what the tick's
+        kernel :func:`bullet_cbf.world.kernels.follow` reads."""
         self._kappa = self.curvature.tolist()
         self._grade = self.grade.tolist()
 
@@ -119,7 +130,9 @@ class Path:
         x, y, z = (c[i] + f * (c[i + 1] - c[i]) for c in self._cols[:3])
         return x, y, z
 
-    def locate(self, xy: ArrayLike, s_hint: float, window: float = 6.0) -> tuple[float, float]:
+    def locate(
+        self, xy: ArrayLike, s_hint: float, window: float = LOCATE_WINDOW
+    ) -> tuple[float, float]:
         """Arc length and signed lateral offset (left positive) [m] of the nearest point.
 
         Walks from ``s_hint`` to the nearest sample (at most ``window`` m: cars move
@@ -130,12 +143,14 @@ class Path:
         X, Y = self._cols[0], self._cols[1]
         n = len(X)
         i = min(max(int(s_hint / self.ds + 0.5), 0), n - 1)
-        best = (X[i] - x) ** 2 + (Y[i] - y) ** 2
+        dx, dy = X[i] - x, Y[i] - y
+        best = dx * dx + dy * dy  # products, not ** 2 (libm's pow): as the kernel does
         steps = int(window / self.ds)
         for step in (1, -1):
             k, moved = i, False
             while 0 <= k + step < n and abs(k + step - i) <= steps:
-                d = (X[k + step] - x) ** 2 + (Y[k + step] - y) ** 2
+                dx, dy = X[k + step] - x, Y[k + step] - y
+                d = dx * dx + dy * dy
                 if d >= best:
                     break
                 best, k, moved = d, k + step, True
@@ -151,7 +166,7 @@ class Path:
             t = ((x - ax) * bx + (y - ay) * by) / max(bx * bx + by * by, 1e-12)
             t = min(max(t, 0.0), 1.0)
             fx, fy = ax + t * bx, ay + t * by
-            d = (x - fx) ** 2 + (y - fy) ** 2
+            d = (x - fx) * (x - fx) + (y - fy) * (y - fy)
             if d < d_best:
                 norm = math.sqrt(bx * bx + by * by) or 1.0
                 lat = ((y - fy) * bx - (x - fx) * by) / norm

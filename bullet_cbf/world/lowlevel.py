@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bullet_cbf.world.geometry import Path
+from bullet_cbf.world.geometry import LOCATE_WINDOW, Path, PathSample
 from bullet_cbf.world.vehicle import CarParams, CarState
 
 G = 9.81
@@ -85,10 +85,27 @@ class LowLevel:
         self.car = car
         self.params = params
         self.dt = dt
-        self.profile = speed_profile(path, params).tolist()
+        profile = speed_profile(path, params)
+        self.profile = profile.tolist()
+        self._profile = np.ascontiguousarray(profile)
+        self._where = np.empty(9)
         self.v_ref = v0
         self.integral = 0.0
         self.steer = 0.0
+
+    def follow(self, x: float, y: float, s_hint: float) -> tuple[float, float, PathSample, float]:
+        """(s, lateral, sample at s, speed limit at s) of a car at (x, y) last at
+        ``s_hint``: :meth:`Path.locate`, :meth:`Path.sample` and :meth:`speed_limit` in
+        one numba kernel (:func:`bullet_cbf.world.kernels.follow`, the same numbers)."""
+        from bullet_cbf.world import kernels  # numba: loaded when a Simulation is made
+
+        path, out = self.path, self._where
+        kernels.follow(
+            *path.columns, path.ds, path.length, self._profile, float(x), float(y),
+            float(s_hint), int(LOCATE_WINDOW / path.ds), out,
+        )  # fmt: skip
+        s, lateral, px, py, pz, heading, curvature, grade, limit = out.tolist()
+        return s, lateral, PathSample(px, py, pz, heading, curvature, grade), limit
 
     def speed_limit(self, s: float) -> float:
         """Curvature speed limit at arc length s, including the preview [m/s]."""

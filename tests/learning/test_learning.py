@@ -277,6 +277,25 @@ def test_target_learner_pools_pairs():
     assert TargetAlphaLearner("car5").estimate is None
 
 
+def test_pooled_follows_every_accepted_estimate():
+    """``pooled`` is recomputed only when the pool grows: after every sample it equals
+    the mean and std of the pooled datasets computed afresh, bit for bit."""
+    learner = TargetAlphaLearner("car5", ridge=0.0)
+    assert learner.pooled() == (None, None, 0)
+    h1, hd1 = active_series(n=30)
+    for k, (hi, hdi) in enumerate(zip(h1, hd1, strict=True)):
+        learner.update("car1" if k % 3 else "car7", hi, hdi, True)
+        learner.update("car3", hi, 1.0, False)
+        mean, std, n = learner.pooled()
+        data = learner.dataset
+        assert n == len(data)
+        if data:
+            np.testing.assert_array_equal(mean, np.vstack(data).mean(axis=0))
+            np.testing.assert_array_equal(std, np.vstack(data).std(axis=0))
+            assert not mean.flags.writeable
+    assert n > 10
+
+
 def test_defaults_are_frozen_and_validated():
     with pytest.raises(dataclasses.FrozenInstanceError):
         DEFAULTS.delta_c = 2.0  # type: ignore[misc]
