@@ -196,6 +196,41 @@ def tick_rows(
     return keep, a, c
 
 
+@kernel
+def closed_forms(hocbf, keep, a, c, speed, lo, hi, nominal, tol, down, up):
+    """The drivers' QPs of one tick (``CbfQp.act_batch``): per car g its command box
+    (:func:`bullet_cbf.cbf.speed_box`), feasible interval, the nominal speed clipped
+    onto it, whether it is non-empty, and its binding rows."""
+    g_n, n = a.shape
+    lbx, ubx, low, high, x = (
+        np.empty(g_n),
+        np.empty(g_n),
+        np.empty(g_n),
+        np.empty(g_n),
+        np.empty(g_n),
+    )
+    ok = np.empty(g_n, dtype=np.bool_)
+    active = np.zeros((g_n, n), dtype=np.bool_)
+    for g in range(g_n):
+        lbx[g], ubx[g] = _speed_box(hocbf, speed[g], lo, hi, down, up)
+        low[g], high[g] = interval(a[g], c[g], lbx[g], ubx[g], 1e-12)
+        x[g] = _np_min(_np_max(nominal[g], low[g]), high[g])
+        ok[g] = low[g] <= high[g]
+        for k in range(n):
+            active[g, k] = keep[g, k] and a[g, k] * x[g] - c[g, k] <= tol * (1.0 + abs(c[g, k]))
+    return lbx, ubx, low, high, x, ok, active
+
+
+@kernel
+def _np_max(a, b):  # np.maximum: a NaN wins
+    return a if a > b or a != a else b
+
+
+@kernel
+def _np_min(a, b):  # np.minimum: a NaN wins
+    return a if a < b or a != a else b
+
+
 def feasible_intervals(a, c, lbx, ubx, zero: float):
     """:func:`intervals` of rows along the last axis of a and c, problems along the
     leading ones (lbx and ubx broadcast to them)."""
@@ -272,6 +307,7 @@ def _warm() -> None:
     lookahead(True, f2, f2, f2, idx, w, 1.0, 0.5, 20.0, -0.3, *consts, 3.5, 1.5)
     feasible_intervals(one, one, 0.0, 1.0, 1e-12)
     feasible_intervals(f2, f2, one, one, 1e-12)
+    closed_forms(True, live, f2[:, :1], f2[:, :1], one, 0.0, 1.0, one, 1e-6, 1.0, 1.0)
 
 
 _warm()

@@ -45,7 +45,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from bullet_cbf.cbf import DEFAULT_Q, speed_box
+from bullet_cbf.cbf import DEFAULT_Q, MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.observation import Observation, TickArrays
 from bullet_cbf.qp import (
@@ -54,7 +54,6 @@ from bullet_cbf.qp import (
     active_ids,
     command_bounds,
     fallback,
-    feasible_intervals,
     observation_rows,
     padded_alpha,
     solve_closed_form,
@@ -136,17 +135,20 @@ class CbfQp(Controller):
         """:meth:`act` of every car in ``cars`` at once: their rows as (G, n) arrays
         (:func:`bullet_cbf.qp.tick_rows`) and their QPs as one vectorised interval
         intersection — the same answers as the closed form car by car."""
+        from bullet_cbf import kernels  # numba: loaded when a Simulation is made
+
         t0 = time.perf_counter()
         par = controllers[0].params
         form = view.barrier[cars[0]]
-        alpha = np.stack([padded_alpha(view.alpha[i], par.q) for i in cars])
+        alpha = np.array([padded_alpha(view.alpha[i], par.q) for i in cars])
         rows, a, c = tick_rows(view, cars, alpha, form)
-        lbx, ubx = speed_box(form, view.speed[cars], *view.speed_range)
-        lo, hi = feasible_intervals(a, c, lbx, ubx)
         nominal = view.nominal_speed[cars]
-        x = np.minimum(np.maximum(nominal, lo), hi)
-        ok = lo <= hi
-        active = rows & (a * x[:, None] - c <= par.active_tol * (1.0 + np.abs(c)))
+        # speed_box, feasible_intervals, the clipped nominal speed and the binding rows
+        lbx, ubx, _, _, x, ok, active = kernels.closed_forms(
+            form != "paper", rows, a, c, kernels.c_array(view.speed[cars]), *view.speed_range,
+            kernels.c_array(nominal), par.active_tol, MODEL_DECEL / SPEED_LOOP_GAIN,
+            MODEL_ACCEL / SPEED_LOOP_GAIN,
+        )  # fmt: skip
         t_us = (time.perf_counter() - t0) * 1e6 / len(cars)
         ids = view.ids
         by_name = sorted(range(len(ids)), key=ids.__getitem__)

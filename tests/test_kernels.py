@@ -129,6 +129,37 @@ def test_intervals_are_numpys_with_flat_disabled_empty_and_nan_rows():
     np.testing.assert_array_equal(hi, np.full(3, 9.0))
 
 
+@pytest.mark.parametrize("form", ["paper", "hocbf"])
+def test_the_drivers_closed_forms_are_the_numpy_ones(form):
+    """``closed_forms`` (CbfQp.act_batch's boxes, intervals, clipped nominal speeds and
+    binding rows) equals the numpy code it replaced, bit for bit (signed zeros too), with
+    empty, missing, NaN and exactly binding rows among them."""
+    from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN, speed_box
+
+    rng = np.random.default_rng(11)
+    g, n, tol = 40, 8, 1e-6
+    keep = rng.random((g, n)) < 0.7
+    a = np.where(keep, rng.normal(0.0, 1.0, (g, n)), 0.0)
+    c = np.where(keep, rng.normal(0.0, 5.0, (g, n)), -np.inf)
+    c[0, 0], a[1, 1], keep[:2, :2] = np.nan, np.nan, True  # NaN rows poison their problem
+    speed = np.concatenate([[0.0, -0.0, 3.0], rng.uniform(0.0, 25.0, g - 3)])
+    nominal = np.concatenate([[-0.0, 0.0, 0.0], rng.uniform(0.0, 25.0, g - 3)])
+    a[5, 0], c[5, 0], keep[5, 0] = 1.0, nominal[5], True  # binding exactly at the nominal
+    lbx, ubx = speed_box(form, speed, 0.0, 25.0)
+    lo, hi = feasible_intervals(a, c, lbx, ubx)
+    x = np.minimum(np.maximum(nominal, lo), hi)
+    active = keep & (a * x[:, None] - c <= tol * (1.0 + np.abs(c)))
+    got = kernels.closed_forms(
+        form != "paper", keep, a, c, speed, 0.0, 25.0, nominal, tol,
+        MODEL_DECEL / SPEED_LOOP_GAIN, MODEL_ACCEL / SPEED_LOOP_GAIN,
+    )  # fmt: skip
+    for ref, out in zip((lbx, ubx, lo, hi, x, lo <= hi, active), got, strict=True):
+        np.testing.assert_array_equal(out, ref)
+        if ref.dtype.kind == "f":
+            np.testing.assert_array_equal(np.signbit(out), np.signbit(ref))
+    assert active.any() and not (lo <= hi).all() and np.isnan(x).any()
+
+
 def test_a_run_compiles_no_kernel_beyond_the_warm_up():
     """Every call site passes the warmed-up types, so nothing compiles inside a
     controller's time budget (a cold cache would run it out on the first tick)."""
