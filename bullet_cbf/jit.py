@@ -12,6 +12,10 @@ The kernels live in modules that only the tick imports (``import bullet_cbf.sim`
 does not load numba, ~1 s), and are compiled once per machine: ``cache=True``
 writes the machine code next to the source (``__pycache__``) or, when that is not
 writable, under numba's user cache (``NUMBA_CACHE_DIR`` chooses another place).
+numba checks a cached kernel against its own source file only: after editing a
+function that a kernel of another file calls (:func:`cholesky` here, the path search
+of :mod:`bullet_cbf.world.geometry`), delete the ``__pycache__/*.nbi``/``*.nbc`` files
+(a fresh install has none; the kernels' equality tests catch a stale one).
 """
 
 from __future__ import annotations

@@ -115,9 +115,7 @@ class Path:
         return Path(self.xy, z_of_s)
 
     def _index(self, s: float) -> tuple[int, float]:
-        u = min(max(s, 0.0), self.length) / self.ds
-        i = min(int(u), len(self.s) - 2)
-        return i, u - i
+        return sample_index(s, self.length, self.ds, len(self.s))
 
     def sample(self, s: float) -> PathSample:
         """Interpolated point at arc length s (clamped to [0, length])."""
@@ -133,48 +131,72 @@ class Path:
     def locate(
         self, xy: ArrayLike, s_hint: float, window: float = LOCATE_WINDOW
     ) -> tuple[float, float]:
-        """Arc length and signed lateral offset (left positive) [m] of the nearest point.
-
-        Walks from ``s_hint`` to the nearest sample (at most ``window`` m: cars move
-        < 2 m per control tick), then projects onto the better adjacent segment.
-        Plain Python floats: this runs for every car every tick.
-        """
-        x, y = float(xy[0]), float(xy[1])
-        X, Y = self._cols[0], self._cols[1]
-        n = len(X)
-        i = min(max(int(s_hint / self.ds + 0.5), 0), n - 1)
-        dx, dy = X[i] - x, Y[i] - y
-        best = dx * dx + dy * dy  # products, not ** 2 (libm's pow): as the kernel does
-        steps = int(window / self.ds)
-        for step in (1, -1):
-            k, moved = i, False
-            while 0 <= k + step < n and abs(k + step - i) <= steps:
-                dx, dy = X[k + step] - x, Y[k + step] - y
-                d = dx * dx + dy * dy
-                if d >= best:
-                    break
-                best, k, moved = d, k + step, True
-            if moved:
-                i = k
-                break
-        s_best, lat_best, d_best = self.s[i], 0.0, math.inf
-        for j0 in (i - 1, i):
-            if j0 < 0 or j0 + 1 >= n:
-                continue
-            ax, ay = X[j0], Y[j0]
-            bx, by = X[j0 + 1] - ax, Y[j0 + 1] - ay
-            t = ((x - ax) * bx + (y - ay) * by) / max(bx * bx + by * by, 1e-12)
-            t = min(max(t, 0.0), 1.0)
-            fx, fy = ax + t * bx, ay + t * by
-            d = (x - fx) * (x - fx) + (y - fy) * (y - fy)
-            if d < d_best:
-                norm = math.sqrt(bx * bx + by * by) or 1.0
-                lat = ((y - fy) * bx - (x - fx) * by) / norm
-                s_best, lat_best, d_best = (j0 + t) * self.ds, lat, d
-        return float(s_best), float(lat_best)
+        """Arc length and signed lateral offset (left positive) [m] of the nearest point
+        (:func:`nearest_on_path`).  The tick does the same in numba
+        (:meth:`~bullet_cbf.world.lowlevel.LowLevel.follow`)."""
+        s, lat = nearest_on_path(
+            self._cols[0], self._cols[1], self.s, self.ds, float(xy[0]), float(xy[1]),
+            s_hint, int(window / self.ds),
+        )  # fmt: skip
+        return float(s), float(lat)
 
     def lateral_offsets(self, xy: ArrayLike) -> NDArray:
         """Unsigned distance [m] from each point of ``xy`` (m, 2) to the path (global search)."""
         xy = np.asarray(xy, dtype=float)
         d2 = np.sum((xy[:, None, :] - self.xy[None, ::4, :]) ** 2, axis=2)
         return np.sqrt(np.min(d2, axis=1))
+
+
+# Plain functions that numba also compiles (bullet_cbf.world.kernels): one source for
+# the Python methods above and the tick's kernel.  Only what both run the same way:
+# loops, ternaries for the float max/min (Python's: the first argument wins a tie),
+# math.sqrt.
+
+
+def sample_index(s: float, length: float, ds: float, n: int) -> tuple[int, float]:
+    """The sample i before arc length s (clamped to [0, length]) and the fraction
+    f ∈ [0, 1] of the way to sample i + 1, on n samples spaced ds [m]."""
+    s = 0.0 if 0.0 > s else s
+    u = (length if length < s else s) / ds
+    i = min(int(u), n - 2)
+    return i, u - i
+
+
+def nearest_on_path(xs, ys, ss, ds, x, y, s_hint, steps):
+    """(s, lateral) of the point of the path nearest to (x, y) [m]: walks from the
+    sample at ``s_hint`` to the nearest sample (at most ``steps`` samples: cars move
+    < 2 m per control tick), then projects onto the better adjacent segment.
+    ``xs``, ``ys``: the samples' coordinates; ``ss``: their arc lengths."""
+    n = len(xs)
+    i = min(max(int(s_hint / ds + 0.5), 0), n - 1)
+    dx, dy = xs[i] - x, ys[i] - y
+    best = dx * dx + dy * dy  # products, not ** 2: libm's pow differs from x*x at times
+    for step in (1, -1):
+        k, moved = i, False
+        while 0 <= k + step < n and abs(k + step - i) <= steps:
+            dx, dy = xs[k + step] - x, ys[k + step] - y
+            d = dx * dx + dy * dy
+            if d >= best:
+                break
+            best, k, moved = d, k + step, True
+        if moved:
+            i = k
+            break
+    s_best, lat_best, d_best = ss[i], 0.0, math.inf
+    for j0 in (i - 1, i):
+        if j0 < 0 or j0 + 1 >= n:
+            continue
+        ax, ay = xs[j0], ys[j0]
+        bx, by = xs[j0 + 1] - ax, ys[j0 + 1] - ay
+        b2 = bx * bx + by * by
+        t = ((x - ax) * bx + (y - ay) * by) / (1e-12 if 1e-12 > b2 else b2)
+        t = 0.0 if 0.0 > t else t
+        t = 1.0 if 1.0 < t else t
+        fx, fy = ax + t * bx, ay + t * by
+        d = (x - fx) * (x - fx) + (y - fy) * (y - fy)
+        if d < d_best:
+            norm = math.sqrt(b2)
+            norm = 1.0 if norm == 0.0 else norm
+            lat = ((y - fy) * bx - (x - fx) * by) / norm
+            s_best, lat_best, d_best = (j0 + t) * ds, lat, d
+    return s_best, lat_best

@@ -2,11 +2,10 @@
 (:meth:`~bullet_cbf.world.geometry.Path.locate`, :meth:`~bullet_cbf.world.geometry.Path.sample`,
 :meth:`~bullet_cbf.world.lowlevel.LowLevel.speed_limit` in one call, 7 µs instead of 22).
 
-It is the Python methods it names, statement by statement, on the same floats
-(``fastmath`` off, see :mod:`bullet_cbf.jit`); ``_pymax`` and ``_pymin`` are Python's
-``max`` and ``min`` of two numbers (the first argument wins a tie, a NaN second
-argument is ignored).  ``tests/world/test_world_kernels.py`` holds it equal to the
-methods, bit for bit.  The Python methods stay the reference and serve where no
+The search and the interpolation are the plain functions of
+:mod:`bullet_cbf.world.geometry` that the Python methods call, compiled here (one
+source, ``fastmath`` off, see :mod:`bullet_cbf.jit`); ``tests/world/test_world_kernels.py``
+holds the kernel equal to the methods, bit for bit.  The methods serve where no
 simulation runs (building a track, checking a scenario): ``import bullet_cbf.sim``
 loads no numba; a :class:`~bullet_cbf.sim.Simulation` imports this module when it is
 made (:func:`_warm` compiles or loads the kernels outside every time budget).
@@ -17,66 +16,26 @@ from __future__ import annotations
 import numpy as np
 
 from bullet_cbf.jit import kernel
+from bullet_cbf.world import geometry
 
-
-@kernel
-def _pymax(a, b):
-    return b if b > a else a
-
-
-@kernel
-def _pymin(a, b):
-    return b if b < a else a
+_nearest = kernel(geometry.nearest_on_path)
+_sample_index = kernel(geometry.sample_index)
 
 
 @kernel
 def follow(xs, ys, zs, hs, ks, gs, ss, ds, length, profile, x, y, s_hint, steps, out):
     """``Path.locate((x, y), s_hint)`` then ``Path.sample(s)`` and the speed limit at s:
     out ← (s, lateral, x, y, z, heading, curvature, grade, limit)."""
-    n = xs.shape[0]
-    i = min(max(int(s_hint / ds + 0.5), 0), n - 1)
-    dx, dy = xs[i] - x, ys[i] - y
-    best = dx * dx + dy * dy
-    for step in (1, -1):
-        k, moved = i, False
-        while 0 <= k + step < n and abs(k + step - i) <= steps:
-            dx, dy = xs[k + step] - x, ys[k + step] - y
-            d = dx * dx + dy * dy
-            if d >= best:
-                break
-            best, k, moved = d, k + step, True
-        if moved:
-            i = k
-            break
-    s_best, lat_best, d_best = ss[i], 0.0, np.inf
-    for j0 in (i - 1, i):
-        if j0 < 0 or j0 + 1 >= n:
-            continue
-        ax, ay = xs[j0], ys[j0]
-        bx, by = xs[j0 + 1] - ax, ys[j0 + 1] - ay
-        t = ((x - ax) * bx + (y - ay) * by) / _pymax(bx * bx + by * by, 1e-12)
-        t = _pymin(_pymax(t, 0.0), 1.0)
-        fx, fy = ax + t * bx, ay + t * by
-        d = (x - fx) * (x - fx) + (y - fy) * (y - fy)
-        if d < d_best:
-            norm = np.sqrt(bx * bx + by * by)
-            if norm == 0.0:
-                norm = 1.0
-            lat = ((y - fy) * bx - (x - fx) * by) / norm
-            s_best, lat_best, d_best = (j0 + t) * ds, lat, d
-    out[0], out[1] = s_best, lat_best
-    # Path.sample(s_best): linear interpolation between the samples around s
-    u = _pymin(_pymax(s_best, 0.0), length) / ds
-    j = min(int(u), n - 2)
-    f = u - j
+    s, lateral = _nearest(xs, ys, ss, ds, x, y, s_hint, steps)
+    out[0], out[1] = s, lateral
+    j, f = _sample_index(s, length, ds, xs.shape[0])
     out[2] = xs[j] + f * (xs[j + 1] - xs[j])
     out[3] = ys[j] + f * (ys[j + 1] - ys[j])
     out[4] = zs[j] + f * (zs[j + 1] - zs[j])
     out[5] = hs[j] + f * (hs[j + 1] - hs[j])
     out[6], out[7] = ks[j], gs[j]
-    # LowLevel.speed_limit(s_best)
-    m = profile.shape[0]
-    out[8] = profile[min(max(int(s_best / ds), 0), m - 1)]
+    m = profile.shape[0]  # LowLevel.speed_limit(s)
+    out[8] = profile[min(max(int(s / ds), 0), m - 1)]
 
 
 def _warm() -> None:
