@@ -107,7 +107,7 @@ def target_rows(
 
 
 @kernel
-def _speed_box(hocbf, u, lo, hi, down, up):  # cbf.speed_box of one car; down, up [m/s]
+def one_speed_box(hocbf, u, lo, hi, down, up):  # cbf.speed_box of one car; down, up [m/s]
     u = max(u, 0.0)
     if not hocbf:
         return lo, hi
@@ -153,7 +153,7 @@ def lookahead(
         hocbf, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, rr, cos_limit, beta, gamma, gain
     )
     for j in range(n_j):
-        lbx, ubx = _speed_box(hocbf, speed[j], 0.0, s_max, down, up)
+        lbx, ubx = one_speed_box(hocbf, speed[j], 0.0, s_max, down, up)
         lo, hi = interval(a[j], c[j], lbx, ubx, 1e-12)
         infeasible[j] = known[j] and lo > hi
         # without the ego's row: if feasible, the ego alone can restore feasibility, and
@@ -212,7 +212,7 @@ def closed_forms(hocbf, keep, a, c, speed, lo, hi, nominal, tol, down, up):
     ok = np.empty(g_n, dtype=np.bool_)
     active = np.zeros((g_n, n), dtype=np.bool_)
     for g in range(g_n):
-        lbx[g], ubx[g] = _speed_box(hocbf, speed[g], lo, hi, down, up)
+        lbx[g], ubx[g] = one_speed_box(hocbf, speed[g], lo, hi, down, up)
         low[g], high[g] = interval(a[g], c[g], lbx[g], ubx[g], 1e-12)
         x[g] = _np_min(_np_max(nominal[g], low[g]), high[g])
         ok[g] = low[g] <= high[g]
@@ -229,6 +229,36 @@ def _np_max(a, b):  # np.maximum: a NaN wins
 @kernel
 def _np_min(a, b):  # np.minimum: a NaN wins
     return a if a < b or a != a else b
+
+
+@kernel
+def qp_verdict(ok, a, c, x, lbx, ubx, tol, margin):
+    """``SpeedQp.solve``'s check of the solver's x: feasible when the solver says so
+    (``ok``), x is finite and no bound or row is violated by more than tol (rows relative
+    to 1 + |c_k|); then x is clipped onto [lbx, ubx].  Returns (x, feasible) and writes
+    margin ← a x − c (NaN for a non-finite x).  Python's max over the bounds, numpy's
+    over the rows (a NaN row drops every row's violation), as the code it replaced."""
+    viol = lbx - x
+    if x - ubx > viol:
+        viol = x - ubx
+    if 0.0 > viol:
+        viol = 0.0
+    n = a.shape[0]
+    if n:
+        rows = -np.inf
+        for k in range(n):
+            r = (c[k] - a[k] * x) / (1.0 + abs(c[k]))
+            if r > rows or r != r:
+                rows = r if rows == rows else rows
+        if rows > viol:
+            viol = rows
+    feasible = ok and np.isfinite(x) and viol <= tol
+    if feasible:
+        x = lbx if lbx > x else x
+        x = ubx if ubx < x else x
+    for k in range(n):
+        margin[k] = a[k] * x - c[k] if np.isfinite(x) else np.nan
+    return x, feasible
 
 
 def feasible_intervals(a, c, lbx, ubx, zero: float):
@@ -308,6 +338,8 @@ def _warm() -> None:
     feasible_intervals(one, one, 0.0, 1.0, 1e-12)
     feasible_intervals(f2, f2, one, one, 1e-12)
     closed_forms(True, live, f2[:, :1], f2[:, :1], one, 0.0, 1.0, one, 1e-6, 1.0, 1.0)
+    qp_verdict(True, one, one, 0.5, 0.0, 1.0, 1e-6, one.copy())
+    one_speed_box(True, 1.0, 0.0, 1.0, 0.5, 0.5)
 
 
 _warm()

@@ -38,8 +38,9 @@ from bullet_cbf.cbf import (
     DEFAULT_Q,
     HOCBF_BETA,
     HOCBF_GAMMA,
+    MODEL_ACCEL,
+    MODEL_DECEL,
     SPEED_LOOP_GAIN,
-    speed_box,
 )
 from bullet_cbf.control import ControllerError
 from bullet_cbf.observation import Observation, TickArrays
@@ -97,13 +98,6 @@ class QpResult:
     def active(self, tol: float = 1e-6) -> NDArray:
         """Indices of the rows binding at the solution: margin ≤ tol·(1 + |c_k|)."""
         return np.flatnonzero(self.margin <= tol * (1.0 + np.abs(self.c)))
-
-
-def _result(x: float, feasible: bool, status: str, t_us: float, a, c) -> QpResult:
-    a = np.asarray(a, dtype=float)
-    c = np.asarray(c, dtype=float)
-    margin = a * x - c if np.isfinite(x) else np.full_like(c, np.nan)
-    return QpResult(x, feasible, status, t_us, margin, c)
 
 
 def feasible_intervals(
@@ -184,7 +178,9 @@ def solve_closed_form(
         x, ok, status = np.nan, False, "empty interval"
     else:
         x, ok, status = min(max(-g / h, lo), hi), True, "closed form"
-    return _result(x, ok, status, (time.perf_counter() - t0) * 1e6, a, c)
+    a, c = np.asarray(a, dtype=float), np.asarray(c, dtype=float)
+    margin = a * x - c if np.isfinite(x) else np.full_like(c, np.nan)
+    return QpResult(x, ok, status, (time.perf_counter() - t0) * 1e6, margin, c)
 
 
 class SpeedQp:
@@ -263,26 +259,25 @@ class SpeedQp:
         self, h: float, g: float, a: ArrayLike, c: ArrayLike, lbx: float, ubx: float
     ) -> QpResult:
         """Solve min ½h s² + g s s.t. lbx ≤ s ≤ ubx, a_k s ≥ c_k; see :class:`QpResult`."""
+        from bullet_cbf import kernels  # numba: loaded when a Simulation is made
+
         t0 = time.perf_counter()
         a, c = self._pack(h, g, a, c, lbx, ubx)
-        n = a.size
         self._eval()
         # qpOASES' failure flag fails the wrapping Function on an infeasible QP (error_on_fail
         # covers direct calls only; ``self._fn`` would raise); its stats are still filled in
         x = float(self._out[0]) if self._fbuf.ret() == 0 else np.nan
         stats = self._fbuf.stats()
         t_us = (time.perf_counter() - t0) * 1e6
-        ok = bool(stats.get("success", False))
         # Verify on the result: the solver's word is necessary, not sufficient.
-        viol = max(lbx - x, x - ubx, 0.0)
-        if n:
-            viol = max(viol, float(np.max((c - a * x) / (1.0 + np.abs(c)))))
-        feasible = ok and np.isfinite(x) and viol <= self.tol
-        if feasible:
-            x = min(max(x, lbx), ubx)
+        margin = np.empty(a.size)
+        x, feasible = kernels.qp_verdict(
+            bool(stats.get("success", False)), kernels.c_array(a), kernels.c_array(c), x,
+            float(lbx), float(ubx), float(self.tol), margin,
+        )  # fmt: skip
         status = stats.get("return_status", "")
         status = _DAQP_EXIT.get(status, str(status)) if isinstance(status, int) else str(status)
-        return _result(x, feasible, status, t_us, a, c)
+        return QpResult(x, feasible, status, t_us, margin, c)
 
 
 def padded_alpha(alpha: ArrayLike, q: int = DEFAULT_Q) -> NDArray:
@@ -361,8 +356,14 @@ def tick_rows(
 def command_bounds(obs: Observation, barrier: str | None = None) -> tuple[float, float]:
     """Bounds of the car's command [m/s]: its speed range, and for ``hocbf`` the box of
     commands the speed-loop model can follow (:func:`bullet_cbf.cbf.speed_box`)."""
-    lo, hi = speed_box(obs.barrier if barrier is None else barrier, obs.me.speed, *obs.speed_range)
-    return float(lo), float(hi)
+    from bullet_cbf import kernels  # one car's speed_box (numba: ~1 µs, numpy's ~20)
+
+    form = obs.barrier if barrier is None else barrier
+    lo, hi = obs.speed_range
+    return kernels.one_speed_box(
+        form != "paper", float(obs.me.speed), float(lo), float(hi),
+        MODEL_DECEL / SPEED_LOOP_GAIN, MODEL_ACCEL / SPEED_LOOP_GAIN,
+    )  # fmt: skip
 
 
 BEHIND_ANGLE = np.radians(110.0)

@@ -160,6 +160,47 @@ def test_the_drivers_closed_forms_are_the_numpy_ones(form):
     assert active.any() and not (lo <= hi).all() and np.isnan(x).any()
 
 
+def test_the_qp_verdict_and_one_speed_box_are_the_code_they_replaced():
+    """``qp_verdict`` (SpeedQp.solve's check of the solver's answer) and ``one_speed_box``
+    (command_bounds) give the numbers of the Python/numpy they replaced, NaN rows and
+    non-finite answers included."""
+    from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN, speed_box
+
+    def old_verdict(ok, a, c, x, lbx, ubx, tol):
+        viol = max(lbx - x, x - ubx, 0.0)
+        if a.size:
+            viol = max(viol, float(np.max((c - a * x) / (1.0 + np.abs(c)))))
+        feasible = ok and np.isfinite(x) and viol <= tol
+        if feasible:
+            x = min(max(x, lbx), ubx)
+        margin = a * x - c if np.isfinite(x) else np.full_like(c, np.nan)
+        return x, feasible, margin
+
+    rng = np.random.default_rng(5)
+    verdicts = set()
+    for trial in range(3000):
+        n = int(rng.integers(0, 6))
+        a, c = rng.normal(size=n), rng.normal(scale=3.0, size=n)
+        if n and trial % 50 == 0:
+            c[0] = np.nan
+        x = float(rng.choice([rng.uniform(-1.0, 26.0), np.nan, 0.0, 25.0]))
+        args = (bool(trial % 7), a, c, x, 0.0, 25.0, 1e-6)
+        want_x, want_ok, want_margin = old_verdict(*args)
+        margin = np.empty(n)
+        got_x, got_ok = kernels.qp_verdict(*args, margin)
+        assert got_ok == want_ok and (got_x == want_x or (np.isnan(got_x) and np.isnan(want_x)))
+        np.testing.assert_array_equal(margin, want_margin)
+        verdicts.add(got_ok)
+    assert verdicts == {True, False}
+    down, up = MODEL_DECEL / SPEED_LOOP_GAIN, MODEL_ACCEL / SPEED_LOOP_GAIN
+    for form in ("paper", "hocbf"):
+        for u in [0.0, -0.0, -3.0, down, 25.0 - up, 30.0, *rng.uniform(0.0, 30.0, 200)]:
+            lo, hi = speed_box(form, u, 0.0, 25.0)
+            got = kernels.one_speed_box(form != "paper", float(u), 0.0, 25.0, down, up)
+            assert got == (float(lo), float(hi))
+            assert np.signbit(got).tolist() == np.signbit([lo, hi]).tolist()
+
+
 def test_a_run_compiles_no_kernel_beyond_the_warm_up():
     """Every call site passes the warmed-up types, so nothing compiles inside a
     controller's time budget (a cold cache would run it out on the first tick)."""
