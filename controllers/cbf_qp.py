@@ -144,9 +144,10 @@ class CbfQp(Controller):
         rows, a, c = tick_rows(view, cars, alpha, form)
         nominal = view.nominal_speed[cars]
         # speed_box, feasible_intervals, the clipped nominal speed and the binding rows
+        lo, hi = (float(v) for v in view.speed_range)  # floats: the one compiled signature
         lbx, ubx, _, _, x, ok, active = kernels.closed_forms(
-            form != "paper", rows, a, c, kernels.c_array(view.speed[cars]), *view.speed_range,
-            kernels.c_array(nominal), par.active_tol, MODEL_DECEL / SPEED_LOOP_GAIN,
+            form != "paper", rows, a, c, kernels.c_array(view.speed[cars]), lo, hi,
+            kernels.c_array(nominal), float(par.active_tol), MODEL_DECEL / SPEED_LOOP_GAIN,
             MODEL_ACCEL / SPEED_LOOP_GAIN,
         )  # fmt: skip
         t_us = (time.perf_counter() - t0) * 1e6 / len(cars)
