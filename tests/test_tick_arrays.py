@@ -91,3 +91,43 @@ def test_importing_the_simulator_imports_no_scipy_filterpy_or_gymnasium():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_nominal_drivers_batched_drive_as_each_car_alone():
+    """``Nominal.act_batch`` returns, for every car on every tick, what ``act`` returns on
+    its observation; and a run of batched nominal drivers writes the same trajectories
+    as one whose drivers decide alone (a subclass with its own ``act`` is not batched)."""
+    cls = control.resolve("nominal")
+    batch = cls.act_batch.__func__
+    sc = scenario.load("roundabout")
+    ids = sc.vehicle_ids
+
+    class Alone(cls):
+        def act(self, obs):
+            return super().act(obs)
+
+    assert cls().batch_key() is not None and Alone().batch_key() is None
+
+    def run(controller_cls):
+        sim = Simulation(sc, seed=3, duration=3.0, controllers=dict.fromkeys(ids, "nominal"))
+        checked = []
+
+        def checking(klass, controllers, view, cars):
+            out = batch(klass, controllers, view, cars)
+            for ctrl, k, speed in zip(controllers, cars.tolist(), out, strict=True):
+                assert speed == ctrl.act(sim.observation(view.ids[k]))
+                checked.append(k)
+            return out
+
+        for a in sim.agents.values():
+            a.controller = controller_cls()
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(cls, "act_batch", classmethod(checking))
+            rows = [r for tick in sim.run() for r in tick.rows]
+        sim.close()
+        return rows, checked
+
+    batched, checked = run(cls)
+    alone, unchecked = run(Alone)
+    assert len(checked) == len(batched) and not unchecked
+    assert batched == alone
