@@ -148,6 +148,9 @@ class AlphaConfidence:
     counts: GateCounts = field(repr=False)
 
 
+_SKIPPED_NONCAUSAL = AlphaUpdate(UpdateStatus.SKIPPED_NONCAUSAL)
+
+
 def _mean_std(dataset: list[NDArray]) -> tuple[NDArray | None, NDArray | None]:
     if not dataset:
         return None, None
@@ -218,7 +221,7 @@ class SequentialAlphaEstimator:
         if not causal:
             self._in_run = False
             c.skipped_noncausal += 1
-            return AlphaUpdate(UpdateStatus.SKIPPED_NONCAUSAL)
+            return _SKIPPED_NONCAUSAL  # most ticks: one shared (frozen) outcome
         h, h_dot = float(h), float(h_dot)
         if not (math.isfinite(h) and math.isfinite(h_dot)):
             self._in_run = False

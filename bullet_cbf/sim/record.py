@@ -7,8 +7,6 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from bullet_cbf.learning.algorithm2 import mse
 from bullet_cbf.sim.output import versions
 
@@ -39,12 +37,13 @@ def trajectory_row(sim: Simulation, a: Agent) -> dict[str, Any]:
     }
     est = sim.estimates.get(sim.observer, {}).get(a.id)
     if est is not None:
+        cov = est.covariance
         row.update(
             est_x=est.position[0],
             est_y=est.position[1],
             est_vx=est.velocity[0],
             est_vy=est.velocity[1],
-            est_cov_trace=float(np.trace(est.covariance)),
+            est_cov_trace=float(cov[0, 0] + cov[1, 1] + cov[2, 2] + cov[3, 3]),  # np.trace's sum
         )
     else:
         row.update(est_x=None, est_y=None, est_vx=None, est_vy=None, est_cov_trace=None)
