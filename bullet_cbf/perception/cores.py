@@ -113,6 +113,13 @@ class _Batched:
 class _BatchedEkf(_Batched):
     """filterpy's ExtendedKalmanFilter on stacked arrays: x ← f(x), P ← F P Fᵀ + Q."""
 
+    fused = True
+    """A bank of these steps in one numba kernel (``TrackerBank._update_ekf``)."""
+
+    def verdicts(self, idx: NDArray) -> NDArray:
+        """Which P of rows idx are finite and positive definite (numpy's verdict)."""
+        return _positive_definite(self.p, idx)
+
     def predict(self, idx: NDArray, dt: float) -> NDArray:
         from bullet_cbf.perception import kernels  # numba: loaded by the first tick
 

@@ -115,6 +115,10 @@ class TrackerBank:
         self.stats = dict(nan_skipped=0, gated=0, resets=0, dropouts=0, timeouts=0)
         self._t: float | None = None
         self._history: deque | None = deque(maxlen=history) if history > 0 else None
+        self.fused = True
+        """The batched CTRV EKF steps in one numba kernel (False: numpy step by step,
+        the same numbers; ``tests/perception/test_tracker_kernels.py``)."""
+        self._r_diag = np.diag(self.model.r).copy() if isinstance(self.model, CtrvModel) else None
 
     def keep_history(self, ticks: int) -> None:
         """From now on keep the last ``ticks`` ticks of filter states (for :meth:`smoothed`);
@@ -139,6 +143,8 @@ class TrackerBank:
         if self._t is not None and not t > self._t:
             raise ValueError(f"time must increase: {t} after {self._t}")
         z, status = m.z[self._oi, self._tj], m.status[self._oi, self._tj]
+        if self.fused and getattr(self.core, "fused", False):
+            return self._update_ekf(t, z, status)
         if self._t is not None and self.live.any():
             idx = np.flatnonzero(self.live)
             failed = idx[self.core.predict(idx, t - self._t)]
@@ -173,6 +179,35 @@ class TrackerBank:
         if self._history is not None:
             self._history.append((t, self.live.copy(), self.epoch.copy(), x.copy(), p.copy()))
         return self._estimates()
+
+    def _update_ekf(self, t: float, z: NDArray, status: NDArray) -> Estimates:
+        """:meth:`update` of the batched CTRV EKF: the same steps in one numba kernel
+        (:func:`bullet_cbf.perception.kernels.ekf_bank_step`) after numpy-exact
+        positive-definiteness verdicts; ``fused = False`` runs them step by step."""
+        from bullet_cbf.perception import kernels  # numba: loaded by the first tick
+
+        core, prm, model = self.core, self.params, self.model
+        pred, ok, dt = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool), 0.0
+        if self._t is not None and self.live.any():
+            pred = np.flatnonzero(self.live)
+            ok, dt = core.verdicts(pred), t - self._t
+        self._t = t
+        counts = np.zeros(5, dtype=np.int64)
+        idx, pos, vel, cov, acc = kernels.ekf_bank_step(
+            core.x, core.p, self.live, self.last, self.gated_run, self.epoch, pred, ok,
+            float(dt), prm.accel_std**2, prm.yaw_accel_std**2, z, status, float(t),
+            self._r_diag, float(model.slow), np.pi**2, INIT_YAW_RATE_STD**2, GATE,
+            int(prm.max_gated), float(prm.track_timeout), OK, DROPPED, counts,
+        )  # fmt: skip
+        for key, n in zip(("nan_skipped", "gated", "resets", "dropouts", "timeouts"),
+                          counts.tolist(), strict=True):  # fmt: skip
+            self.stats[key] += n
+        if self._history is not None:
+            self._history.append((t, self.live.copy(), self.epoch.copy(), core.x.copy(),
+                                  core.p.copy()))  # fmt: skip
+        for a in (pos, vel, cov, acc):
+            a.flags.writeable = False  # estimates are shared views: keep them immutable
+        return Estimates(self, idx, pos, vel, cov, acc)
 
     def _correct(self, t: float, idx: NDArray, z: NDArray, r: NDArray) -> None:
         """Update live tracks idx; count gated measurements, re-initialise after a run."""

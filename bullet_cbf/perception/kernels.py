@@ -1,6 +1,7 @@
 """numba kernels of the trackers: the CTRV extended filter's predict, the Kalman update of
 the batched CTRV backends (:mod:`bullet_cbf.perception.cores`), the CTRV report and the
-bank's sanity test (:mod:`bullet_cbf.perception.estimation`).
+bank's sanity test (:mod:`bullet_cbf.perception.estimation`); and the whole bank step of
+the batched EKF over them (:func:`ekf_bank_step`, held equal to the step-by-step bank).
 
 Each kernel is a loop over the (observer, target) pairs doing, on the bank's stacked x
 (n, dim) and P (n, dim, dim) (in place where it steps them), the arithmetic of the numpy
@@ -214,3 +215,117 @@ def sane_rows(x, p, out):
                 if not math.isfinite(p[k, a, b]):
                     ok = False
         out[k] = ok
+
+
+@kernel
+def ekf_bank_step(
+    x, p, live, last, gated_run, epoch, pred, pred_ok, dt, accel_var, yaw_var, z, status,
+    t, r_diag, slow, slow_var, init_var, gate, max_gated, timeout, ok_code, dropped_code,
+    stats,
+):  # fmt: skip
+    """``TrackerBank.update`` of the batched CTRV EKF after the positive-definiteness
+    verdicts, in one call (the bank's Python steps, in their order, over these kernels):
+    predict rows ``pred`` over dt (those not ``pred_ok`` are dropped: a reset); start a
+    track from each usable measurement (status ``ok_code``, finite) of a pair not tracked,
+    update the tracked ones (gated rows keep their prior; ``max_gated`` in a row restart
+    the track); drop broken or stale tracks.  ``stats`` += (nan_skipped, gated, resets,
+    dropouts, timeouts).  Returns the live rows and their report (position, velocity,
+    covariance, acceleration)."""
+    n = x.shape[0]
+    if pred.size:
+        ctrv_ekf_predict(x, p, pred, dt, accel_var, yaw_var)
+        for i in range(pred.size):
+            if not pred_ok[i]:
+                live[pred[i]] = False
+                stats[2] += 1
+    # usable measurements, and R of each (a slow car's heading is uninformative)
+    good = np.empty(n, dtype=np.int64)
+    m = 0
+    sensed = 0
+    for k in range(n):
+        if status[k] == dropped_code:
+            stats[3] += 1
+        if status[k] == ok_code:
+            sensed += 1
+            finite = True
+            for j in range(4):
+                if not math.isfinite(z[k, j]):
+                    finite = False
+            if finite:
+                good[m] = k
+                m += 1
+    stats[0] += sensed - m
+    r = np.zeros((m, 4, 4))
+    n_old = 0
+    for i in range(m):
+        k = good[i]
+        for j in range(4):
+            r[i, j, j] = r_diag[j]
+        if abs(z[k, 2]) < slow:
+            r[i, 3, 3] = slow_var  # π² (computed by Python: its ** is libm's pow)
+        n_old += live[k]
+    old = np.empty(n_old, dtype=np.int64)
+    z_old = np.empty((n_old, 4))
+    r_old = np.empty((n_old, 4, 4))
+    o = 0
+    for i in range(m):
+        k = good[i]
+        if live[k]:
+            old[o] = k
+            z_old[o] = z[k]
+            r_old[o] = r[i]
+            o += 1
+        else:
+            _start(x, p, live, last, gated_run, epoch, k, z[k], r[i], init_var, t)
+    accept = np.empty(n_old, dtype=np.bool_)
+    kalman_update(x, p, old, z_old, r_old, True, gate, accept)
+    for i in range(n_old):
+        k = old[i]
+        if accept[i]:
+            last[k], gated_run[k] = t, 0
+        else:
+            gated_run[k] += 1
+            stats[1] += 1
+            if gated_run[k] >= max_gated:
+                _start(x, p, live, last, gated_run, epoch, k, z_old[i], r_old[i], init_var, t)
+                stats[2] += 1
+    sane = np.empty(n, dtype=np.bool_)
+    sane_rows(x, p, sane)
+    limit = t - timeout
+    n_live = 0
+    for k in range(n):
+        if live[k]:
+            if not sane[k]:
+                live[k] = False
+                stats[2] += 1
+            elif last[k] < limit:
+                live[k] = False
+                stats[4] += 1
+        n_live += live[k]
+    idx = np.empty(n_live, dtype=np.int64)
+    i = 0
+    for k in range(n):
+        if live[k]:
+            idx[i] = k
+            i += 1
+    pos, vel, acc = np.empty((n_live, 2)), np.empty((n_live, 2)), np.empty((n_live, 2))
+    cov = np.empty((n_live, 4, 4))
+    ctrv_report(x, p, idx, pos, vel, cov, acc)
+    return idx, pos, vel, cov, acc
+
+
+@kernel
+def _start(x, p, live, last, gated_run, epoch, k, z, r, init_var, t):
+    """``CtrvModel.initial`` into row k and ``TrackerBank._start``'s bookkeeping."""
+    for a in range(4):
+        x[k, a] = z[a]
+    x[k, 4] = 0.0
+    for a in range(5):
+        for b in range(5):
+            p[k, a, b] = 0.0
+    for a in range(4):
+        for b in range(4):
+            p[k, a, b] = r[a, b]
+    p[k, 4, 4] = init_var
+    live[k], last[k], gated_run[k] = True, t, 0
+    epoch[k] += 1

@@ -49,6 +49,7 @@ def _numpy_predict(self, idx, dt):
 
 class _NumpyEkf(_BatchedEkf):
     predict, update = _numpy_predict, _numpy_update
+    fused = False  # step by step, through the numpy methods above
 
 
 class _NumpyUkf(_BatchedUkf):
@@ -138,3 +139,41 @@ def test_positive_definite_is_numpys_cholesky_verdict() -> None:
     assert np.array_equal(cores._positive_definite(p, np.arange(len(p))), want)
     assert (want[certain == 1]).all() and not want[certain == 0].any()
     assert (certain == 1).sum() > 1000 and (certain == -1).sum() > 1000  # both paths ran
+
+
+def test_the_fused_ekf_bank_step_is_the_bank_step_by_step(trial) -> None:
+    """``TrackerBank`` with the batched EKF steps in one kernel (``ekf_bank_step``); the
+    same bank step by step (``fused = False``: the same kernels between numpy steps)
+    gives the same tracks, bookkeeping, counters and estimates, bit for bit, through
+    gating, restarts, slow cars, ±π innovations, non-finite measurements, a broken P
+    and timeouts."""
+    ids, noise, seen = trial
+    fused, stepwise = TrackerBank(noise, ids, ids), TrackerBank(noise, ids, ids)
+    stepwise.fused = False
+    assert fused.core.fused and type(fused.core) is _BatchedEkf
+    blind = None  # a pair that gets no usable measurement for a while: it times out
+    ticks = int(noise.track_timeout / (seen[1].t - seen[0].t)) + 4
+    for k, m in enumerate(seen):
+        m = _tampered(k, m)
+        z, sensed = m.z.copy(), np.argwhere(m.status == 0)  # status OK
+        if k % 17 == 5:
+            z[tuple(sensed[0])][1] = np.nan  # a non-finite measurement: skipped
+        if k == 110:
+            blind = tuple(sensed[-1])
+        if blind is not None and k < 110 + ticks:
+            z[blind] = np.nan
+        m = Measurements(m.t, z, m.status)
+        if k == 100:  # a broken covariance: both reset it
+            for bank in (fused, stepwise):
+                bank.core.p[bank._pair[(ids[4], ids[5])]] = -np.eye(5)
+        a, b = fused.update(m.t, m), stepwise.update(m.t, m)
+        for name in ("live", "last", "gated_run", "epoch"):
+            assert np.array_equal(getattr(fused, name), getattr(stepwise, name)), name
+        assert np.array_equal(fused.core.x, stepwise.core.x, equal_nan=True)
+        assert np.array_equal(fused.core.p, stepwise.core.p, equal_nan=True)
+        for key in ("_pos", "_vel", "_cov", "_acc", "_oi", "_tj"):
+            assert np.array_equal(getattr(a, key), getattr(b, key)), key
+            assert not getattr(a, key).flags.writeable or key in ("_oi", "_tj")
+    assert fused.stats == stepwise.stats
+    stats = fused.stats
+    assert min(stats["gated"], stats["resets"], stats["nan_skipped"], stats["timeouts"]) >= 1
