@@ -1,5 +1,7 @@
 """numba kernels of :mod:`bullet_cbf.cbf` and :mod:`bullet_cbf.qp`: the CBF rows of many
-cars at once, the "behind" mask and the feasible intervals of the 1-D QPs.
+cars at once, the "behind" mask, the feasible intervals of the 1-D QPs, the drivers'
+closed forms (``CbfQp.act_batch``), the check of a solver's answer (``SpeedQp.solve``)
+and one car's command box (``command_bounds``).
 
 Each kernel does, element by element, the arithmetic of its numpy reference in the
 same order (:func:`bullet_cbf.cbf.hocbf_rows`, :func:`~bullet_cbf.cbf.speed_constraint_rows`,
@@ -222,7 +224,7 @@ def closed_forms(hocbf, keep, a, c, speed, lo, hi, nominal, tol, down, up):
 
 
 @kernel
-def _np_max(a, b):  # np.maximum: a NaN wins
+def _np_max(a, b):  # np.maximum as numpy does it here (x86): a NaN wins, a ±0 tie gives b
     return a if a > b or a != a else b
 
 

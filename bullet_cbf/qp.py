@@ -259,14 +259,18 @@ class SpeedQp:
         self, h: float, g: float, a: ArrayLike, c: ArrayLike, lbx: float, ubx: float
     ) -> QpResult:
         """Solve min ½h s² + g s s.t. lbx ≤ s ≤ ubx, a_k s ≥ c_k; see :class:`QpResult`."""
-        from bullet_cbf import kernels  # numba: loaded when a Simulation is made
+        from bullet_cbf import kernels  # numba (a SpeedQp's first solve, in _build, loads it)
 
         t0 = time.perf_counter()
         a, c = self._pack(h, g, a, c, lbx, ubx)
-        self._eval()
+        try:  # a plugin's exception is an unsolved QP, as a raising ``self._fn`` call was
+            self._eval()
+            failed = self._fbuf.ret() != 0
+        except RuntimeError:
+            failed = True
         # qpOASES' failure flag fails the wrapping Function on an infeasible QP (error_on_fail
         # covers direct calls only; ``self._fn`` would raise); its stats are still filled in
-        x = float(self._out[0]) if self._fbuf.ret() == 0 else np.nan
+        x = np.nan if failed else float(self._out[0])
         stats = self._fbuf.stats()
         t_us = (time.perf_counter() - t0) * 1e6
         # Verify on the result: the solver's word is necessary, not sufficient.

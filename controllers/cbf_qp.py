@@ -133,8 +133,9 @@ class CbfQp(Controller):
         cls, controllers: Sequence[CbfQp], view: TickArrays, cars: np.ndarray
     ) -> list[Decision]:
         """:meth:`act` of every car in ``cars`` at once: their rows as (G, n) arrays
-        (:func:`bullet_cbf.qp.tick_rows`) and their QPs as one vectorised interval
-        intersection — the same answers as the closed form car by car."""
+        (:func:`bullet_cbf.qp.tick_rows`) and their QPs in one numba kernel
+        (:func:`bullet_cbf.kernels.closed_forms`) — the same answers as the closed form
+        car by car."""
         from bullet_cbf import kernels  # numba: loaded when a Simulation is made
 
         t0 = time.perf_counter()

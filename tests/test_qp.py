@@ -114,6 +114,24 @@ def test_buffered_evaluation_is_the_function_call(solver):
         assert failed > 0  # the raising path was exercised
 
 
+def test_a_solver_exception_is_an_unsolved_qp(monkeypatch):
+    """An exception from the solver's evaluation (a plugin's C++ error) makes an
+    infeasible result with x = NaN, as a raising Function call did; the next solve works."""
+    qp = SpeedQp()
+
+    def broken():
+        raise RuntimeError("plugin failure")
+
+    good = qp._eval
+    monkeypatch.setattr(qp, "_eval", broken)
+    res = qp.solve(2.0, -20.0, np.array([1.0]), np.array([0.0]), 0.0, 25.0)
+    assert not res.feasible and np.isnan(res.x) and np.isnan(res.margin).all()
+    monkeypatch.setattr(qp, "_eval", good)
+    assert qp.solve(2.0, -20.0, np.array([1.0]), np.array([0.0]), 0.0, 25.0).x == pytest.approx(
+        10.0
+    )
+
+
 @pytest.mark.parametrize("solver", ["daqp", "qpoases"])
 def test_infeasible_problem_is_reported(solver):
     # s ≥ 20 and s ≤ 10 at once.

@@ -212,6 +212,8 @@ class SequentialAlphaEstimator:
         self._alpha_old: NDArray | None = None
         self._dataset: list[NDArray] = []
         self.counts = GateCounts()
+        self.version = getattr(self, "version", -1) + 1
+        """Changes whenever D_jk does (an accepted estimate, a reset): a cache key."""
 
     def update(self, h: float, h_dot: float, causal: bool = True) -> AlphaUpdate:
         """One sample: h [-], ḣ [1/s] aligned with the control applied at this tick (see
@@ -261,6 +263,7 @@ class SequentialAlphaEstimator:
             c.rejected_temporal += "temporal" in failed
             return AlphaUpdate(UpdateStatus.REJECTED, alpha, f_hat, rmse, failed)
         self._dataset.append(alpha)
+        self.version += 1
         c.accepted += 1
         return AlphaUpdate(UpdateStatus.ACCEPTED, alpha, f_hat, rmse)
 
@@ -290,9 +293,9 @@ class TargetAlphaLearner:
         self.target = target
         self.params = LearningDefaults(q=q, **params)  # type: ignore[arg-type]
         self._estimators: dict[Hashable, SequentialAlphaEstimator] = {}
-        self._pooled: tuple[int, NDArray | None, NDArray | None] = (0, None, None)
-        """(|D|, ᾱ_j, std) of the last :meth:`pooled`: the pairs' datasets only grow,
-        so an unchanged size is an unchanged pool."""
+        self._pooled: tuple[tuple, NDArray | None, NDArray | None] = ((), None, None)
+        """(key, ᾱ_j, std) of the last :meth:`pooled`; the key is every pair's dataset
+        version, so it changes whenever the pool does."""
 
     def estimator(self, neighbour: Hashable) -> SequentialAlphaEstimator:
         """The estimator of pair (target, neighbour), created on first use."""
@@ -322,14 +325,15 @@ class TargetAlphaLearner:
     def pooled(self) -> tuple[NDArray | None, NDArray | None, int]:
         """(ᾱ_j, its per-component std, |D|) of the pooled accepted estimates in one pass
         (:attr:`estimate` and :attr:`confidence` without the gate counts)."""
-        n = sum(len(est._dataset) for est in self._estimators.values())
-        if n != self._pooled[0]:
+        key = tuple((k, est.version) for k, est in self._estimators.items())
+        if key != self._pooled[0]:
             mean, std = _mean_std(self.dataset)
             for a in (mean, std):
-                a.flags.writeable = False  # shared by every tick until the pool grows
-            self._pooled = (n, mean, std)
+                if a is not None:
+                    a.flags.writeable = False  # shared by every tick until the pool changes
+            self._pooled = (key, mean, std)
         _, mean, std = self._pooled
-        return mean, std, n
+        return mean, std, sum(len(est._dataset) for est in self._estimators.values())
 
     @property
     def confidence(self) -> AlphaConfidence:

@@ -116,8 +116,8 @@ class TrackerBank:
         self._t: float | None = None
         self._history: deque | None = deque(maxlen=history) if history > 0 else None
         self.fused = True
-        """The batched CTRV EKF steps in one numba kernel (False: numpy step by step,
-        the same numbers; ``tests/perception/test_tracker_kernels.py``)."""
+        """The batched CTRV EKF steps in one numba kernel (False: the same kernels with
+        the numpy steps between them; the same numbers, see test_tracker_kernels.py)."""
         self._r_diag = np.diag(self.model.r).copy() if isinstance(self.model, CtrvModel) else None
 
     def keep_history(self, ticks: int) -> None:

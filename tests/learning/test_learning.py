@@ -294,6 +294,16 @@ def test_pooled_follows_every_accepted_estimate():
             np.testing.assert_array_equal(std, np.vstack(data).std(axis=0))
             assert not mean.flags.writeable
     assert n > 10
+    # a pair forgets (reset) and learns again up to the same size: the pool follows
+    learner.estimator("car7").reset()
+    assert learner.pooled()[2] == len(learner.dataset) < n
+    for hi, hdi in zip(h1[:12], hd1[:12], strict=True):
+        learner.update("car7", hi, hdi, True)
+    mean, std, _ = learner.pooled()
+    np.testing.assert_array_equal(mean, np.vstack(learner.dataset).mean(axis=0))
+    for est in list(learner._estimators.values()):
+        est.reset()
+    assert learner.pooled() == (None, None, 0)
 
 
 def test_defaults_are_frozen_and_validated():

@@ -151,6 +151,7 @@ def test_the_fused_ekf_bank_step_is_the_bank_step_by_step(trial) -> None:
     fused, stepwise = TrackerBank(noise, ids, ids), TrackerBank(noise, ids, ids)
     stepwise.fused = False
     assert fused.core.fused and type(fused.core) is _BatchedEkf
+    assert not type("Sub", (_BatchedEkf,), {}).fused  # a subclass's own methods must run
     blind = None  # a pair that gets no usable measurement for a while: it times out
     ticks = int(noise.track_timeout / (seen[1].t - seen[0].t)) + 4
     for k, m in enumerate(seen):
