@@ -188,13 +188,11 @@ class SpeedQp:
 
     The solver has room for ``max_rows`` constraint rows; unused rows are padded
     with 0·s ≥ −1e9.  More rows than that rebuild the solver once with twice the
-    room (rare: neighbours are limited to sensing range).
-
-    The conic is wrapped in a CasADi Function of ONE packed parameter vector
-    [h, g, a (n), c (n), lbx, ubx], evaluated through a FunctionBuffer bound to that
-    numpy vector and a result array: no conversion to and from DM per call (≈ 10 µs
-    against ≈ 70 µs for ``Function.__call__``; the same numbers and stats, tests/test_qp.py).
-    """
+    room (rare: neighbours are limited to sensing range).  The conic is wrapped in a
+    CasADi Function of ONE packed parameter vector [h, g, a (n), c (n), lbx, ubx],
+    evaluated through a FunctionBuffer bound to that numpy vector and a result array:
+    no conversion to and from DM per call (≈ 10 µs against ≈ 70 µs for
+    ``Function.__call__``; the same numbers and stats, test_qp.py)."""
 
     def __init__(self, max_rows: int = 16, solver: str = DEFAULT_SOLVER, tol: float = 1e-6) -> None:
         if solver not in SOLVER_OPTIONS:
@@ -263,18 +261,17 @@ class SpeedQp:
 
         t0 = time.perf_counter()
         a, c = self._pack(h, g, a, c, lbx, ubx)
-        try:  # a plugin's exception is an unsolved QP, as a raising ``self._fn`` call was
+        # qpOASES' failure flag fails the wrapping Function on an infeasible QP (error_on_fail
+        # covers direct calls only; its stats are still filled in); so does a plugin's error
+        try:
             self._eval()
             failed = self._fbuf.ret() != 0
         except RuntimeError:
             failed = True
-        # qpOASES' failure flag fails the wrapping Function on an infeasible QP (error_on_fail
-        # covers direct calls only; ``self._fn`` would raise); its stats are still filled in
         x = np.nan if failed else float(self._out[0])
         stats = self._fbuf.stats()
         t_us = (time.perf_counter() - t0) * 1e6
-        # Verify on the result: the solver's word is necessary, not sufficient.
-        margin = np.empty(a.size)
+        margin = np.empty(a.size)  # verify: the solver's word is necessary, not sufficient
         x, feasible = kernels.qp_verdict(
             bool(stats.get("success", False)), kernels.c_array(a), kernels.c_array(c), x,
             float(lbx), float(ubx), float(self.tol), margin,
