@@ -64,6 +64,10 @@ MODEL_ACCEL = 3.0
 """Largest acceleration the model may ask for [m/s²] (the low level's drive limit)."""
 MODEL_DECEL = 7.0
 """Largest deceleration the model may ask for [m/s²] (service brake 8 m/s², below μg)."""
+BOX_BELOW = MODEL_DECEL / SPEED_LOOP_GAIN
+"""How far below the car's speed a ``hocbf`` command may lie [m/s] (:func:`speed_box`)."""
+BOX_ABOVE = MODEL_ACCEL / SPEED_LOOP_GAIN
+"""How far above the car's speed a ``hocbf`` command may lie [m/s] (:func:`speed_box`)."""
 HOCBF_BETA = 5.0
 """β [1/s]: linear class-K gain of the acceleration-level condition: ψ may decay no
 faster than e^(−βt), and ψ < 0 recovers with a time constant of about 1/β."""
@@ -164,8 +168,8 @@ def speed_box(barrier_form: str, speed: ArrayLike, lo: float, hi: float) -> tupl
     u = np.maximum(np.asarray(speed, dtype=float), 0.0)
     if barrier_form == "paper":
         return np.full_like(u, lo), np.full_like(u, hi)
-    low = np.clip(u - MODEL_DECEL / SPEED_LOOP_GAIN, lo, hi)
-    return low, np.clip(u + MODEL_ACCEL / SPEED_LOOP_GAIN, low, hi)
+    low = np.clip(u - BOX_BELOW, lo, hi)
+    return low, np.clip(u + BOX_ABOVE, low, hi)
 
 
 def hocbf_rows(

@@ -35,11 +35,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from bullet_cbf.cbf import (
+    BOX_ABOVE,
+    BOX_BELOW,
     DEFAULT_Q,
     HOCBF_BETA,
     HOCBF_GAMMA,
-    MODEL_ACCEL,
-    MODEL_DECEL,
     SPEED_LOOP_GAIN,
 )
 from bullet_cbf.control import ControllerError
@@ -363,7 +363,7 @@ def command_bounds(obs: Observation, barrier: str | None = None) -> tuple[float,
     lo, hi = obs.speed_range
     return kernels.one_speed_box(
         form != "paper", float(obs.me.speed), float(lo), float(hi),
-        MODEL_DECEL / SPEED_LOOP_GAIN, MODEL_ACCEL / SPEED_LOOP_GAIN,
+        BOX_BELOW, BOX_ABOVE,
     )  # fmt: skip
 
 

@@ -45,7 +45,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from bullet_cbf.cbf import DEFAULT_Q, MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN
+from bullet_cbf.cbf import BOX_ABOVE, BOX_BELOW, DEFAULT_Q
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.observation import Observation, TickArrays
 from bullet_cbf.qp import (
@@ -148,8 +148,7 @@ class CbfQp(Controller):
         lo, hi = (float(v) for v in view.speed_range)  # floats: the one compiled signature
         lbx, ubx, _, _, x, ok, active = kernels.closed_forms(
             form != "paper", rows, a, c, kernels.c_array(view.speed[cars]), lo, hi,
-            kernels.c_array(nominal), float(par.active_tol), MODEL_DECEL / SPEED_LOOP_GAIN,
-            MODEL_ACCEL / SPEED_LOOP_GAIN,
+            kernels.c_array(nominal), float(par.active_tol), BOX_BELOW, BOX_ABOVE,
         )  # fmt: skip
         t_us = (time.perf_counter() - t0) * 1e6 / len(cars)
         ids = view.ids

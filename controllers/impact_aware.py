@@ -73,11 +73,11 @@ from numpy.typing import NDArray
 from pydantic import Field, field_validator, model_validator
 
 from bullet_cbf.cbf import (
+    BOX_ABOVE,
+    BOX_BELOW,
     DEFAULT_Q,
     HOCBF_BETA,
     HOCBF_GAMMA,
-    MODEL_ACCEL,
-    MODEL_DECEL,
     SPEED_LOOP_GAIN,
 )
 from bullet_cbf.control import Controller, Decision, Params
@@ -230,8 +230,7 @@ class ImpactAware(Controller):
             self.target_barrier(obs) != "paper", pos, vel, acc, kernels.c_array(col, np.int64),
             kernels.c_array(alphas), float(r) ** 2, float(par.min_target_speed),
             float(par.target_max_speed or obs.speed_range[1]), BEHIND_COS, HOCBF_BETA,
-            HOCBF_GAMMA, SPEED_LOOP_GAIN, MODEL_DECEL / SPEED_LOOP_GAIN,
-            MODEL_ACCEL / SPEED_LOOP_GAIN,
+            HOCBF_GAMMA, SPEED_LOOP_GAIN, BOX_BELOW, BOX_ABOVE,
         )  # fmt: skip
 
     def target_barrier(self, obs: Observation) -> str:

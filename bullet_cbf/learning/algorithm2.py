@@ -201,6 +201,8 @@ class SequentialAlphaEstimator:
         min_samples: int | None = DEFAULTS.min_samples,
     ) -> None:
         self.params = LearningDefaults(q, ridge, delta_c, delta_f, delta_rmse, min_samples)
+        self.version = -1
+        """Changes whenever D_jk does (an accepted estimate, a reset): a cache key."""
         self.reset()
 
     def reset(self) -> None:
@@ -212,8 +214,7 @@ class SequentialAlphaEstimator:
         self._alpha_old: NDArray | None = None
         self._dataset: list[NDArray] = []
         self.counts = GateCounts()
-        self.version = getattr(self, "version", -1) + 1
-        """Changes whenever D_jk does (an accepted estimate, a reset): a cache key."""
+        self.version += 1
 
     def update(self, h: float, h_dot: float, causal: bool = True) -> AlphaUpdate:
         """One sample: h [-], ḣ [1/s] aligned with the control applied at this tick (see

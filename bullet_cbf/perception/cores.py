@@ -128,7 +128,7 @@ class _BatchedEkf(_Batched):
     def predict(self, idx: NDArray, dt: float) -> NDArray:
         from bullet_cbf.perception import kernels  # numba: loaded by the first tick
 
-        ok = _positive_definite(self.p, idx)  # a non-positive-definite P ⇒ reset, as for the UKF
+        ok = self.verdicts(idx)  # a non-positive-definite P ⇒ reset, as for the UKF
         params = self.model.params
         kernels.ctrv_ekf_predict(
             self.x, self.p, idx, float(dt), params.accel_std**2, params.yaw_accel_std**2

@@ -176,9 +176,8 @@ class TrackerBank:
         self.stats["resets"] += int(np.count_nonzero(broken))
         self.stats["timeouts"] += int(np.count_nonzero(stale))
         self.live &= ~(broken | stale)
-        if self._history is not None:
-            self._history.append((t, self.live.copy(), self.epoch.copy(), x.copy(), p.copy()))
-        return self._estimates()
+        idx = np.flatnonzero(self.live)
+        return self._publish(t, idx, *self.model.estimates(x, p, idx))
 
     def _update_ekf(self, t: float, z: NDArray, status: NDArray) -> Estimates:
         """:meth:`update` of the batched CTRV EKF: the same steps in one numba kernel
@@ -202,12 +201,7 @@ class TrackerBank:
         for key, n in zip(("nan_skipped", "gated", "resets", "dropouts", "timeouts"),
                           counts.tolist(), strict=True):  # fmt: skip
             self.stats[key] += n
-        if self._history is not None:
-            self._history.append((t, self.live.copy(), self.epoch.copy(), core.x.copy(),
-                                  core.p.copy()))  # fmt: skip
-        for a in (pos, vel, cov, acc):
-            a.flags.writeable = False  # estimates are shared views: keep them immutable
-        return Estimates(self, idx, pos, vel, cov, acc)
+        return self._publish(t, idx, pos, vel, cov, acc)
 
     def _correct(self, t: float, idx: NDArray, z: NDArray, r: NDArray) -> None:
         """Update live tracks idx; count gated measurements, re-initialise after a run."""
@@ -223,12 +217,15 @@ class TrackerBank:
         self._start(idx[again], z[again], _rows(r, again), t)
         self.stats["resets"] += again.size
 
-    def _estimates(self) -> Estimates:
-        idx = np.flatnonzero(self.live)
-        pos, vel, cov, acc = self.model.estimates(self.core.x, self.core.p, idx)
-        for a in (pos, vel, cov, acc):
+    def _publish(self, t: float, idx: NDArray, *report: NDArray) -> Estimates:
+        """The end of a step: keep the history, and the live rows idx' report (position,
+        velocity, covariance, acceleration) as this tick's estimates."""
+        if self._history is not None:
+            x, p = self.core.x, self.core.p
+            self._history.append((t, self.live.copy(), self.epoch.copy(), x.copy(), p.copy()))
+        for a in report:
             a.flags.writeable = False  # estimates are shared views: keep them immutable
-        return Estimates(self, idx, pos, vel, cov, acc)
+        return Estimates(self, idx, *report)
 
     def smoothed(self, observer: str, target: str) -> SmoothedTrack | None:
         """RTS-smoothed kept history of one track: its latest unbroken segment (no reset,

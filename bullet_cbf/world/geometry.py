@@ -120,13 +120,16 @@ class Path:
     def sample(self, s: float) -> PathSample:
         """Interpolated point at arc length s (clamped to [0, length])."""
         i, f = self._index(s)
-        x, y, z, h = (c[i] + f * (c[i + 1] - c[i]) for c in self._cols)
-        return PathSample(x, y, z, h, self._kappa[i], self._grade[i])
+        xs, ys, zs, hs = self._cols
+        return PathSample(
+            lerp(xs, i, f), lerp(ys, i, f), lerp(zs, i, f), lerp(hs, i, f), self._kappa[i],
+            self._grade[i],
+        )  # fmt: skip
 
     def position(self, s: float) -> tuple[float, float, float]:
         i, f = self._index(s)
-        x, y, z = (c[i] + f * (c[i + 1] - c[i]) for c in self._cols[:3])
-        return x, y, z
+        xs, ys, zs, _ = self._cols
+        return lerp(xs, i, f), lerp(ys, i, f), lerp(zs, i, f)
 
     def locate(
         self, xy: ArrayLike, s_hint: float, window: float = LOCATE_WINDOW
@@ -160,6 +163,16 @@ def sample_index(s: float, length: float, ds: float, n: int) -> tuple[int, float
     u = (length if length < s else s) / ds
     i = min(int(u), n - 2)
     return i, u - i
+
+
+def lerp(c, i: int, f: float) -> float:
+    """The value a fraction f of the way from sample i to sample i + 1 of column c."""
+    return c[i] + f * (c[i + 1] - c[i])
+
+
+def floor_index(s: float, ds: float, n: int) -> int:
+    """The sample at or before arc length s of n samples spaced ds [m] (clamped)."""
+    return min(max(int(s / ds), 0), n - 1)
 
 
 def nearest_on_path(xs, ys, ss, ds, x, y, s_hint, steps):

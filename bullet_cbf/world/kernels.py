@@ -20,6 +20,8 @@ from bullet_cbf.world import geometry
 
 _nearest = kernel(geometry.nearest_on_path)
 _sample_index = kernel(geometry.sample_index)
+_lerp = kernel(geometry.lerp)
+_floor_index = kernel(geometry.floor_index)
 
 
 @kernel
@@ -29,13 +31,10 @@ def follow(xs, ys, zs, hs, ks, gs, ss, ds, length, profile, x, y, s_hint, steps,
     s, lateral = _nearest(xs, ys, ss, ds, x, y, s_hint, steps)
     out[0], out[1] = s, lateral
     j, f = _sample_index(s, length, ds, xs.shape[0])
-    out[2] = xs[j] + f * (xs[j + 1] - xs[j])
-    out[3] = ys[j] + f * (ys[j + 1] - ys[j])
-    out[4] = zs[j] + f * (zs[j + 1] - zs[j])
-    out[5] = hs[j] + f * (hs[j + 1] - hs[j])
+    out[2], out[3] = _lerp(xs, j, f), _lerp(ys, j, f)
+    out[4], out[5] = _lerp(zs, j, f), _lerp(hs, j, f)
     out[6], out[7] = ks[j], gs[j]
-    m = profile.shape[0]  # LowLevel.speed_limit(s)
-    out[8] = profile[min(max(int(s / ds), 0), m - 1)]
+    out[8] = profile[_floor_index(s, ds, profile.shape[0])]  # LowLevel.speed_limit(s)
 
 
 def _warm() -> None:

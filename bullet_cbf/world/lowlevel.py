@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bullet_cbf.world.geometry import LOCATE_WINDOW, Path, PathSample
+from bullet_cbf.world.geometry import LOCATE_WINDOW, Path, PathSample, floor_index
 from bullet_cbf.world.vehicle import CarParams, CarState
 
 G = 9.81
@@ -89,6 +89,7 @@ class LowLevel:
         self.profile = profile.tolist()
         self._profile = np.ascontiguousarray(profile)
         self._where = np.empty(9)
+        self._steps = int(LOCATE_WINDOW / path.ds)  # how far follow() walks, in samples
         self.v_ref = v0
         self.integral = 0.0
         self.steer = 0.0
@@ -102,15 +103,14 @@ class LowLevel:
         path, out = self.path, self._where
         kernels.follow(
             *path.columns, path.ds, path.length, self._profile, float(x), float(y),
-            float(s_hint), int(LOCATE_WINDOW / path.ds), out,
+            float(s_hint), self._steps, out,
         )  # fmt: skip
         s, lateral, px, py, pz, heading, curvature, grade, limit = out.tolist()
         return s, lateral, PathSample(px, py, pz, heading, curvature, grade), limit
 
     def speed_limit(self, s: float) -> float:
         """Curvature speed limit at arc length s, including the preview [m/s]."""
-        i = min(max(int(s / self.path.ds), 0), len(self.profile) - 1)
-        return self.profile[i]
+        return self.profile[floor_index(s, self.path.ds, len(self.profile))]
 
     def steering(self, st: CarState, s: float) -> float:
         """Pure pursuit from the rear axle to a point ``L_d`` ahead on the path [rad]."""
