@@ -21,6 +21,7 @@ import contextlib
 import importlib
 import importlib.metadata
 import importlib.util
+import inspect
 import math
 import signal
 import sys
@@ -82,6 +83,10 @@ class Decision:
 
 class Controller(ABC):
     """Base class for controllers; subclass and override :meth:`act`.
+
+    Subclassing is optional: the simulation drives any object with a callable
+    ``act(observation)``; ``reset``, ``Params``, ``batch_key`` and ``act_batch`` are looked
+    up (:func:`start`, :func:`batch_key`), never assumed.
 
     ``Params`` lists the parameters a scenario may set; unknown ones are an error
     naming the parameter.
@@ -156,19 +161,33 @@ def _entry_points() -> dict[str, importlib.metadata.EntryPoint]:
     return {ep.name: ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)}
 
 
-def resolve(spec: str, base: Path | None = None) -> type[Controller]:
-    """The controller class a spec names (see the module docstring).
+def resolve(spec: str, base: Path | None = None) -> type:
+    """The controller class a spec names (see the module docstring): any class with a
+    callable ``act`` (a :class:`Controller` subclass or not).
 
     ``base``: the folder a relative ``file.py`` path is relative to (default: the
     current folder).
     """
     spec = MOVED.get(spec, spec)
+    cls = _named(spec, base)
+    if not callable(getattr(cls, "act", None)):
+        raise ControllerError(f"controller '{spec}' has no act(observation) method")
+    return cls
+
+
+def _named(spec: str, base: Path | None) -> Any:
+    """What ``spec`` names, before it is checked to be a controller."""
     if spec in BUILTIN:
         file, cls = BUILTIN[spec].split(":")
         return getattr(_load_file(CONTROLLERS_DIR / file), cls)
     eps = _entry_points()
     if spec in eps:
-        return eps[spec].load()
+        try:
+            return eps[spec].load()
+        except Exception as exc:
+            raise ControllerError(
+                f"cannot load controller entry point '{spec}' ({eps[spec].value}): {exc}"
+            ) from exc
     if ":" not in spec:
         known = sorted(set(BUILTIN) | set(eps))
         raise ControllerError(f"unknown controller '{spec}' (known: {', '.join(known)})")
@@ -182,23 +201,65 @@ def resolve(spec: str, base: Path | None = None) -> type[Controller]:
         except Exception as exc:
             raise ControllerError(f"cannot import controller module '{target}': {exc}") from exc
     try:
-        cls = getattr(module, cls_name)
+        return getattr(module, cls_name)
     except AttributeError:
         raise ControllerError(f"controller '{spec}': no class '{cls_name}'") from None
-    if not callable(getattr(cls, "act", None)):
-        raise ControllerError(f"controller '{spec}' has no act(observation) method")
-    return cls
 
 
-def create(spec: str, params: dict[str, Any] | None = None, base: Path | None = None) -> Controller:
-    """Instantiate a controller from a spec and its parameters (``base``: see :func:`resolve`)."""
+def create(spec: str, params: dict[str, Any] | None = None, base: Path | None = None) -> Any:
+    """Instantiate a controller from a spec and its parameters (``base``: see :func:`resolve`).
+
+    The parameters are the constructor's keyword arguments (a :class:`Controller`
+    validates them against its ``Params``); a class without parameters is built with none.
+    """
     cls = resolve(spec, base)
     try:
-        return cls(**(params or {}))
+        ctrl = cls(**(params or {}))
     except ControllerError:
         raise
     except Exception as exc:
         raise ControllerError(f"controller '{spec}': {type(exc).__name__}: {exc}") from exc
+    if not callable(getattr(ctrl, "act", None)):
+        raise ControllerError(f"controller '{spec}' has no act(observation) method")
+    return ctrl
+
+
+def start(ctrl: Any, vehicle: str, seed: int) -> Any:
+    """Reset ``ctrl`` for a trial of ``vehicle`` with ``seed`` and return it.
+
+    ``reset`` is optional and looked up: ``reset(vehicle, seed)`` if its signature takes
+    two arguments, ``reset()`` if it takes none; a controller without one is used as is.
+    """
+    fn = getattr(ctrl, "reset", None)
+    if fn is None:
+        return ctrl
+    if not callable(fn):
+        raise ControllerError(f"{type(ctrl).__name__}.reset is not callable")
+    try:
+        sig = inspect.signature(fn)
+    except (TypeError, ValueError):  # a builtin without a signature: the protocol's form
+        fn(vehicle, seed)
+        return ctrl
+    for args in ((vehicle, seed), ()):
+        try:
+            sig.bind(*args)
+        except TypeError:
+            continue
+        fn(*args)
+        return ctrl
+    raise ControllerError(
+        f"{vehicle}'s controller: {type(ctrl).__name__}.reset{sig} takes neither "
+        "(vehicle, seed) nor no arguments"
+    )
+
+
+def batch_key(ctrl: Any) -> Hashable | None:
+    """``ctrl.batch_key()`` when its class decides in batches (has both ``batch_key`` and
+    ``act_batch``), else None: the controller decides alone, through ``act``."""
+    fn = getattr(ctrl, "batch_key", None)
+    if fn is None or not callable(getattr(type(ctrl), "act_batch", None)):
+        return None
+    return fn()
 
 
 # -- the time budget of one call --------------------------------------------------------------

@@ -250,7 +250,11 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
     add_plot_command(sub)
 
 
-def _cmd_batch(args: argparse.Namespace) -> None:
+TRIALS_FAILED = 1
+"""Exit status of ``batch`` when a trial of the folder failed (its row is kept)."""
+
+
+def _cmd_batch(args: argparse.Namespace) -> int:
     from bullet_cbf.batch import run_batch
 
     with _batch_errors():
@@ -268,6 +272,18 @@ def _cmd_batch(args: argparse.Namespace) -> None:
         f"{n} trial rows in {res.out} ({res.ran} run now, {res.failed} failed); "
         f"wrote {', '.join(res.files)}"
     )
+    if not res.failed:
+        return 0
+    from bullet_cbf.scenario import one_line
+
+    first = next(r for r in res.rows if r.get("status") != "ok")
+    print(
+        f"bullet-cbf: {res.failed} of {n} trials failed (trial {first.get('index')}: "
+        f"{one_line(str(first.get('error', 'no error recorded')))}); their rows are kept "
+        "with status 'failed': rerun with --retry-failed to run them again",
+        file=sys.stderr,
+    )
+    return TRIALS_FAILED
 
 
 def _options(args: argparse.Namespace) -> BatchOptions:
@@ -326,10 +342,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        args.func(args)
+        status = args.func(args)
     except UserError as exc:
         from bullet_cbf.scenario import one_line
 
         print(f"bullet-cbf: error: {one_line(str(exc))}", file=sys.stderr)
         return USAGE_ERROR
-    return 0
+    return int(status or 0)

@@ -318,5 +318,4 @@ def fallback_controller(sim: Simulation, original: Any, vehicle: str) -> Control
     v = original.vehicle(vehicle)
     spec = original.resolve(v, "controller")
     ctrl = control.create(spec, v.params, original.controller_base(vehicle))
-    ctrl.reset(vehicle, sim.seed)
-    return ctrl
+    return control.start(ctrl, vehicle, sim.seed)

@@ -43,7 +43,8 @@ class Agent:
     route: Route
     car: Car
     low: LowLevel
-    controller: control.Controller
+    controller: Any
+    """Any object with ``act(observation)`` (:mod:`bullet_cbf.control`)."""
     alpha: np.ndarray
     radius: float
     barrier: str
@@ -224,7 +225,7 @@ def decide_batches(sim: Simulation) -> dict[str, Any]:
     groups: dict[tuple, list[int]] = {}
     agents = list(sim.agents.values())
     for k, a in enumerate(agents):
-        key = a.controller.batch_key()
+        key = control.batch_key(a.controller)
         if key is not None:
             groups.setdefault((type(a.controller), key, a.barrier), []).append(k)
     if not groups:

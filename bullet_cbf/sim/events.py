@@ -237,7 +237,7 @@ class EventEngine:
                 ctrl = control.create(
                     action.controller, action.params, sim.scenario.controller_base()
                 )
-                ctrl.reset(a.id, sim.seed)
+                control.start(ctrl, a.id, sim.seed)
             except Exception as exc:
                 entry["error"] = f"{type(exc).__name__}: {exc}"
                 sim.controller_errors.append(

@@ -106,7 +106,7 @@ class Simulation:
             car.spawn(q.x, q.y, q.z, q.heading, q.grade, v.speed)
             self.world.register(v.id)
             ctrl = control.create(sc.resolve(v, "controller"), v.params, sc.controller_base(v.id))
-            ctrl.reset(v.id, self.seed)
+            control.start(ctrl, v.id, self.seed)
             agent = Agent(
                 spec=v,
                 route=route,
