@@ -1,7 +1,8 @@
 """numba kernels of :mod:`bullet_cbf.cbf` and :mod:`bullet_cbf.qp`: the CBF rows of many
 cars at once, the "behind" mask, the feasible intervals of the 1-D QPs, the drivers'
-closed forms (``CbfQp.act_batch``), the check of a solver's answer (``SpeedQp.solve``)
-and one car's command box (``command_bounds``).
+closed forms (``CbfQp.act_batch``), the check of a solver's answer (``SpeedQp.solve``),
+one car's command box (``command_bounds``), and the PET metric's sweep over the cells
+the cars' footprints cover (:class:`bullet_cbf.metrics.TrialMetrics`).
 
 Each kernel does, element by element, the arithmetic of its numpy reference in the
 same order (:func:`bullet_cbf.cbf.hocbf_rows`, :func:`~bullet_cbf.cbf.speed_constraint_rows`,
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from bullet_cbf.jit import kernel
@@ -317,6 +319,50 @@ def intervals(a, c, lbx, ubx, zero):
     return lo, hi
 
 
+@kernel
+def pet_sweep(cells, tick0, rows, last, count, best):
+    """Post-encroachment gaps of the ticks ``tick0 …`` [ticks] (:mod:`bullet_cbf.metrics`).
+
+    ``cells`` (ticks, cars, points, 2) int64: the grid cells of each car's footprint
+    samples per tick; ``rows``: a numba Dict, cell key → row of ``last`` (ticks, cars):
+    the last tick each car covered that cell (−1: never); ``count`` its rows in use;
+    ``best`` (cars, cars): the smallest gap between two cars' coverings of one cell so
+    far.  The smallest |t_a − t_b| over two sets of ticks is that of two ticks adjacent
+    in time, so comparing each covering with the others' last ones finds it in one
+    pass.  Returns (last, count): ``last`` grows (doubled) when full.
+    """
+    n_t, n_c, n_p = cells.shape[0], cells.shape[1], cells.shape[2]
+    for k in range(n_t):
+        t = tick0 + k
+        for c in range(n_c):
+            prev = -1
+            for q in range(n_p):
+                key = (cells[k, c, q, 0] << 32) + cells[k, c, q, 1]
+                if q > 0 and key == prev:  # the last sample's cell: done
+                    continue
+                prev = key
+                if key not in rows:
+                    if count == last.shape[0]:
+                        grown = np.full((2 * count, n_c), -1, dtype=np.int64)
+                        grown[:count] = last
+                        last = grown
+                    r = count
+                    rows[key] = r
+                    count += 1
+                else:
+                    r = rows[key]
+                    if last[r, c] == t:  # this car's sample in a cell done this tick
+                        continue
+                for o in range(n_c):
+                    if o != c and last[r, o] >= 0:
+                        gap = t - last[r, o]
+                        a, b = (c, o) if c < o else (o, c)
+                        if gap < best[a, b]:
+                            best[a, b] = gap
+                last[r, c] = t
+    return last, count
+
+
 def c_array(x, dtype=float) -> np.ndarray:
     """x as a writable C-contiguous array: the one layout the kernels are compiled for
     (x itself when it is one; np.require costs 10 µs a call)."""
@@ -342,6 +388,14 @@ def _warm() -> None:
     closed_forms(True, live, f2[:, :1], f2[:, :1], one, 0.0, 1.0, one, 1e-6, 1.0, 1.0)
     qp_verdict(True, one, one, 0.5, 0.0, 1.0, 1e-6, one.copy())
     one_speed_box(True, 1.0, 0.0, 1.0, 0.5, 0.5)
+    pet_sweep(np.zeros((1, 1, 1, 2), np.int64), 0, pet_rows(), np.full((1, 1), -1), 0, idx[None])
+
+
+@kernel
+def pet_rows():
+    """An empty cell key → row map for :func:`pet_sweep` (here, cached: ``Dict.empty``
+    called from Python compiles anew in every process, ~1 s)."""
+    return numba.typed.Dict.empty(key_type=numba.types.int64, value_type=numba.types.int64)
 
 
 _warm()

@@ -46,6 +46,8 @@ TTC_HORIZON = 10.0
 """Longest time-to-collision looked for [s]."""
 PET_CELL = 0.5
 """Grid cell of the PET rasterisation [m]."""
+SSM_CHUNK = 256
+"""Ticks folded into the TTC and PET minima per step (bounds the memory of a long run)."""
 
 
 def footprint_corners(x: NDArray, y: NDArray, yaw: NDArray, length: float, width: float) -> NDArray:
@@ -93,46 +95,21 @@ def time_to_collision(
     return np.where(t0 <= t1, t0, np.inf)
 
 
-def _cell_ticks(corners: NDArray, length: float, width: float, cell: float) -> NDArray:
-    """Distinct (cell x, cell y, tick) rows (int) covered by one car's rectangles.
+def footprint_cells(corners: NDArray, length: float, width: float, cell: float) -> NDArray:
+    """Grid cells (..., points, 2) (int64) of samples of car rectangles at ≤ cell/2 spacing.
 
-    ``corners`` (ticks, 4, 2); each rectangle is sampled at ≤ cell/2 spacing.
+    ``corners`` (..., 4, 2); a cell is covered when a sample falls in it.
     """
     nu = max(2, math.ceil(2 * length / cell) + 1)
     nv = max(2, math.ceil(2 * width / cell) + 1)
-    u = np.linspace(0.0, 1.0, nu)[None, :, None, None]
-    v = np.linspace(0.0, 1.0, nv)[None, None, :, None]
-    o = corners[:, None, None, 0]
-    eu = (corners[:, 1] - corners[:, 0])[:, None, None]
-    ev = (corners[:, 3] - corners[:, 0])[:, None, None]
-    pts = (o + u * eu + v * ev).reshape(len(corners), -1, 2)
-    cells = np.floor(pts / cell).astype(np.int64)
-    ticks = np.broadcast_to(np.arange(len(corners))[:, None, None], (*cells.shape[:2], 1))
-    return np.unique(np.concatenate([cells, ticks], axis=2).reshape(-1, 3), axis=0)
-
-
-def post_encroachment_times(
-    corners: NDArray, dt: float, length: float, width: float, cell: float = PET_CELL
-) -> NDArray:
-    """PET [s] of every pair of cars (n_cars, n_cars), inf where they share no cell.
-
-    ``corners`` (ticks, cars, 4, 2).  Per car, the (cell, tick) pairs its footprint
-    covers; merged for two cars and sorted by (cell, tick), the closest occupancies
-    of one cell by different cars are neighbours in that order.
-    """
-    n_c = corners.shape[1]
-    keys = [_cell_ticks(corners[:, c], length, width, cell) for c in range(n_c)]
-    out = np.full((n_c, n_c), np.inf)
-    for i in range(n_c):
-        for j in range(i + 1, n_c):
-            both = np.concatenate([keys[i], keys[j]])
-            owner = np.repeat([0, 1], [len(keys[i]), len(keys[j])])
-            order = np.lexsort((both[:, 2], both[:, 1], both[:, 0]))
-            b, o = both[order], owner[order]
-            same = (b[1:, 0] == b[:-1, 0]) & (b[1:, 1] == b[:-1, 1]) & (o[1:] != o[:-1])
-            if same.any():
-                out[i, j] = out[j, i] = float(np.min(np.abs(b[1:, 2] - b[:-1, 2])[same])) * dt
-    return out
+    lead = corners.shape[:-2]
+    u = np.linspace(0.0, 1.0, nu).reshape((1,) * len(lead) + (nu, 1, 1))
+    v = np.linspace(0.0, 1.0, nv).reshape((1,) * len(lead) + (1, nv, 1))
+    o = corners[..., None, None, 0, :]
+    eu = (corners[..., 1, :] - corners[..., 0, :])[..., None, None, :]
+    ev = (corners[..., 3, :] - corners[..., 0, :])[..., None, None, :]
+    pts = (o + u * eu + v * ev).reshape((*lead, nu * nv, 2))
+    return np.floor(pts / cell).astype(np.int64)
 
 
 class TrialMetrics:
@@ -165,6 +142,15 @@ class TrialMetrics:
         self.stalled_since: float | None = None
         self.deadlock_t: float | None = None
         self.unreachable = np.zeros(n, dtype=int)
+        self._ssm_done = 0
+        """Ticks already folded into the running TTC and PET minima."""
+        self._ttc = np.full(len(iu[0]), np.inf)
+        """Smallest TTC per pair so far [s]."""
+        self._pet_gap = np.full((n, n), np.iinfo(np.int64).max, dtype=np.int64)
+        """Smallest PET per pair so far [ticks] (upper triangle)."""
+        self._pet_rows: Any = None
+        self._pet_last = np.full((1024, n), -1, dtype=np.int64)
+        self._pet_count = 0
 
     def record(
         self, t: float, state: NDArray, completed: NDArray, unreachable: NDArray | None = None
@@ -220,16 +206,39 @@ class TrialMetrics:
         spd_dev = np.abs(s[window, :, 5] - s[window, :, 7]).sum(axis=0) * self.dt
         out["cmd_deviation"] = dict(zip(self.ids, cmd_dev.tolist(), strict=True))
         out["speed_deviation_integral"] = dict(zip(self.ids, spd_dev.tolist(), strict=True))
-        corners = footprint_corners(s[..., 0], s[..., 1], s[..., 2], self.length, self.width)
+        self._fold_ssm()
         i, j = self.pairs
-        ttc = time_to_collision(
-            corners[:, i], corners[:, j], s[:, i, 3:5], s[:, j, 3:5], TTC_HORIZON
-        ).min(axis=0)
-        pet = post_encroachment_times(corners, self.dt, self.length, self.width)
         names = [f"{self.ids[a]}-{self.ids[b]}" for a, b in zip(i, j, strict=True)]
-        out["ttc_min"] = dict(zip(names, map(_finite, ttc), strict=True))
-        out["pet_min"] = {k: _finite(pet[a, b]) for k, a, b in zip(names, i, j, strict=True)}
+        never = np.iinfo(np.int64).max
+        pet = [None if self._pet_gap[a, b] == never else float(self._pet_gap[a, b]) * self.dt
+               for a, b in zip(i, j, strict=True)]  # fmt: skip
+        out["ttc_min"] = dict(zip(names, map(_finite, self._ttc), strict=True))
+        out["pet_min"] = dict(zip(names, pet, strict=True))
         return out
+
+    def _fold_ssm(self) -> None:
+        """Fold the ticks recorded since the last call into the TTC and PET minima, in
+        chunks of :data:`SSM_CHUNK` ticks: the cost is linear in ticks and a summary
+        after every tick (a gymnasium episode) costs one tick."""
+        from bullet_cbf import kernels  # numba: loaded by a running trial
+
+        if self._pet_rows is None:
+            self._pet_rows = kernels.pet_rows()
+        i, j = self.pairs
+        while self._ssm_done < len(self._rows):
+            k0 = self._ssm_done
+            s = np.stack(self._rows[k0 : k0 + SSM_CHUNK])  # (ticks, cars, 9)
+            corners = footprint_corners(s[..., 0], s[..., 1], s[..., 2], self.length, self.width)
+            if len(i):
+                ttc = time_to_collision(
+                    corners[:, i], corners[:, j], s[:, i, 3:5], s[:, j, 3:5], TTC_HORIZON
+                ).min(axis=0)
+                self._ttc = np.minimum(self._ttc, ttc)
+            cells = footprint_cells(corners, self.length, self.width, PET_CELL)
+            self._pet_last, self._pet_count = kernels.pet_sweep(
+                cells, k0, self._pet_rows, self._pet_last, self._pet_count, self._pet_gap
+            )
+            self._ssm_done = k0 + len(s)
 
 
 def _finite(x: float) -> float | None:

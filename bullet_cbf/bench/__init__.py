@@ -109,6 +109,7 @@ TARGETS = {
     "full_pipeline_over_bare_physics": (">=", 0.45),
     "two_workers_over_one": (">=", 1.8),
     "import_bullet_cbf_sim_s": ("<=", 0.6),
+    "whole_process_over_loop": ("<=", 1.45),
 }
 """Targets of the one-tick-as-arrays work (issue 15), on the 2-core reference machine."""
 
@@ -119,6 +120,7 @@ def bench(quick: bool = False) -> dict[str, Any]:
     from bullet_cbf.bench import causality as bench_causality
     from bullet_cbf.bench import envs as bench_envs
     from bullet_cbf.bench import estimation as bench_estimation
+    from bullet_cbf.bench import process as bench_process
     from bullet_cbf.bench import qp as bench_qp
 
     seconds = 5.0 if quick else 20.0
@@ -142,6 +144,8 @@ def bench(quick: bool = False) -> dict[str, Any]:
     # Env steps/s with random actions (one env, and AsyncVectorEnv with 2 workers).
     out["envs"] = bench_envs.bench(quick)
     out["import_bullet_cbf_sim_s"] = _import_seconds()
+    # a 60 s roundabout run as a user starts it, against the loop time it prints
+    out["run_process"] = bench_process.bench(20.0 if quick else 60.0)
     # what a worker pays once more, at its first Simulation: numba and the cached kernels
     out["import_kernels_s"] = _import_seconds("bullet_cbf.kernels")
     ratios = {
@@ -150,6 +154,7 @@ def bench(quick: bool = False) -> dict[str, Any]:
         "full_pipeline_over_bare_physics": side["full_pipeline_over_bare_physics"],
         "two_workers_over_one": out["batch"]["speedup_2_over_1"],
         "import_bullet_cbf_sim_s": out["import_bullet_cbf_sim_s"],
+        "whole_process_over_loop": out["run_process"]["whole_process_over_loop"],
     }
     out["ratios"] = {}
     for k, v in ratios.items():

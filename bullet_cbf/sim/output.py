@@ -21,6 +21,7 @@ import platform
 import secrets
 import shutil
 from collections.abc import Iterable
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -97,30 +98,55 @@ def summary_json(summary: dict) -> str:
     return json.dumps(jsonable(summary), indent=2, sort_keys=True) + "\n"
 
 
+VERSIONED = ("numpy", "casadi", "filterpy", "pybullet")
+"""The libraries whose versions a run records beside bullet_cbf's and Python's."""
+
+
 def versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    import casadi
-    import filterpy
-    import numpy
-
+    """Package versions from their installed metadata (no package is imported to read
+    one: importing filterpy alone pulls in scipy.stats, ~2 s); pybullet's is the
+    package's (3.2.7), not its API number."""
     import bullet_cbf
 
-    pybullet = bullet_cbf.import_pybullet()
+    out = {"bullet_cbf": bullet_cbf.__version__, "python": platform.python_version()}
+    for name in VERSIONED:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:  # pragma: no cover - built from source, not installed
+            out[name] = "unknown"
+    return out
 
-    try:
-        pybullet_version = version("pybullet")  # the package (3.2.7), not the API number
-    except PackageNotFoundError:  # pragma: no cover - a pybullet built from source
-        pybullet_version = f"API {pybullet.getAPIVersion()}"
 
-    return {
-        "bullet_cbf": bullet_cbf.__version__,
+PLATFORM_LIBRARIES = ("numpy", "scipy", "numba", "llvmlite", "pybullet", "casadi", "filterpy")
+"""The libraries whose builds decide a run's last digits (:func:`platform_fingerprint`)."""
+
+
+def platform_fingerprint() -> dict[str, Any]:
+    """What a run's bytes depend on beyond the scenario and seed (``summary.json``'s
+    ``platform``): the architecture and C library; the versions of the numerical
+    libraries; the SIMD targets numpy's ufuncs dispatch to on this CPU (its AVX-512
+    ``sin``/``cos``/``exp`` round differently from the AVX2 and baseline ones); and
+    the kernel set OpenBLAS picked for this CPU (``OPENBLAS_CORETYPE`` changes it).
+    numba's target CPU is left out: forcing it (``NUMBA_CPU_NAME``) changed no byte.
+    Two machines with the same fingerprint write the same bytes."""
+    import numpy as np
+    from threadpoolctl import threadpool_info
+
+    blas = [f"{i.get('internal_api')} {i.get('version')} {i.get('architecture')}"
+            for i in threadpool_info() if i.get("user_api") == "blas"]  # fmt: skip
+    out: dict[str, Any] = {
+        "machine": platform.machine(),
+        "libc": " ".join(platform.libc_ver()),
         "python": platform.python_version(),
-        "numpy": numpy.__version__,
-        "casadi": casadi.__version__,
-        "filterpy": filterpy.__version__,
-        "pybullet": pybullet_version,
+        "numpy_simd": np.show_config(mode="dicts")["SIMD Extensions"].get("found", []),
+        "blas": sorted(set(blas)),
     }
+    for name in PLATFORM_LIBRARIES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:  # pragma: no cover - built from source, not installed
+            out[name] = "unknown"
+    return out
 
 
 def write_atomic(path: Path, text: str | bytes) -> None:

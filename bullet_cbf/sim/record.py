@@ -8,7 +8,7 @@ import math
 from typing import TYPE_CHECKING, Any
 
 from bullet_cbf.learning.algorithm2 import mse
-from bullet_cbf.sim.output import versions
+from bullet_cbf.sim.output import platform_fingerprint, versions
 
 if TYPE_CHECKING:
     from bullet_cbf.sim.agent import Agent
@@ -65,6 +65,7 @@ def summary(sim: Simulation) -> dict[str, Any]:
         "scenario_sha256": sim.scenario.sha256,
         "seed": sim.seed,
         "versions": versions(),
+        "platform": platform_fingerprint(),
         "duration": sim.t,
         "physics_rate": sim.scenario.spec.physics.rate,
         "control_rate": sim.scenario.spec.physics.control_rate,
