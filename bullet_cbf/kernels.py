@@ -1,8 +1,7 @@
 """numba kernels of :mod:`bullet_cbf.cbf` and :mod:`bullet_cbf.qp`: the CBF rows of many
 cars at once, the "behind" mask, the feasible intervals of the 1-D QPs, the drivers'
 closed forms (``CbfQp.act_batch``), the check of a solver's answer (``SpeedQp.solve``),
-one car's command box (``command_bounds``), and the PET metric's sweep over the cells
-the cars' footprints cover (:class:`bullet_cbf.metrics.TrialMetrics`).
+one car's command box (``command_bounds``), and the PET metric's sweep (``metrics``).
 
 Each kernel does, element by element, the arithmetic of its numpy reference in the
 same order (:func:`bullet_cbf.cbf.hocbf_rows`, :func:`~bullet_cbf.cbf.speed_constraint_rows`,
