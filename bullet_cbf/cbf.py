@@ -229,6 +229,13 @@ def hocbf_rows(
     return a, c, value
 
 
+def command_gain(barrier_form: str, dt: float) -> float:
+    """Deceleration per m/s of command below the speed [1/s], in the form's reading of
+    the command: ``paper`` — the velocity to have one control period ``dt`` later
+    (1/dt); ``hocbf`` — a speed-loop target (k_v).  (Hard brakes, :mod:`bullet_cbf.metrics`.)"""
+    return 1.0 / dt if barrier_form == "paper" else SPEED_LOOP_GAIN
+
+
 def unreachable(barrier_form: str, speed: float, command: float, dt: float, decel: float) -> bool:
     """A command further below the speed u [m/s] than the car can brake at ``decel``.
 

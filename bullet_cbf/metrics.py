@@ -28,6 +28,14 @@ velocities, commands) and computes the trial's metrics on demand
   between the two cars' occupancies of one cell (0 when they share it at the same
   tick).  Resolution: one tick and one cell.  Reported for every pair (a car
   following another gets its time gap).
+* **DRAC** (deceleration rate to avoid a crash, SUMO's SSM): per pair and tick on a
+  collision course, |Δv|²/(2 gap) with gap = |Δv|·TTC, i.e. |Δv|/(2 TTC) [m/s²]: the
+  constant relative deceleration that stops the closing before the footprints touch;
+  its maximum per pair.
+* **hard brakes** — per car, the onsets of ticks whose command asks for more than
+  :data:`HARD_BRAKE` of deceleration ((v − u)/Δt, the speed loop's slew) or that are
+  emergency brakes; **infeasible share** — the share of car-ticks with an infeasible
+  filter (emergency brake), beside the onsets counted by the simulation.
 """
 
 from __future__ import annotations
@@ -46,6 +54,8 @@ TTC_HORIZON = 10.0
 """Longest time-to-collision looked for [s]."""
 PET_CELL = 0.5
 """Grid cell of the PET rasterisation [m]."""
+HARD_BRAKE = 4.0
+"""A commanded deceleration above this is a hard brake [m/s²]."""
 SSM_CHUNK = 256
 """Ticks folded into the TTC and PET minima per step (bounds the memory of a long run)."""
 
@@ -123,6 +133,7 @@ class TrialMetrics:
         dt: float,
         length: float,
         width: float,
+        command_gain: list[float] | None = None,
     ) -> None:
         self.ids = ids
         self.task = np.asarray(task, dtype=bool)
@@ -151,6 +162,13 @@ class TrialMetrics:
         self._pet_rows: Any = None
         self._pet_last = np.full((1024, n), -1, dtype=np.int64)
         self._pet_count = 0
+        self._drac = np.zeros(len(iu[0]))
+        """Largest DRAC per pair so far [m/s²]."""
+        self.command_gain = np.asarray(command_gain or [1.0 / dt] * n, dtype=float)
+        """Deceleration per m/s of command below the speed, per car [1/s] (cbf.command_gain)."""
+        self.hard_brakes = np.zeros(n, dtype=int)
+        self._braking_hard = np.zeros(n, dtype=bool)
+        self._infeasible_ticks = 0
 
     def record(
         self, t: float, state: NDArray, completed: NDArray, unreachable: NDArray | None = None
@@ -169,6 +187,10 @@ class TrialMetrics:
                 self.min_h_t = t
         if unreachable is not None:
             self.unreachable += unreachable
+        hard = (self.command_gain * (state[:, 5] - state[:, 6]) > HARD_BRAKE) | (state[:, 8] > 0)
+        self.hard_brakes += hard & ~self._braking_hard
+        self._braking_hard = hard
+        self._infeasible_ticks += int(np.count_nonzero(state[:, 8] > 0))
         waiting = self.task & ~completed
         stalled = waiting.any() and bool(
             np.all((state[waiting, 6] <= DEADLOCK_SPEED) | (state[waiting, 8] > 0))
@@ -195,8 +217,9 @@ class TrialMetrics:
             "unreachable_commands": dict(zip(self.ids, self.unreachable.tolist(), strict=True)),
         }
         if not self._rows:
-            empty = ("cmd_deviation", "speed_deviation_integral", "ttc_min", "pet_min")
-            return out | {k: {} for k in empty}
+            empty = ("cmd_deviation", "speed_deviation_integral", "ttc_min", "pet_min",
+                     "drac_max", "hard_brakes")  # fmt: skip
+            return out | {k: {} for k in empty} | {"infeasible_share": 0.0}
         s = np.stack(self._rows)  # (ticks, cars, 9)
         t = np.asarray(self._t)
         window = t <= task_time + 1e-9 if task_time is not None else np.ones(len(t), bool)
@@ -214,6 +237,10 @@ class TrialMetrics:
                for a, b in zip(i, j, strict=True)]  # fmt: skip
         out["ttc_min"] = dict(zip(names, map(_finite, self._ttc), strict=True))
         out["pet_min"] = dict(zip(names, pet, strict=True))
+        out["drac_max"] = {k: float(d) if d > 0 else None
+                           for k, d in zip(names, self._drac, strict=True)}  # fmt: skip
+        out["hard_brakes"] = dict(zip(self.ids, self.hard_brakes.tolist(), strict=True))
+        out["infeasible_share"] = self._infeasible_ticks / (len(self._rows) * len(self.ids))
         return out
 
     def _fold_ssm(self) -> None:
@@ -232,8 +259,12 @@ class TrialMetrics:
             if len(i):
                 ttc = time_to_collision(
                     corners[:, i], corners[:, j], s[:, i, 3:5], s[:, j, 3:5], TTC_HORIZON
-                ).min(axis=0)
-                self._ttc = np.minimum(self._ttc, ttc)
+                )
+                self._ttc = np.minimum(self._ttc, ttc.min(axis=0))
+                dv = np.hypot(*np.moveaxis(s[:, i, 3:5] - s[:, j, 3:5], -1, 0))
+                closing = np.isfinite(ttc) & (ttc > 0)
+                drac = np.where(closing, dv / (2.0 * np.where(closing, ttc, 1.0)), 0.0)
+                self._drac = np.maximum(self._drac, drac.max(axis=0))
             cells = footprint_cells(corners, self.length, self.width, PET_CELL)
             self._pet_last, self._pet_count = kernels.pet_sweep(
                 cells, k0, self._pet_rows, self._pet_last, self._pet_count, self._pet_gap

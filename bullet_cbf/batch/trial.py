@@ -57,7 +57,11 @@ def trial(
     * ``deadlock`` and ``deadlock_t`` [s], when it began (on commanded speeds, see
       :mod:`bullet_cbf.metrics`);
     * ``ttc_min`` / ``pet_min`` [s]: SUMO's surrogate safety measures, the smallest
-      over all pairs, and the pair (``ttc_min_pair``, ``pet_min_pair``);
+      over all pairs, and the pair (``ttc_min_pair``, ``pet_min_pair``); ``drac_max``
+      [m/s²] the largest DRAC and its pair;
+    * ``hard_brakes`` (onsets of commanded decelerations > 4 m/s² or emergency brakes;
+      ``hard_brakes_others`` without the ego, ``.<v>`` per vehicle) and
+      ``infeasible_share`` (share of car-ticks with an infeasible filter);
     * ``cmd_deviation.<v>`` [m/s]: mean |commanded − nominal speed| over the task
       window, with ``cmd_deviation_ego`` and ``cmd_deviation_others`` (mean over the
       others); ``speed_deviation_integral.<v>`` [m]: ∫|speed − nominal| dt over the
@@ -114,6 +118,7 @@ def _run_trial(
     cmd, spd = summary["cmd_deviation"], summary["speed_deviation_integral"]
     ttc = {k: v for k, v in summary["ttc_min"].items() if v is not None}
     pet = {k: v for k, v in summary["pet_min"].items() if v is not None}
+    drac = {k: v for k, v in summary["drac_max"].items() if v is not None}
     row: dict[str, Any] = {
         "task_time": _r(task_time),
         "task_time_censored": _r(summary["duration"] if task_time is None else task_time),
@@ -133,6 +138,11 @@ def _run_trial(
         "ttc_min_pair": min(ttc, key=ttc.get) if ttc else None,
         "pet_min": _r(min(pet.values())) if pet else None,
         "pet_min_pair": min(pet, key=pet.get) if pet else None,
+        "drac_max": _r(max(drac.values())) if drac else None,
+        "drac_max_pair": max(drac, key=drac.get) if drac else None,
+        "hard_brakes": sum(summary["hard_brakes"].values()),
+        "hard_brakes_others": sum(summary["hard_brakes"][v] for v in others),
+        "infeasible_share": _r(summary["infeasible_share"]),
         "off_road": len(summary["off_road"]),
         "controller_errors": len(summary["controller_errors"]),
         "sim_time": _r(summary["duration"]),
@@ -148,6 +158,7 @@ def _run_trial(
         row[f"infeasible_steps.{v}"] = summary["infeasible_steps"][v]
         row[f"emergency_brakes.{v}"] = summary["emergency_brakes"][v]
         row[f"unreachable_commands.{v}"] = summary["unreachable_commands"][v]
+        row[f"hard_brakes.{v}"] = summary["hard_brakes"][v]
         row[f"cmd_deviation.{v}"] = _r(cmd[v])
         row[f"speed_deviation_integral.{v}"] = _r(spd[v])
     row["ego"] = ego

@@ -131,6 +131,10 @@ def _min(rows: list[dict[str, Any]], key: str) -> float | None:
     return min((r[key] for r in rows if r.get(key) is not None), default=None)
 
 
+def _max(rows: list[dict[str, Any]], key: str) -> float | None:
+    return max((r[key] for r in rows if r.get(key) is not None), default=None)
+
+
 def censored_time(row: dict[str, Any]) -> float | None:
     """The task time, or the run's duration when the task did not finish [s]."""
     if row.get("task_time_censored") is not None:
@@ -210,6 +214,9 @@ def efficiency_rows(
             f"({sum(r['collisions'] > 0 for r in ok)})",
             "emergency_brakes": sum(r["emergency_brakes"] for r in ok),
             "infeasible_steps": sum(r["infeasible_steps"] for r in ok),
+            "infeasible_share": _mean(ok, "infeasible_share"),
+            "hard_brakes_others": sum(r.get("hard_brakes_others") or 0 for r in ok),
+            "drac_max": _max(ok, "drac_max"),
             "unreachable_commands": sum(r.get("unreachable_commands") or 0 for r in ok),
             "deadlocks": sum(bool(r["deadlock"]) for r in ok),
         }
@@ -238,6 +245,9 @@ EFFICIENCY_COLUMNS = [
     Column("ttc_min", "min TTC [s]", 2),
     Column("cmd_deviation_others", "others' command deviation [m/s]", 2),
     Column("emergency_brakes", "infeasibility onsets"),
+    Column("infeasible_share", "infeasible car-ticks", -2),
+    Column("hard_brakes_others", "others' hard brakes"),
+    Column("drac_max", "max DRAC [m/s²]", 2),
     Column("unreachable_commands", "unreachable commands"),
 ]
 

@@ -97,7 +97,8 @@ class StartSpec(Model):
 
 
 class VehicleSpec(Model):
-    id: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_\-]+$")]
+    id: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_]+$")]
+    """Letters, digits and _ (no "-": it joins the two ids of a pair key, "a-b")."""
     route: str
     start: StartSpec
     speed: Annotated[float, Field(ge=0, le=40)] = 0.0

@@ -109,7 +109,14 @@ def versions() -> dict[str, str]:
     import bullet_cbf
 
     out = {"bullet_cbf": bullet_cbf.__version__, "python": platform.python_version()}
-    for name in VERSIONED:
+    return out | _installed(VERSIONED)
+
+
+def _installed(names: Iterable[str]) -> dict[str, str]:
+    """Name → installed version of each package (from its metadata; "unknown" when it is
+    not installed as a distribution, e.g. built from source)."""
+    out = {}
+    for name in names:
         try:
             out[name] = version(name)
         except PackageNotFoundError:  # pragma: no cover - built from source, not installed
@@ -141,12 +148,7 @@ def platform_fingerprint() -> dict[str, Any]:
         "numpy_simd": np.show_config(mode="dicts")["SIMD Extensions"].get("found", []),
         "blas": sorted(set(blas)),
     }
-    for name in PLATFORM_LIBRARIES:
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:  # pragma: no cover - built from source, not installed
-            out[name] = "unknown"
-    return out
+    return out | _installed(PLATFORM_LIBRARIES)
 
 
 def write_atomic(path: Path, text: str | bytes) -> None:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from bullet_cbf import control, seeds
+from bullet_cbf.cbf import command_gain
 from bullet_cbf.metrics import TrialMetrics
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, TickArrays
 from bullet_cbf.perception.estimation import TrackerBank
@@ -169,6 +170,7 @@ class Simulation:
             self.dt,
             first.length,
             first.width,
+            [command_gain(a.barrier, self.dt) for a in self.agents.values()],
         )
         """min h, deadlock, deviations, TTC and PET of this trial (:mod:`bullet_cbf.metrics`)."""
         self.infeasible_onsets: list[dict[str, Any]] = []

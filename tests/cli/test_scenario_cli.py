@@ -261,6 +261,13 @@ BAD_FILES = {
         "learning",
         ["delta_f (2.0) must be ≤ delta_c (1.0)"],
     ),
+    # "-" joins a pair's ids in ttc_min/pet_min/drac_max keys ("x-y" + "z" = "x" + "y-z")
+    "vehicle_id_with_a_dash": (
+        'id = "s1"',
+        'id = "x-y"',
+        "vehicles[1].id",
+        ["should match pattern"],
+    ),
     "set_alpha_longer_than_q": (
         'target = "s1"\n',
         'target = "s1"\n\n[[events]]\ntrigger = { type = "time", at = 1.0 }\n'

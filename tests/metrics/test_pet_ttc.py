@@ -112,3 +112,31 @@ def test_pet_of_a_follower_is_its_time_gap():
     gap = (20.0 - LENGTH) / 10.0
     assert out["pet_min"]["c0-c1"] == pytest.approx(gap, abs=PET_CELL / 10.0 + DT)
     assert out["ttc_min"]["c0-c1"] is None  # same speed: never closing
+
+
+def test_drac_of_a_car_closing_on_a_stopped_one():
+    """A car at 10 m/s towards a stopped one whose rear is 20.5 m, then 20 m, ahead of
+    its front: DRAC = v²/(2 gap), largest at the nearer tick, 100/40 m/s²."""
+    s = np.zeros((2, 2, 9))
+    s[:, 0, 0] = [0.0, 0.5]
+    s[:, 1, 0] = 25.0  # centres 25 m apart: gap 25 − 4.5 = 20.5 m
+    s[:, 0, 3] = 10.0
+    out = folded(s, 2)
+    assert out["drac_max"]["c0-c1"] == pytest.approx(10.0**2 / (2 * 20.0), rel=1e-9)
+
+
+def test_hard_brakes_count_onsets_in_the_forms_reading_of_the_command():
+    """Commands 0.3 m/s below the speed: 6 m/s² in the paper reading (1/Δt) — a hard
+    brake — and 0.6 m/s² as a speed-loop target (k_v = 2) — not one.  Two separate
+    episodes are two onsets; an emergency tick (infeasible flag) is a hard brake."""
+    s = np.zeros((8, 2, 9))
+    s[:, :, 5] = 10.0
+    s[:, :, 6] = 10.0
+    s[[1, 2, 5], :, 6] = 9.7
+    s[7, 1, 8] = 1.0
+    m = TrialMetrics(["p", "h"], [True, True], [5.0] * 2, DT, LENGTH, WIDTH, [1 / DT, 2.0])
+    for k in range(len(s)):
+        m.record((k + 1) * DT, s[k], np.zeros(2, dtype=bool))
+    out = m.summary(None)
+    assert out["hard_brakes"] == {"p": 2, "h": 1}
+    assert out["infeasible_share"] == pytest.approx(1 / 16)
