@@ -21,6 +21,14 @@ STREAMS = ("starts", "sensing", "motion", "alpha_table")
 """The named streams, in spawn order (append new ones at the end)."""
 
 
+def check(seed: object, what: str = "seed") -> int:
+    """``seed`` as the int of a trial seed: a whole number >= 0 (a numpy integer too, not
+    a bool, a float or text); ValueError naming ``what`` otherwise."""
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"{what}: must be a whole number >= 0, got {seed!r}")
+    return int(seed)
+
+
 def rng(seed: int, stream: str) -> np.random.Generator:
     """The generator of ``stream`` in trial ``seed``'s tree."""
     if stream not in STREAMS:

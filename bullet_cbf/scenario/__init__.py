@@ -7,9 +7,12 @@ from bullet_cbf.scenario.checks import (
     basis_terms,
     check_controller,
     check_controllers,
+    check_duration,
     check_seconds,
+    check_timeout,
 )
 from bullet_cbf.scenario.load import (
+    MAX_FILE_BYTES,
     Scenario,
     decode,
     find,
@@ -18,11 +21,15 @@ from bullet_cbf.scenario.load import (
     is_shipped,
     load,
     loads,
+    read_regular,
     shipped_names,
     with_barrier,
 )
 from bullet_cbf.scenario.spec import (
     MAX_DURATION,
+    MAX_EVENTS,
+    MAX_VEHICLES,
+    MIN_CONTROLLER_TIMEOUT,
     Defaults,
     LearningSpec,
     PhysicsSpec,
@@ -35,6 +42,10 @@ from bullet_cbf.scenario.validation import ScenarioError, one_line, validate_str
 
 __all__ = [
     "MAX_DURATION",
+    "MAX_EVENTS",
+    "MAX_FILE_BYTES",
+    "MAX_VEHICLES",
+    "MIN_CONTROLLER_TIMEOUT",
     "Defaults",
     "LearningSpec",
     "PhysicsSpec",
@@ -47,7 +58,9 @@ __all__ = [
     "basis_terms",
     "check_controller",
     "check_controllers",
+    "check_duration",
     "check_seconds",
+    "check_timeout",
     "decode",
     "find",
     "from_dict",
@@ -56,6 +69,7 @@ __all__ = [
     "load",
     "loads",
     "one_line",
+    "read_regular",
     "shipped_names",
     "validate_strict",
     "with_barrier",

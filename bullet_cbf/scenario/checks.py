@@ -25,7 +25,7 @@ from bullet_cbf.scenario.events import (
     SetAlpha,
     SetController,
 )
-from bullet_cbf.scenario.spec import MAX_DURATION, VehicleSpec
+from bullet_cbf.scenario.spec import MAX_DURATION, MIN_CONTROLLER_TIMEOUT, VehicleSpec
 from bullet_cbf.scenario.validation import ScenarioError, field_path, first_error, validate_strict
 from bullet_cbf.world.track import ROUTE_END_MARGIN
 
@@ -33,13 +33,41 @@ if TYPE_CHECKING:
     from bullet_cbf.scenario.load import Scenario
 
 
-def check_seconds(value: float | None, flag: str = "--duration") -> None:
+def check_seconds(value: float | None, flag: str = "--duration", low: float = 0.0) -> None:
     """A time given beside a scenario file (``--duration``, ``--controller-timeout``):
-    positive and at most the file's own limit :data:`MAX_DURATION`."""
-    if value is not None and not 0 < value <= MAX_DURATION:
+    above ``low`` (default: positive) and at most the file's own limit
+    :data:`MAX_DURATION`."""
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ScenarioError(f"{flag}: must be a number of seconds, got {value!r}")
+    if not (low < value or (low > 0 and value == low)) or not value <= MAX_DURATION:
+        if low > 0:
+            raise ScenarioError(
+                f"{flag}: must be at least {low:g} and at most {MAX_DURATION:g} seconds "
+                f"(the scenario file's limits), got {value:g}"
+            )
         raise ScenarioError(
             f"{flag}: must be a positive number of seconds, at most {MAX_DURATION:g} "
             f"(the scenario file's limit), got {value:g}"
+        )
+
+
+def check_timeout(value: float | None, flag: str = "--controller-timeout") -> None:
+    """A controller's time budget [s]: from :data:`MIN_CONTROLLER_TIMEOUT` to
+    :data:`MAX_DURATION` (the bounds of ``[defaults] controller_timeout``)."""
+    check_seconds(value, flag, MIN_CONTROLLER_TIMEOUT)
+
+
+def check_duration(sc: Scenario, value: float | None, flag: str = "--duration") -> None:
+    """A ``--duration`` for scenario ``sc``: :func:`check_seconds`, and at least one of its
+    control ticks (a shorter run would write no tick at all)."""
+    check_seconds(value, flag)
+    rate = sc.spec.physics.control_rate
+    if value is not None and value < 1.0 / rate - 1e-12:
+        raise ScenarioError(
+            f"{flag}: {value:g} s is shorter than one control tick "
+            f"({1.0 / rate:g} s at [physics] control_rate = {rate:g} Hz)"
         )
 
 
@@ -116,6 +144,7 @@ def basis_terms(params: BaseModel | None) -> int | None:
 def check_scenario(sc: Scenario) -> None:
     """Cross-field checks: ids, routes, starts, controllers, noise, overlaps, events."""
     src, spec, track = sc.source, sc.spec, sc.track
+    check_duration(sc, spec.duration, f"{src}: duration")
     seen: dict[str, int] = {}
     for i, v in enumerate(spec.vehicles):
         where = f"{src}: vehicles[{i}]"

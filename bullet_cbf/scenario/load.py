@@ -11,6 +11,8 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
+import stat
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -21,8 +23,15 @@ from bullet_cbf import seeds
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.perception.sensing import NoiseParams
 from bullet_cbf.scenario.checks import check_scenario
-from bullet_cbf.scenario.spec import ScenarioSpec, VehicleSpec
-from bullet_cbf.scenario.validation import ScenarioError, field_path, first_error, validate_strict
+from bullet_cbf.scenario.spec import MAX_EVENTS, MAX_VEHICLES, ScenarioSpec, VehicleSpec
+from bullet_cbf.scenario.validation import (
+    MAX_DEPTH,
+    ScenarioError,
+    check_size,
+    field_path,
+    first_error,
+    validate_strict,
+)
 
 
 class Scenario:
@@ -72,8 +81,12 @@ class Scenario:
         return None if vid in self.cli_controllers else self.base_dir
 
     def trial_seed(self, seed: int | None = None) -> int:
-        """The seed of a trial: ``seed``, or the file's ``seed`` when None."""
-        return int(self.spec.seed if seed is None else seed)
+        """The seed of a trial: ``seed`` (a whole number >= 0), or the file's ``seed`` when
+        None; ScenarioError otherwise."""
+        try:
+            return seeds.check(self.spec.seed if seed is None else seed)
+        except ValueError as exc:
+            raise ScenarioError(str(exc)) from None
 
     def starts(self, seed: int) -> dict[str, float]:
         """Start arc length of every car [m]; random ranges drawn from ``seed``."""
@@ -130,17 +143,22 @@ def shipped_names() -> list[str]:
 def find(name_or_path: str) -> Path:
     """A scenario file, or the shipped scenario of that name.
 
-    A path that is a file wins; then a shipped name (so that a folder named like a
-    shipped scenario, e.g. ``runs/ramp_merge`` seen as ``ramp_merge``, does not hide it);
-    then any other path (reading it gives the error).
+    A path that is a file wins; then, for a bare name, the file ``NAME.toml`` in the
+    current folder (so ``./roundabout.toml`` wins over the shipped ``roundabout``); then
+    a shipped name (so that a folder named like a shipped scenario, e.g.
+    ``runs/ramp_merge`` seen as ``ramp_merge``, does not hide it); then any other path
+    (reading it gives the error).
     """
     path = Path(name_or_path)
     if path.is_file():
         return path
+    local = Path(f"{name_or_path}.toml")
+    if path.suffix != ".toml" and local.is_file():
+        return local
     shipped = SCENARIOS_DIR / f"{name_or_path}.toml"
     if path.suffix != ".toml" and shipped.is_file():
         return shipped
-    if path.suffix == ".toml" or path.exists():
+    if path.suffix == ".toml" or path.exists() or path.is_symlink():
         return path
     known = ", ".join(shipped_names())
     raise ScenarioError(f"{name_or_path}: no such scenario file or shipped scenario ({known})")
@@ -155,21 +173,66 @@ def load(name_or_path: str | Path, base_dir: Path | None = None) -> Scenario:
     """Load and validate a scenario file (or a shipped scenario by name).
 
     Relative controller file paths in it resolve against ``base_dir``, by default the
-    file's own folder.
+    file's own folder.  Only a regular file of at most :data:`MAX_FILE_BYTES` is read
+    (a FIFO, a device or a folder is refused before anything is read).
     """
     path = find(str(name_or_path))
     source = path.name
     try:
-        raw = path.read_bytes()
+        raw = read_regular(path, MAX_FILE_BYTES)
     except OSError as exc:
         raise ScenarioError(f"{source}: cannot read: {exc.strerror}") from None
+    except ValueError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
     return loads(decode(raw, source), source, base_dir or path.resolve().parent)
 
 
+MAX_FILE_BYTES = 4 * 2**20
+"""The largest scenario file or text [bytes] (the shipped ones are 2–5 kB)."""
+
+
+def read_regular(path: Path, limit: int) -> bytes:
+    """The bytes of ``path`` if it is a regular file of at most ``limit`` bytes; else
+    ValueError saying what it is (opened without blocking, so a FIFO with no writer
+    cannot hang the reader; OSError when it cannot be opened)."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    with os.fdopen(fd, "rb") as fh:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            kinds = {stat.S_ISDIR: "a folder", stat.S_ISFIFO: "a FIFO", stat.S_ISSOCK: "a socket"}
+            kind = next((k for test, k in kinds.items() if test(mode)), "a device")
+            raise ValueError(f"is {kind}, not a regular file")
+        data = fh.read(limit + 1)
+    if len(data) > limit:
+        raise ValueError(f"larger than {limit} bytes: not a scenario file")
+    return data
+
+
+BOMS = {
+    b"\xff\xfe\x00\x00": "UTF-32",
+    b"\x00\x00\xfe\xff": "UTF-32",
+    b"\xff\xfe": "UTF-16",
+    b"\xfe\xff": "UTF-16",
+}
+"""Byte-order marks of encodings that are not UTF-8 (TOML files are UTF-8)."""
+
+
 def decode(raw: bytes, source: str) -> str:
-    """Scenario file bytes as text (UTF-8, as TOML requires); ScenarioError if not."""
+    """Scenario file bytes as text (UTF-8, as TOML requires; a UTF-8 byte-order mark is
+    dropped); ScenarioError naming the encoding or the first bad byte if not."""
+    for bom, name in BOMS.items():
+        if raw.startswith(bom):
+            raise ScenarioError(
+                f"{source}: is {name} text (byte-order mark); TOML files are UTF-8: save it "
+                f"as UTF-8"
+            )
+    if b"\x00" in raw:
+        line = raw[: raw.index(b"\x00")].count(b"\n") + 1
+        raise ScenarioError(
+            f"{source}: NUL byte at line {line} (UTF-16 or binary data?); TOML files are UTF-8 text"
+        )
     try:
-        return raw.decode("utf-8")
+        return raw.decode("utf-8").removeprefix(BOM)
     except UnicodeDecodeError as exc:
         line = raw[: exc.start].count(b"\n") + 1
         raise ScenarioError(
@@ -178,16 +241,34 @@ def decode(raw: bytes, source: str) -> str:
         ) from None
 
 
-def loads(text: str, source: str = "<string>", base_dir: Path | None = None) -> Scenario:
-    """Validate scenario TOML text; ``source`` names it in error messages.
+BOM = "\ufeff"
+"""The byte-order mark, dropped from the start of a scenario text."""
+
+
+def loads(text: str | bytes, source: str = "<string>", base_dir: Path | None = None) -> Scenario:
+    """Validate scenario TOML text (``bytes``: decoded as a file's, :func:`decode`);
+    ``source`` names it in error messages.
 
     ``base_dir``: where relative controller file paths resolve (default: the current
     folder).
     """
+    if isinstance(text, bytes | bytearray):
+        text = decode(bytes(text), source)
+    if not isinstance(text, str):
+        raise ScenarioError(
+            f"{source}: scenario text must be str or bytes, got {type(text).__name__}"
+        )
+    if len(text) > MAX_FILE_BYTES:
+        raise ScenarioError(f"{source}: longer than {MAX_FILE_BYTES} characters: not a scenario")
+    text = text.removeprefix(BOM)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(
+            f"{source}: not valid TOML: nested too deeply (at most {MAX_DEPTH} levels)"
+        ) from None
     return from_dict(data, source, text, base_dir)
 
 
@@ -196,7 +277,11 @@ def from_text(text: str, source: str, base_dir: Path | None = None) -> Scenario:
     sent: TOML, or the JSON text of a scenario built with :func:`from_dict` (as
     :func:`with_barrier` makes)."""
     if text.lstrip().startswith("{"):
-        return from_dict(json.loads(text), source, text, base_dir)
+        try:
+            data = json.loads(text)
+        except (ValueError, RecursionError) as exc:
+            raise ScenarioError(f"{source}: not valid JSON scenario text: {exc}") from None
+        return from_dict(data, source, text, base_dir)
     return loads(text, source, base_dir)
 
 
@@ -207,6 +292,7 @@ def from_dict(
     try:
         if not isinstance(data, dict):
             raise ScenarioError(f"(top level): must be a table, got {type(data).__name__}")
+        check_size(data, {"vehicles": MAX_VEHICLES, "events": MAX_EVENTS})
         spec = validate_strict(ScenarioSpec, data)
     except ScenarioError as exc:
         raise ScenarioError(f"{source}: {exc}") from None

@@ -22,6 +22,13 @@ Barrier = Literal["hocbf", "paper"]
 
 MAX_DURATION = 3600.0
 """The longest trial a scenario (or ``--duration``) may ask for [s]."""
+MIN_CONTROLLER_TIMEOUT = 1e-3
+"""The shortest budget of one controller call [s]: below a millisecond the interval
+timer's own latency and Python's signal handling are a large part of the budget."""
+MAX_VEHICLES = 100
+"""The most vehicles a scenario may have (checked before anything else is validated)."""
+MAX_EVENTS = 1000
+"""The most ``[[events]]`` a scenario may have (checked likewise)."""
 
 
 class TrackSpec(Model):
@@ -171,7 +178,7 @@ class Defaults(Model):
     form): how CBF controllers enforce ḣ + α·H ≥ 0 (see bullet_cbf.cbf)."""
     speed_max: Annotated[float, Field(gt=0, le=40)] = 25.0
     """Upper end of every car's admissible speed range [m/s]."""
-    controller_timeout: Annotated[float, Field(gt=0, le=MAX_DURATION)] = 1.0
+    controller_timeout: Annotated[float, Field(ge=MIN_CONTROLLER_TIMEOUT, le=MAX_DURATION)] = 1.0
     """Wall-time budget of one controller call [s]: an overrun is a controller error (the
     car brakes), :data:`bullet_cbf.sim.OVERRUN_STRIKES` in a row end the trial."""
 
@@ -189,6 +196,6 @@ class ScenarioSpec(Model):
     """Sensing and motion noise (see bullet_cbf.perception.sensing.NoiseParams)."""
     learning: LearningSpec = LearningSpec()
     """The ego's online causality and α learning (see bullet_cbf.sim.online)."""
-    vehicles: list[VehicleSpec] = Field(min_length=1)
-    events: list[EventSpec] = Field(default_factory=list)
+    vehicles: list[VehicleSpec] = Field(min_length=1, max_length=MAX_VEHICLES)
+    events: list[EventSpec] = Field(default_factory=list, max_length=MAX_EVENTS)
     """Scripted triggers and actions (see bullet_cbf.sim.events)."""

@@ -57,6 +57,39 @@ def first_error(exc: ValidationError, unknown: str = "unknown key") -> tuple[tup
     return tuple(err["loc"]), msg.removeprefix("Value error, ")
 
 
+MAX_DEPTH = 32
+"""How deep scenario data may nest (tables in arrays in tables ...): the schema needs 5."""
+MAX_ITEMS = 100_000
+"""The longest array or table anywhere in scenario data (a pace car's schedule: ~2500)."""
+
+
+def check_size(data: Any, counts: dict[str, int] | None = None) -> None:
+    """ScenarioError naming the field when ``data`` nests deeper than :data:`MAX_DEPTH`,
+    holds an array or table longer than :data:`MAX_ITEMS`, or a top-level key listed in
+    ``counts`` (key → most entries) has more entries: checked without recursion and
+    before anything is copied, so that no input can exhaust the stack or the memory of
+    the validation after it (a circular reference is nested too deeply)."""
+    if isinstance(data, dict):
+        for key, most in (counts or {}).items():
+            items = data.get(key)
+            if isinstance(items, list | tuple) and len(items) > most:
+                raise ScenarioError(f"{key}: at most {most} entries, got {len(items)}")
+    stack: list[tuple[Any, tuple]] = [(data, ())]
+    while stack:
+        node, loc = stack.pop()
+        if isinstance(node, dict):
+            children = list(node.items()) if len(node) <= MAX_ITEMS else None
+        elif isinstance(node, list | tuple):
+            children = list(enumerate(node)) if len(node) <= MAX_ITEMS else None
+        else:
+            continue
+        if children is None:
+            raise ScenarioError(f"{field_path(loc)}: at most {MAX_ITEMS} entries, got {len(node)}")
+        if len(loc) >= MAX_DEPTH and children:
+            raise ScenarioError(f"{field_path(loc)}: nested more than {MAX_DEPTH} levels deep")
+        stack.extend((v, (*loc, k)) for k, v in children)
+
+
 def _plain(value: Any, loc: tuple) -> Any:
     """``value`` as JSON-able data (for strict validation); ScenarioError naming ``loc``."""
     if isinstance(value, BaseModel):

@@ -1,10 +1,13 @@
 """Fuzzing the scenario loader: every input is a valid Scenario or a ScenarioError.
 
-Three kinds of input (hypothesis, a bounded number of examples each, in the default
+Five kinds of input (hypothesis, a bounded number of examples each, in the default
 suite): random bytes as a scenario *file*; the shipped ramp text with random edits
-(cut, inserted, replaced characters); and the ramp scenario as a dict with random
+(cut, inserted, replaced characters); the ramp scenario as a dict with random
 changes over its schema — any value replaced by a random one (wrong types, NaN/inf,
-huge numbers, nested tables), keys deleted, unknown keys added.  Whatever comes in,
+huge numbers, nested tables), keys deleted, unknown keys added; values nested to any
+depth (arrays and tables, in TOML text and in dicts, to thousands of levels); and the
+ramp text in other encodings (a UTF-8 byte-order mark, UTF-16 and UTF-32 with and
+without theirs, Latin-1), as bytes in a file and to ``loads``.  Whatever comes in,
 the loader either returns a Scenario or raises a ScenarioError with a one-line
 message naming the source; any other exception (or a RuntimeWarning, which pytest
 turns into an error for bullet_cbf modules) fails the test.
@@ -25,6 +28,7 @@ from hypothesis import strategies as st
 from bullet_cbf import scenario
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.scenario import Scenario, ScenarioError
+from bullet_cbf.scenario.validation import MAX_DEPTH
 
 EXAMPLES = 50
 """Examples per strategy (each load takes ~20 ms: the suite stays quick)."""
@@ -206,3 +210,74 @@ def test_random_bytes_in_a_file_load_or_fail_cleanly(
     path = Path(tmp_path_factory.mktemp("fuzz")) / "fuzz.toml"
     path.write_bytes(raw)
     _outcome(lambda: scenario.load(path), "fuzz.toml")
+
+
+DEPTHS = st.integers(1, 3000)
+"""How deep the nesting fuzz goes: from the schema's own depth past Python's stack."""
+
+
+def _nested(depth: int, kind: str) -> tuple[str, Any]:
+    """A value nested ``depth`` levels deep, as TOML text and as data."""
+    if kind == "array":
+        return "[" * depth + "1" + "]" * depth, _wrap(depth, lambda v: [v])
+    return "{ a = " * depth + "1" + " }" * depth, _wrap(depth, lambda v: {"a": v})
+
+
+def _wrap(depth: int, one: Any) -> Any:
+    value: Any = 1
+    for _ in range(depth):
+        value = one(value)
+    return value
+
+
+@FUZZ
+@given(
+    depth=DEPTHS,
+    kind=st.sampled_from(["array", "table"]),
+    where=st.sampled_from(["top", "defaults", "noise"]),
+)
+def test_values_nested_to_any_depth_load_or_fail_cleanly(depth: int, kind: str, where: str) -> None:
+    """Deep values where the schema has fixed fields (top, ``[defaults]``) and where it
+    takes free tables (``[noise]``, validated later): one-line errors, and past
+    :data:`MAX_DEPTH` the error says so (before any recursion can overflow)."""
+    text, value = _nested(depth, kind)
+    data = copy.deepcopy(BASE)
+    if where == "top":
+        toml = BASE_TEXT + f"\ndeep = {text}\n"
+        data["deep"] = value
+    else:
+        toml = BASE_TEXT.replace(f"[{where}]\n", f"[{where}]\ndeep = {text}\n", 1)
+        data.setdefault(where, {})["deep"] = value
+    for outcome in (
+        _outcome(lambda: scenario.loads(toml, "fuzz.toml"), "fuzz.toml"),
+        _outcome(lambda: scenario.from_dict(data, "fuzz"), "fuzz"),
+    ):
+        assert isinstance(outcome, ScenarioError)  # an unknown key, however deep
+        if depth > MAX_DEPTH:
+            assert "nested" in str(outcome), outcome
+
+
+ENCODINGS = ["utf-8-sig", "utf-16", "utf-16-le", "utf-16-be", "utf-32", "utf-32-le", "latin-1"]
+
+
+@FUZZ
+@given(encoding=st.sampled_from(ENCODINGS), edit=st.text(max_size=4))
+def test_the_text_in_other_encodings_loads_or_fails_cleanly(
+    encoding: str, edit: str, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    text = BASE_TEXT.replace('description = "', f'description = "{edit}', 1)
+    try:
+        raw = text.encode(encoding)
+    except UnicodeEncodeError:
+        return  # Latin-1 cannot hold the edit: nothing to load
+    path = Path(tmp_path_factory.mktemp("enc")) / "fuzz.toml"
+    path.write_bytes(raw)
+    for outcome in (
+        _outcome(lambda: scenario.load(path), "fuzz.toml"),
+        _outcome(lambda: scenario.loads(raw, "fuzz.toml"), "fuzz.toml"),
+    ):
+        if encoding == "utf-8-sig":  # a UTF-8 byte-order mark is dropped
+            assert isinstance(outcome, Scenario | ScenarioError)
+        elif encoding.startswith(("utf-16", "utf-32")):
+            assert isinstance(outcome, ScenarioError)
+            assert "UTF-" in str(outcome) or "NUL byte" in str(outcome), outcome
