@@ -17,18 +17,13 @@ or loops is interrupted and its car brakes, as for any controller error.
 
 from __future__ import annotations
 
-import contextlib
 import importlib
 import importlib.metadata
 import importlib.util
 import inspect
-import math
-import signal
 import sys
-import threading
-import time
 from abc import ABC, abstractmethod
-from collections.abc import Hashable, Iterator, Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -36,6 +31,13 @@ from typing import Any, ClassVar
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, ValidationError
 
+from bullet_cbf.containment import (  # noqa: F401 (the time budget is part of the protocol)
+    ControllerTimeout,
+    alarm_handler,
+    contained,
+    on_sigint,
+    time_budget,
+)
 from bullet_cbf.observation import Observation, TickArrays
 from bullet_cbf.paths import CONTROLLERS_DIR
 
@@ -150,9 +152,11 @@ def _load_file(path: Path) -> Any:
         sys.modules[name] = module
         try:
             spec.loader.exec_module(module)
-        except Exception as exc:
+        except BaseException as exc:
             del sys.modules[name]
-            raise ControllerError(f"cannot import controller file {path}: {exc}") from exc
+            if not contained(exc):
+                raise
+            raise ControllerError(f"cannot import controller file {path}: {_said(exc)}") from exc
         _LOADED[path] = module
     return _LOADED[path]
 
@@ -184,9 +188,11 @@ def _named(spec: str, base: Path | None) -> Any:
     if spec in eps:
         try:
             return eps[spec].load()
-        except Exception as exc:
+        except BaseException as exc:
+            if not contained(exc):
+                raise
             raise ControllerError(
-                f"cannot load controller entry point '{spec}' ({eps[spec].value}): {exc}"
+                f"cannot load controller entry point '{spec}' ({eps[spec].value}): {_said(exc)}"
             ) from exc
     if ":" not in spec:
         known = sorted(set(BUILTIN) | set(eps))
@@ -198,8 +204,12 @@ def _named(spec: str, base: Path | None) -> Any:
     else:
         try:
             module = importlib.import_module(target)
-        except Exception as exc:
-            raise ControllerError(f"cannot import controller module '{target}': {exc}") from exc
+        except BaseException as exc:
+            if not contained(exc):
+                raise
+            raise ControllerError(
+                f"cannot import controller module '{target}': {_said(exc)}"
+            ) from exc
     try:
         return getattr(module, cls_name)
     except AttributeError:
@@ -217,8 +227,10 @@ def create(spec: str, params: dict[str, Any] | None = None, base: Path | None = 
         ctrl = cls(**(params or {}))
     except ControllerError:
         raise
-    except Exception as exc:
-        raise ControllerError(f"controller '{spec}': {type(exc).__name__}: {exc}") from exc
+    except BaseException as exc:
+        if not contained(exc):
+            raise
+        raise ControllerError(f"controller '{spec}': {_said(exc)}") from exc
     if not callable(getattr(ctrl, "act", None)):
         raise ControllerError(f"controller '{spec}' has no act(observation) method")
     return ctrl
@@ -229,7 +241,26 @@ def start(ctrl: Any, vehicle: str, seed: int) -> Any:
 
     ``reset`` is optional and looked up: ``reset(vehicle, seed)`` if its signature takes
     two arguments, ``reset()`` if it takes none; a controller without one is used as is.
+    A ``reset`` that raises (or exits) is a :class:`ControllerError`.
     """
+    try:
+        return _start(ctrl, vehicle, seed)
+    except ControllerError:
+        raise
+    except BaseException as exc:
+        if not contained(exc):
+            raise
+        raise ControllerError(
+            f"{vehicle}'s controller: {type(ctrl).__name__}.reset: {_said(exc)}"
+        ) from exc
+
+
+def _said(exc: BaseException) -> str:
+    """What an exception says, with its type (``SystemExit: 3``)."""
+    return f"{type(exc).__name__}: {exc}"
+
+
+def _start(ctrl: Any, vehicle: str, seed: int) -> Any:
     fn = getattr(ctrl, "reset", None)
     if fn is None:
         return ctrl
@@ -260,79 +291,3 @@ def batch_key(ctrl: Any) -> Hashable | None:
     if fn is None or not callable(getattr(type(ctrl), "act_batch", None)):
         return None
     return fn()
-
-
-# -- the time budget of one call --------------------------------------------------------------
-class ControllerTimeout(BaseException):
-    """A controller call overran its wall-time budget (raised inside the call).
-
-    A BaseException, so that a controller's own ``except Exception`` cannot swallow it.
-    """
-
-
-_BUDGET: list[float] = []
-"""The budget [s] of the call in progress (empty: no call is armed)."""
-
-
-def _on_alarm(signum: int, frame: Any) -> None:
-    if _BUDGET:  # a late signal, after the call, must not raise elsewhere
-        raise ControllerTimeout(f"took longer than its {_BUDGET[-1]:g} s budget")
-
-
-def _timer_usable() -> bool:
-    # signals reach the main thread only; Windows has no setitimer
-    return hasattr(signal, "setitimer") and threading.current_thread() is threading.main_thread()
-
-
-@contextlib.contextmanager
-def alarm_handler(seconds: float | None) -> Iterator[None]:
-    """The SIGALRM handler of :func:`time_budget`, installed for a block of calls with
-    that budget (one control tick: one install instead of one per car, ~30 µs each) and
-    the previous handler restored after it; nothing when there is no budget."""
-    if (
-        seconds is None
-        or not math.isfinite(seconds)
-        or not _timer_usable()
-        or signal.getsignal(signal.SIGALRM) is _on_alarm
-    ):
-        yield
-        return
-    previous = signal.signal(signal.SIGALRM, _on_alarm)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGALRM, previous)
-
-
-@contextlib.contextmanager
-def time_budget(seconds: float | None) -> Iterator[None]:
-    """Interrupt the block with :class:`ControllerTimeout` after ``seconds`` of wall time.
-
-    A SIGALRM interval timer (``setitimer``), armed for the block and always disarmed
-    afterwards, the previous handler restored (see :func:`alarm_handler`).  Python checks
-    for signals between bytecodes, so a pure-Python ``sleep`` or loop is interrupted on
-    time; a call that blocks inside C code (a solver that never returns) is interrupted
-    when it returns to Python.  Where a timer cannot be used — outside the main thread
-    (signals go to the main thread only), on platforms without SIGALRM, or while another
-    ITIMER_REAL runs (it is left alone) — the block runs without a budget.
-    """
-    if (
-        seconds is None
-        or not math.isfinite(seconds)
-        or not _timer_usable()
-        or signal.getitimer(signal.ITIMER_REAL)[0] > 0.0
-    ):
-        yield
-        return
-    with alarm_handler(seconds):
-        start = time.perf_counter()
-        _BUDGET.append(seconds)
-        try:
-            # repeating, in case the controller swallows one (``except BaseException``)
-            signal.setitimer(signal.ITIMER_REAL, seconds, min(seconds, 0.1))
-            yield
-            if time.perf_counter() - start > seconds:  # the alarm came while in C code
-                raise ControllerTimeout(f"took longer than its {seconds:g} s budget")
-        finally:
-            _BUDGET.clear()
-            signal.setitimer(signal.ITIMER_REAL, 0.0)

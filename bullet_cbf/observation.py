@@ -2,12 +2,16 @@
 
 Ground truth never appears here: ``others`` holds the observer's tracker outputs
 (:mod:`bullet_cbf.perception.estimation`), and ``learned`` / ``causality`` hold what the ego's
-learner publishes.  Angles in rad, positions in m (world frame, x east, y north),
+learner publishes.  A controller is handed read-only views (mappings that cannot be
+changed, arrays that cannot be written), so that nothing it does to its observation
+reaches the log, the learner or another car; ``dict(obs.others)`` or ``np.array(a)`` is a
+copy of its own.  Angles in rad, positions in m (world frame, x east, y north),
 speeds in m/s.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -88,8 +92,8 @@ class Observation:
     """Control period [s]."""
     vehicle: str
     me: SelfState
-    others: dict[str, Estimate]
-    """Estimated states of the cars in sensing range, by id."""
+    others: Mapping[str, Estimate]
+    """Estimated states of the cars in sensing range, by id (read-only)."""
     nominal_speed: float
     """Cruise speed of this car, already capped by the curvature limit [m/s]."""
     alpha: NDArray
@@ -100,10 +104,10 @@ class Observation:
     """Admissible speeds (min, max) along the route [m/s]."""
     barrier: str = "hocbf"
     """How this car enforces its CBF rows: ``"hocbf"`` or ``"paper"`` (:mod:`bullet_cbf.cbf`)."""
-    learned: dict[str, LearnedAlpha] = field(default_factory=dict)
-    """Learned α of other cars (ego only)."""
-    causality: dict[tuple[str, str], float] = field(default_factory=dict)
-    """CMS index per (target, neighbour) pair (ego only)."""
+    learned: Mapping[str, LearnedAlpha] = field(default_factory=dict)
+    """Learned α of other cars (ego only; read-only)."""
+    causality: Mapping[tuple[str, str], float] = field(default_factory=dict)
+    """CMS index per (target, neighbour) pair (ego only; read-only)."""
     prior_alpha: NDArray | None = None
     """The scenario's prior α of the other drivers [1/s] (``[defaults] alpha``: the α
     of a car that states none, and where the ego's learner starts); None: not given."""

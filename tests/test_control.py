@@ -121,14 +121,20 @@ def test_the_cli_option_sets_the_budget_and_the_run_says_why_it_stopped(
     assert len(rows_of(read_csv(out), "ego")) == OVERRUN_STRIKES
 
 
-@pytest.mark.parametrize("value", ["0", "-1", "nan", "1e9"])
-def test_a_bad_budget_exits_2(value: str, tmp_path: Path, capsys) -> None:
+@pytest.mark.parametrize("value", ["0", "-1", "nan", "1e9", "1e-5", "0.0009"])
+def test_a_budget_outside_its_bounds_exits_2(value: str, tmp_path: Path, capsys) -> None:
+    """The budget is bounded: from MIN_CONTROLLER_TIMEOUT (1 ms) to MAX_DURATION (3600 s),
+    on the command line and in [defaults]; outside, exit 2 before anything runs."""
+    assert (scenario.MIN_CONTROLLER_TIMEOUT, scenario.MAX_DURATION) == (1e-3, 3600.0)
     path = write_ramp(tmp_path)
     rc, _, err = run_cli(
         capsys, "run", path, f"--controller-timeout={value}", "--out", tmp_path / "o"
     )
     assert rc == 2
-    assert err.startswith("bullet-cbf: error: --controller-timeout: must be a positive number")
+    assert err.startswith(
+        "bullet-cbf: error: --controller-timeout: must be at least 0.001 and at most 3600 seconds"
+    )
+    assert not (tmp_path / "o").exists()
     with pytest.raises(scenario.ScenarioError, match=r"defaults\.controller_timeout"):
         scenario.loads(
             ramp_text().replace("[defaults]\n", f"[defaults]\ncontroller_timeout = {value}\n"),

@@ -157,7 +157,8 @@ def test_entry_point_spec(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
 
 def test_plain_class_params_are_its_constructor_arguments(plain_file: Path) -> None:
     text = ramp_text().replace(
-        'controller = "impact_aware"', f'controller = "{plain_file}:WithArgs"\nparams = {{ speed = 4.5 }}'
+        'controller = "impact_aware"',
+        f'controller = "{plain_file}:WithArgs"\nparams = {{ speed = 4.5 }}',
     )
     with Simulation(scenario.loads(text, "plain.toml"), seed=1, duration=1.0) as sim:
         assert ego_commands(sim, 3) == [4.5] * 3
@@ -165,8 +166,9 @@ def test_plain_class_params_are_its_constructor_arguments(plain_file: Path) -> N
 
 def test_set_controller_event_installs_a_plain_class(plain_file: Path) -> None:
     text = ramp_text() + (
-        "\n[[events]]\ntrigger = { type = \"time\", at = 0.2 }\n"
-        f'action = {{ type = "set_controller", vehicle = "s1", controller = "{plain_file}:Mine" }}\n'
+        '\n[[events]]\ntrigger = { type = "time", at = 0.2 }\n'
+        f'action = {{ type = "set_controller", vehicle = "s1", '
+        f'controller = "{plain_file}:Mine" }}\n'
     )
     with Simulation(scenario.loads(text, "event.toml"), seed=1, duration=1.0) as sim:
         cmds = []
@@ -247,9 +249,7 @@ def test_pettingzoo_env_with_a_plain_class(plain_file: Path) -> None:
     pytest.importorskip("pettingzoo")
     from bullet_cbf.envs import parallel_env
 
-    env = parallel_env(
-        "ramp_merge", agents=["ego"], controllers={"s1": f"{plain_file}:NoArgReset"}
-    )
+    env = parallel_env("ramp_merge", agents=["ego"], controllers={"s1": f"{plain_file}:NoArgReset"})
     env.reset(seed=0)
     for _ in range(5):
         env.step({"ego": np.array([0.0], dtype=np.float32)})

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 
 from bullet_cbf.cli.errors import USAGE_ERROR, UserError
 from bullet_cbf.cli.plot import add_plot_command
+from bullet_cbf.cli.process import INTERRUPTED, exit_now, restore_interrupts, user_interrupts
 from bullet_cbf.cli.run import run_trial
 
 if TYPE_CHECKING:
@@ -341,6 +342,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = user_interrupts()
     try:
         status = args.func(args)
     except UserError as exc:
@@ -348,4 +350,18 @@ def main(argv: list[str] | None = None) -> int:
 
         print(f"bullet-cbf: error: {one_line(str(exc))}", file=sys.stderr)
         return USAGE_ERROR
+    except KeyboardInterrupt:
+        print(
+            f"bullet-cbf: interrupted: '{args.command}' stopped; nothing half-written is left",
+            file=sys.stderr,
+        )
+        return INTERRUPTED
+    finally:
+        restore_interrupts(previous)
     return int(status or 0)
+
+
+def entry() -> None:
+    """The ``bullet-cbf`` program (and ``python -m bullet_cbf.cli``): :func:`main`, then
+    :func:`~bullet_cbf.cli.process.exit_now`."""
+    exit_now(main())

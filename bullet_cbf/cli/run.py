@@ -7,8 +7,13 @@ from __future__ import annotations
 import shutil
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from bullet_cbf.cli.errors import UserError
+
+if TYPE_CHECKING:
+    from bullet_cbf.scenario import Scenario
+    from bullet_cbf.sim import Simulation
 
 
 def pace(simulated: float, wall: float) -> str:
@@ -44,17 +49,16 @@ def run_trial(
     controller_timeout: float | None = None,
 ) -> Path:
     """Run one scenario and write its outputs (:data:`bullet_cbf.sim.output.RUN_FILES`) into
-    ``out``, which must be new or a previous run's folder (then replaced atomically)."""
-    from PIL import Image
-
+    ``out``, which must be new or a previous run's folder (then replaced atomically) and
+    is held locked meanwhile (a second writer is refused)."""
     from bullet_cbf import control, scenario
     from bullet_cbf.sim import Simulation, output
     from bullet_cbf.world import render, world
 
     try:
         sc = scenario.load(scenario_name)
-        scenario.check_seconds(duration)
-        scenario.check_seconds(controller_timeout, "--controller-timeout")
+        scenario.check_duration(sc, duration)
+        scenario.check_timeout(controller_timeout)
         scenario.check_controllers(sc, controllers)
     except scenario.ScenarioError as exc:
         raise UserError(str(exc)) from None
@@ -88,45 +92,15 @@ def run_trial(
             picture.append((s.t, render.snapshot_image(s.world, s.observer, target, s.t)))
 
     sim.hooks.append(take_snapshot)
-    t0 = time.perf_counter()
-    with sim:
-        ticks = sim.run(progress=progress)
-        wall = time.perf_counter() - t0
-        summary = sim.summary()
-        taken = picture[0][0] if picture else None
-        summary["snapshot"] = _snapshot_note(sim, taken)
-        path = scenario.find(scenario_name)
-        # where the scenario came from (a --video re-run resolves its relative paths there)
-        summary["scenario_path"] = None if scenario.is_shipped(path) else str(path.resolve())
-        if picture:
-            image = picture[0][1]
-        else:
-            note = summary["snapshot"]["moment"]
-            image = render.snapshot_image(sim.world, sim.observer, target, sim.t, note)
-        files = {
-            "trajectory.csv": output.trajectory_csv(ticks),
-            "summary.json": output.summary_json(summary),
-            "scenario.toml": sc.text,
-        }
-        if sim.online is not None:
-            files["causality.csv"] = output.causality_csv(sim.online.records)
-            files["learning.csv"] = output.learning_csv(sim.online.alpha_log)
-        try:
-            tmp = output.new_sibling_folder(out)
-        except OSError as exc:
-            raise UserError(f"--out {out}: cannot write: {exc.strerror}") from None
-        try:
-            for name, text in files.items():
-                output.write_atomic(tmp / name, text)
-            Image.fromarray(image).save(tmp / "snapshot.png")
-            output.check_run_folder(out)  # again: it may have changed during the run
-            output.replace_folder(tmp, out)
-        except output.FolderError as exc:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise UserError(str(exc)) from None
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+    try:
+        lock = output.folder_lock(out)  # a second writer of this folder is refused
+        with sim, lock:
+            done = _simulate(sim, sc, scenario_name, picture, target, progress)
+            summary, image, files, wall = done
+            _write(out, files, image)
+    except output.FolderError as exc:
+        raise UserError(str(exc)) from None
+    taken = picture[0][0] if picture else None
     written = [name for name in output.RUN_FILES if (out / name).exists()]
     errors = len(summary["controller_errors"])
     print(
@@ -135,7 +109,61 @@ def run_trial(
         f"{count(errors, 'controller error')}"
         + (f"; stopped: {summary['stop_reason']}" if summary["stop_reason"] else "")
     )
-    if not picture:
+    if taken is None:
         print(f"snapshot.png: {summary['snapshot']['moment']} (taken at t = {sim.t:.2f} s)")
     print(f"wrote {len(written)} files into {out}: {', '.join(written)}")
     return out
+
+
+def _simulate(
+    sim: Simulation, sc: Scenario, name: str, picture: list, target: str | None, progress: bool
+) -> tuple:
+    """Run ``sim`` to its end: (summary, snapshot image, the files' texts, wall time [s])."""
+    from bullet_cbf import scenario
+    from bullet_cbf.sim import output
+    from bullet_cbf.world import render
+
+    t0 = time.perf_counter()
+    ticks = sim.run(progress=progress)
+    wall = time.perf_counter() - t0
+    summary = sim.summary()
+    taken = picture[0][0] if picture else None
+    summary["snapshot"] = _snapshot_note(sim, taken)
+    path = scenario.find(name)
+    # where the scenario came from (a --video re-run resolves its relative paths there)
+    summary["scenario_path"] = None if scenario.is_shipped(path) else str(path.resolve())
+    if picture:
+        image = picture[0][1]
+    else:
+        note = summary["snapshot"]["moment"]
+        image = render.snapshot_image(sim.world, sim.observer, target, sim.t, note)
+    files = {
+        "trajectory.csv": output.trajectory_csv(ticks),
+        "summary.json": output.summary_json(summary),
+        "scenario.toml": sc.text,
+    }
+    if sim.online is not None:
+        files["causality.csv"] = output.causality_csv(sim.online.records)
+        files["learning.csv"] = output.learning_csv(sim.online.alpha_log)
+    return summary, image, files, wall
+
+
+def _write(out: Path, files: dict[str, str], image: object) -> None:
+    """The run's files into a sibling folder, swapped in for ``out`` (held locked)."""
+    from PIL import Image
+
+    from bullet_cbf.sim import output
+
+    try:
+        tmp = output.new_sibling_folder(out)
+    except OSError as exc:
+        raise UserError(f"--out {out}: cannot write: {exc.strerror}") from None
+    try:
+        for name, text in files.items():
+            output.write_atomic(tmp / name, text)
+        Image.fromarray(image).save(tmp / "snapshot.png")
+        output.check_run_folder(out)  # again: it may have changed during the run
+        output.replace_folder(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

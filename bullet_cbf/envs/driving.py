@@ -10,6 +10,7 @@ and the metrics are the simulation's.
 
 from __future__ import annotations
 
+import weakref
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -76,6 +77,9 @@ class ScenarioEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         ``merge_clip``, the reward weights, ``render_size``, ``render_half_width``)."""
         opts = env_options(type(self).__name__, options)
         self.driven = DrivenScenario(scenario, None, opts)
+        # an env dropped without close() still releases its pybullet client
+        weakref.finalize(self, self.driven.close)
+        self._ended = False
         d = self.driven
         self.ego = d.observer
         """Id of the car the agent drives."""
@@ -128,6 +132,7 @@ class ScenarioEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         cfg = reset_config(options, self.driven.original.source, strict=True)
         trial = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
         sim = self.driven.reset(trial, cfg)
+        self._ended = False
         assert sim.observer == self.ego
         if self.render_mode is not None:
             self.driven.colour()
@@ -138,10 +143,15 @@ class ScenarioEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def step(self, action: Any) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         if self.sim is None:
             raise gym.error.ResetNeeded("call reset() before step()")
+        if self._ended:  # as the PettingZoo env: no step past the end of an episode
+            raise gym.error.ResetNeeded(
+                "the episode has ended (terminated or truncated): call reset()"
+            )
         tick = self.driven.step({self.ego: action})
         reward, terminated, terms = self.seat.settle(tick)
         # tick.done: the duration, or a scripted end_trial event (sim.stop_reason)
         truncated = not terminated and tick.done
+        self._ended = bool(terminated or truncated)
         if self.render_mode == "human":
             self.render()
         info = self.seat.info()

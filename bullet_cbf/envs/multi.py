@@ -39,6 +39,7 @@ Needs ``pettingzoo`` (``pip install 'bullet-cbf[marl]'``).
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -87,6 +88,8 @@ class ParallelScenarioEnv(ParallelEnv):
         options.setdefault("render_half_width", 60.0)
         opts = env_options(type(self).__name__, options)
         self.driven = DrivenScenario(scenario, "all" if agents is None else agents, opts)
+        # an env dropped without close() still releases its pybullet client
+        weakref.finalize(self, self.driven.close)
         render_mode = opts.render_mode
         d = self.driven
         self.possible_agents: list[str] = list(d.vehicles)

@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 from numpy.typing import NDArray
@@ -247,7 +248,7 @@ class TrackerBank:
         return smooth(self.params, t, x, p)
 
 
-class Estimates(Mapping[str, dict[str, Estimate]]):
+class Estimates(Mapping[str, Mapping[str, Estimate]]):
     """One tick's estimates of a :class:`TrackerBank`: ``estimates[observer][target]`` is
     an :class:`~bullet_cbf.observation.Estimate`, and the same numbers as arrays
     (:meth:`dense`) for code that decides for many cars at once.
@@ -264,7 +265,8 @@ class Estimates(Mapping[str, dict[str, Estimate]]):
         self._dicts: dict[str, dict[str, Estimate]] = {}
         self._dense: tuple[NDArray, NDArray, NDArray, NDArray] | None = None
 
-    def __getitem__(self, observer: str) -> dict[str, Estimate]:
+    def __getitem__(self, observer: str) -> Mapping[str, Estimate]:
+        """``observer``'s estimates by target, read-only (every reader shares them)."""
         out = self._dicts.get(observer)
         if out is None:
             bank = self._bank
@@ -276,7 +278,7 @@ class Estimates(Mapping[str, dict[str, Estimate]]):
                     target, self._pos[k], self._vel[k], self._cov[k], self._acc[k]
                 )
             self._dicts[observer] = out
-        return out
+        return MappingProxyType(out)
 
     def __iter__(self):
         return iter(self._bank.observers)

@@ -9,6 +9,7 @@ import math
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -25,6 +26,16 @@ from bullet_cbf.world.vehicle import Car, CarState
 if TYPE_CHECKING:
     from bullet_cbf.sim.events import Override
     from bullet_cbf.sim.simulation import Simulation
+
+
+_EMPTY: MappingProxyType = MappingProxyType({})
+
+
+def read_only(array: np.ndarray) -> np.ndarray:
+    """A view of ``array`` that cannot be written (what controllers are handed)."""
+    view = array.view()
+    view.flags.writeable = False
+    return view
 
 
 ONSETS_KEPT = 200
@@ -109,19 +120,22 @@ class Agent:
             speed_limit=limit,
             curvature=q.curvature,
         )
+        # read-only views: a controller that mutates what it is handed (others.clear())
+        # must not change the estimates the log, the learner and the other cars read
+        ego = a.id == sim.observer
         return Observation(
             t=sim.t,
             dt=sim.dt,
             vehicle=a.id,
             me=me,
-            others=sim.estimates[a.id],
+            others=MappingProxyType(sim.estimates[a.id]),
             nominal_speed=a.cruise,
-            alpha=a.alpha,
+            alpha=read_only(a.alpha),
             safety_radius=a.radius,
             speed_range=sim.speed_range,
             barrier=a.barrier,
-            learned=sim.learned if a.id == sim.observer else {},
-            causality=sim.causality if a.id == sim.observer else {},
+            learned=MappingProxyType(sim.learned) if ego else _EMPTY,
+            causality=MappingProxyType(sim.causality) if ego else _EMPTY,
             prior_alpha=sim.prior_alpha,
         )
 
@@ -131,7 +145,9 @@ class Agent:
         try:
             with control.time_budget(sim.controller_timeout):
                 out = self.controller.act(obs)
-        except (Exception, control.ControllerTimeout) as exc:
+        except BaseException as exc:  # SystemExit too; the user's Ctrl-C is not contained
+            if not control.contained(exc):
+                raise
             out = exc
         self.settle(sim, out)
 
@@ -210,7 +226,7 @@ def tick_arrays(sim: Simulation) -> TickArrays:
         tangent=np.stack([np.cos(heading), np.sin(heading)], axis=1),
         curvature=own[:, 6],
         nominal_speed=own[:, 7],
-        alpha=tuple(a.alpha for a in agents),
+        alpha=tuple(read_only(a.alpha) for a in agents),
         safety_radius=own[:, 8],
         barrier=tuple(a.barrier for a in agents),
         speed_range=sim.speed_range,
@@ -239,7 +255,9 @@ def decide_batches(sim: Simulation) -> dict[str, Any]:
                 res = cls.act_batch([a.controller for a in members], view, np.array(cars))
             if len(res) != len(members):
                 raise ValueError(f"act_batch returned {len(res)} outputs for {len(members)} cars")
-        except (Exception, control.ControllerTimeout) as exc:
+        except BaseException as exc:
+            if not control.contained(exc):
+                raise
             res = [exc] * len(members)
         out.update((a.id, r) for a, r in zip(members, res, strict=True))
     return out

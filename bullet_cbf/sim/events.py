@@ -17,15 +17,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from bullet_cbf import control
 from bullet_cbf.cbf import barrier
 from bullet_cbf.perception.sensing import NoiseParams
 from bullet_cbf.scenario.events import (
     ACTION,
+    NOISE_FIELDS,
     BarrierTrigger,
     Brake,
     CmsTrigger,
@@ -41,6 +44,7 @@ from bullet_cbf.scenario.events import (
     SetSpeed,
     TimeTrigger,
 )
+from bullet_cbf.scenario.validation import ScenarioError, field_path, first_error, validate_strict
 from bullet_cbf.world.lowlevel import G
 from bullet_cbf.world.road import ROAD_FRICTION
 
@@ -184,13 +188,27 @@ class EventEngine:
         """Do ``action`` now (an action model or its dict) and log it; returns the log entry.
 
         Also the Python API's way to act from a hook:
-        ``sim.scripts.apply(sim, {"type": "brake", "vehicle": "s1", "deceleration": 8})``.
+        ``sim.scripts.apply(sim, {"type": "brake", "vehicle": "s1", "deceleration": 8})``;
+        a bad action is a ScenarioError naming the field, as in a scenario file.
         """
-        if isinstance(action, dict):
-            action = ACTION.validate_python(action)
+        if isinstance(action, Mapping):
+            try:
+                action = ACTION.validate_python(dict(action))
+            except ValidationError as exc:
+                loc, msg = first_error(exc)
+                where = f"action.{field_path(loc)}" if loc else "action"
+                raise ScenarioError(f"scripts.apply: {where}: {msg}") from None
+        elif not isinstance(getattr(action, "type", None), str):
+            raise ScenarioError(
+                f"scripts.apply: action: expected a dict or an action model, got "
+                f"{type(action).__name__}"
+            )
         vid = getattr(action, "vehicle", None)
         if vid is not None and vid not in sim.agents:
-            raise KeyError(f"no vehicle '{vid}' (vehicles: {', '.join(sim.ids)})")
+            known = ", ".join(sim.ids)
+            raise ScenarioError(
+                f"scripts.apply: action.vehicle: no vehicle '{vid}' (vehicles: {known})"
+            )
         entry: dict[str, Any] = {
             "t": sim.t,
             "event": "scripted",
@@ -290,3 +308,25 @@ class EventEngine:
         for _, _, changes in self._bursts:
             merged.update(changes)
         sim.set_noise(NoiseParams.model_validate(merged))
+
+
+def burst_noise(noise: NoiseParams, changes: Any, where: str) -> NoiseParams:
+    """``noise`` with the fields a ``noise`` event may change replaced by ``changes`` (a
+    mapping, validated as such an event's fields without ``duration``); ScenarioError
+    naming ``where`` and the field."""
+    if not isinstance(changes, Mapping):
+        raise ScenarioError(
+            f"{where}: expected NoiseParams or a mapping of noise fields, got "
+            f"{type(changes).__name__}"
+        )
+    if "type" in changes or "duration" in changes:
+        key = "type" if "type" in changes else "duration"
+        raise ScenarioError(f"{where}: {key}: not a noise field ({', '.join(NOISE_FIELDS)})")
+    try:
+        burst = validate_strict(NoiseBurst, {"type": "noise", **changes})
+    except ScenarioError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+    except ValidationError as exc:
+        loc, msg = first_error(exc, f"unknown key (noise fields: {', '.join(NOISE_FIELDS)})")
+        raise ScenarioError(f"{where}: {field_path(loc)}: {msg}") from None
+    return NoiseParams.model_validate(noise.model_dump() | burst.changes())

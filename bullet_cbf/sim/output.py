@@ -1,11 +1,14 @@
 """Writing a run's outputs: ``trajectory.csv``, ``summary.json`` (byte-stable), versions;
-and the output folder itself, which a run only ever replaces when it is its own.
+and output folders, which a command only ever writes when they are new, empty or its own.
 
 A ``bullet-cbf run`` folder is recognised by its content: a ``summary.json`` with the
 keys a run writes, and nothing but the files a run or ``plot`` writes
-(:data:`RUN_FILES`, ``figures/`` with :data:`RUN_FIGURES`).  Anything else (a
-``thesis.tex``, the current folder) is never replaced.  The new run is written into a
-sibling temporary folder and swapped in atomically (:func:`replace_folder`).
+(:data:`RUN_LAYOUT`).  Anything else (a ``thesis.tex``, the current folder) is never
+replaced.  The new run is written into a sibling temporary folder and swapped in
+atomically (:func:`replace_folder`).  Every other command that writes a folder
+(``batch``, ``reproduce``, ``plot``) uses the same guard with its own layout
+(:func:`check_output_folder`, :func:`foreign_in`), and holds the folder locked while it
+writes (:func:`folder_lock`: a second writer is refused).
 """
 
 from __future__ import annotations
@@ -13,6 +16,8 @@ from __future__ import annotations
 import contextlib
 import csv
 import ctypes
+import fcntl
+import fnmatch
 import io
 import json
 import math
@@ -20,7 +25,7 @@ import os
 import platform
 import secrets
 import shutil
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +156,20 @@ RUN_FIGURES = ("control_deviation", "distance", "causality")
 SUMMARY_KEYS = ("scenario_sha256", "seed", "versions", "completion_time")
 """Keys that make a ``summary.json`` a run's."""
 
+FILE = "file"
+"""In a :data:`Layout`: a regular file."""
+FOLDER = "folder"
+"""In a :data:`Layout`: a folder of any content (one that its own writer guards, such as
+a batch folder inside a ``reproduce`` folder)."""
+Layout = dict[str, Any]
+"""What a command writes into its folder: a name pattern (``fnmatch``, first match wins)
+→ :data:`FILE`, :data:`FOLDER` or the layout of a subfolder."""
+
+RUN_LAYOUT: Layout = {name: FILE for name in RUN_FILES} | {
+    FIGURES: {f"{s}.{e}": FILE for s in RUN_FIGURES for e in ("png", "pdf")} | {"*.gif": FILE}
+}
+"""A ``bullet-cbf run`` folder: its files, and ``figures/`` as ``plot`` fills it."""
+
 
 class FolderError(ValueError):
     """An output folder that must not be written or replaced (a user error: exit 2)."""
@@ -173,6 +192,25 @@ def check_writable(path: Path, flag: str = "--out") -> None:
     os.rmdir(probe)
 
 
+def foreign_in(folder: Path, layout: Layout, at: str = "") -> str | None:
+    """The first entry below ``folder`` that ``layout`` does not describe (its path
+    relative to ``folder``), or None when every entry is one the layout names.  A
+    symbolic link is never part of a layout."""
+    for entry in sorted(Path(folder).iterdir()):
+        name = at + entry.name
+        kind = next((k for pat, k in layout.items() if fnmatch.fnmatchcase(entry.name, pat)), None)
+        if kind is None or entry.is_symlink():
+            return name
+        if kind == FILE:
+            if not entry.is_file():
+                return name
+        elif not entry.is_dir():
+            return name
+        elif kind != FOLDER and (inner := foreign_in(entry, kind, name + "/")) is not None:
+            return inner
+    return None
+
+
 def foreign_entry(folder: Path) -> str | None:
     """The first entry of ``folder`` that is not a run's own (None: it is a run folder)."""
     try:
@@ -181,35 +219,92 @@ def foreign_entry(folder: Path) -> str | None:
         return "no summary.json of a run"
     if not isinstance(summary, dict) or not all(k in summary for k in SUMMARY_KEYS):
         return "summary.json is not a run's"
-    for entry in sorted(folder.iterdir()):
-        if entry.name == FIGURES and entry.is_dir() and not entry.is_symlink():
-            for fig in sorted(entry.iterdir()):
-                ours = fig.suffix == ".gif" or (
-                    fig.stem in RUN_FIGURES and fig.suffix in (".png", ".pdf")
-                )
-                if not (ours and fig.is_file() and not fig.is_symlink()):
-                    return f"{FIGURES}/{fig.name}"
-        elif entry.name not in RUN_FILES or not entry.is_file() or entry.is_symlink():
-            return entry.name
-    return None
+    return foreign_in(folder, RUN_LAYOUT)
+
+
+def report_entry(folder: Path, layout: Layout, report: str, experiment: str) -> str | None:
+    """The first entry of ``folder`` that is not in the layout of ``reproduce
+    experiment``, whose report (JSON, :func:`bullet_cbf.experiments.report.write_table`)
+    is ``report`` when it exists (None: the folder is that experiment's)."""
+    path = Path(folder) / report
+    if path.exists():
+        try:
+            meta = json.loads(path.read_text()).get("meta", {})
+        except (OSError, ValueError, AttributeError):
+            meta = None
+        if not isinstance(meta, dict) or meta.get("experiment") != experiment:
+            return f"{report} is not a '{experiment}' report"
+    return foreign_in(folder, layout)
+
+
+def check_output_folder(
+    out: Path, foreign: Callable[[Path], str | None], what: str, flag: str = "--out"
+) -> None:
+    """``out`` may receive a command's output: it is new, empty, or ``foreign(out)`` finds
+    nothing in it that is not that command's own (``what`` names such a folder in the
+    error); never the current folder (or one holding it), a symbolic link, a file or a
+    place that cannot be written (:class:`FolderError` otherwise)."""
+    out = Path(out)
+    cwd = Path.cwd().resolve()
+    if out.resolve() == cwd or out.resolve() in cwd.parents:
+        raise FolderError(f"{flag} {out}: is the current folder or holds it; give a new folder")
+    if out.is_symlink():
+        raise FolderError(f"{flag} {out}: is a symbolic link; give the folder itself")
+    check_writable(out, flag)
+    if out.is_dir() and any(out.iterdir()):  # an empty folder holds nothing to lose
+        other = foreign(out)
+        if other is not None:
+            raise FolderError(
+                f"{flag} {out}: exists and is not {what} ({other}); "
+                f"refusing to write into it: give a new folder"
+            )
 
 
 def check_run_folder(out: Path) -> None:
     """``out`` may receive a run: new, empty, or a previous run's folder (then replaced)."""
+    check_output_folder(out, foreign_entry, "a bullet-cbf run folder")
+
+
+@contextlib.contextmanager
+def folder_lock(out: Path, flag: str = "--out") -> Iterator[Path]:
+    """Hold ``out`` while a command writes it: the folder (created if missing, with its
+    parents) is locked with ``flock`` on the folder itself, so no lock file is left, and
+    a second writer of any bullet-cbf command is refused (:class:`FolderError`).  If the
+    block fails, the folders this call created are removed again while they are empty."""
     out = Path(out)
-    cwd = Path.cwd().resolve()
-    if out.resolve() == cwd or out.resolve() in cwd.parents:
-        raise FolderError(f"--out {out}: is the current folder or holds it; give a new folder")
-    if out.is_symlink():
-        raise FolderError(f"--out {out}: is a symbolic link; give the folder itself")
-    check_writable(out)
-    if out.is_dir() and any(out.iterdir()):  # an empty folder holds nothing to lose
-        other = foreign_entry(out)
-        if other is not None:
-            raise FolderError(
-                f"--out {out}: exists and is not a bullet-cbf run folder ({other}); "
-                f"refusing to replace it: give a new folder"
-            )
+    created = [p for p in (out, *out.parents) if not p.exists()]
+    out.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise FolderError(
+            f"{flag} {out}: another bullet-cbf command is writing into it; wait for it "
+            f"to finish or give another folder"
+        ) from None
+    try:
+        yield out
+    except BaseException:
+        for path in created:  # innermost first
+            try:
+                path.rmdir()
+            except OSError:
+                break
+        raise
+    finally:
+        os.close(fd)  # releases the lock
+
+
+@contextlib.contextmanager
+def writing(
+    out: Path, foreign: Callable[[Path], str | None], what: str, flag: str = "--out"
+) -> Iterator[Path]:
+    """The guard of every command that writes a folder: :func:`check_output_folder`,
+    then :func:`folder_lock` for the block."""
+    check_output_folder(out, foreign, what, flag)
+    with folder_lock(out, flag) as held:
+        yield held
 
 
 def new_sibling_folder(target: Path) -> Path:

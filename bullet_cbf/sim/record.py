@@ -7,6 +7,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from bullet_cbf.learning.algorithm2 import mse
 from bullet_cbf.sim.output import versions
 
@@ -98,3 +100,45 @@ def _learning_summary(sim: Simulation) -> dict[str, Any] | None:
     out["alpha_true"] = [float(x) for x in truth]
     out["alpha_mse"] = mse(out["alpha_estimate"], truth)
     return out
+
+
+def contacts(sim: Simulation, found: list) -> list[dict[str, Any]]:
+    """This tick's new collisions (contacts that were not touching a tick ago), recorded."""
+    touching = {(c.a, c.b) for c in found}
+    new = []
+    for c in found:
+        if (c.a, c.b) not in sim._touching:
+            ev = {"t": round(c.t, 4), "a": c.a, "b": c.b, "impulse": round(c.impulse, 3)}
+            sim.collisions.append(ev)
+            new.append(ev)
+    sim._touching = touching
+    return new
+
+
+def progress(sim: Simulation) -> None:
+    """The closest approach so far, completions and cars that left the road."""
+    if sim._pairs:
+        d = sim._pair_distances
+        k = int(np.argmin(d))
+        if d[k] < sim.min_distance:
+            sim.min_distance, sim.min_distance_pair = float(d[k]), sim._pairs[k]
+    for a in sim.agents.values():
+        if a.completed is None and a.s >= a.goal_s():
+            a.completed = sim.t
+        if not a.off_road and sim.scenario.track.off_road(a.state.x, a.state.y, a.lateral):
+            a.off_road = True
+            sim.events.append({"t": sim.t, "event": "off_road", "vehicle": a.id})
+
+
+def metrics(sim: Simulation, rows: list[dict[str, Any]]) -> None:
+    """This tick's states into the trial metrics (:mod:`bullet_cbf.metrics`)."""
+    state = np.array(
+        [
+            (r["x"], r["y"], r["yaw"], a.state.vx, a.state.vy, r["speed"], r["cmd_speed"],
+             r["nominal_speed"], r["infeasible"])
+            for a, r in zip(sim.agents.values(), rows, strict=True)
+        ]
+    )  # fmt: skip
+    done = np.array([a.completed is not None for a in sim.agents.values()])
+    reach = np.array([a.unreachable for a in sim.agents.values()], dtype=int)
+    sim.metrics.record(sim.t, state, done, reach)

@@ -31,14 +31,24 @@ from bullet_cbf.metrics import TrialMetrics
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, TickArrays
 from bullet_cbf.perception.estimation import TrackerBank
 from bullet_cbf.perception.sensing import NoiseParams, Sensor
-from bullet_cbf.scenario import Scenario, check_controllers, check_seconds
+from bullet_cbf.scenario import (
+    Scenario,
+    ScenarioError,
+    check_controllers,
+    check_duration,
+    check_timeout,
+)
 from bullet_cbf.sim import record
 from bullet_cbf.sim.agent import Agent, Hook, Tick, decide_batches, tick_arrays
-from bullet_cbf.sim.events import EventEngine
+from bullet_cbf.sim.events import EventEngine, burst_noise
 from bullet_cbf.sim.online import OnlineLearning
 from bullet_cbf.world.lowlevel import LowLevel, LowLevelParams
 from bullet_cbf.world.track import ROUTE_END_MARGIN
 from bullet_cbf.world.world import NEAR_DISTANCE, World
+
+
+class SimulationError(RuntimeError):
+    """A simulation used out of order: stepped after its trial ended or after close()."""
 
 
 class Simulation:
@@ -57,8 +67,8 @@ class Simulation:
         if controllers:
             check_controllers(scenario, dict(sorted(controllers.items())), resolve=False)
             scenario = scenario.with_controllers(controllers)
-        check_seconds(duration, "duration")
-        check_seconds(controller_timeout, "controller_timeout")
+        check_duration(scenario, duration, "duration")
+        check_timeout(controller_timeout, "controller_timeout")
         # numba's kernels are compiled (or loaded) now, not inside a controller's budget
         import bullet_cbf.kernels
         import bullet_cbf.world.kernels  # noqa: F401
@@ -87,12 +97,22 @@ class Simulation:
 
     # -- lifecycle -------------------------------------------------------------------
     def reset(self, seed: int) -> None:
-        """Rebuild the world and every car for trial ``seed``."""
+        """Rebuild the world and every car for trial ``seed`` (a whole number >= 0; None:
+        the scenario's); if that fails (a controller that cannot start), the new world is
+        released again."""
+        seed = self.scenario.trial_seed(seed)
         self.close()
         if self.scripts is not None:
             self.scripts.undo(self)  # a noise burst must not outlive its trial
+        try:
+            self._build(seed)
+        except BaseException:
+            self.close()
+            raise
+
+    def _build(self, seed: int) -> None:
         sc, spec = self.scenario, self.scenario.spec
-        self.seed = int(seed)
+        self.seed = seed
         phys = spec.physics
         control_rate = phys.control_rate  # the noise rate divides it (checked at load)
         self.dt = 1.0 / control_rate
@@ -178,10 +198,14 @@ class Simulation:
         gc.collect()
         gc.freeze()
 
-    def set_noise(self, noise: NoiseParams) -> None:
-        """Sense and perturb with ``noise`` from the next tick on (a scripted noise burst);
+    def set_noise(self, noise: NoiseParams | Mapping[str, float]) -> None:
+        """Sense and perturb with ``noise`` from the next tick on (a scripted noise burst):
+        a :class:`NoiseParams`, or the fields a ``noise`` event changes
+        (``{"position_std": 1.5}``, validated like one; ScenarioError naming the field);
         the trackers keep their tuning.  The random streams draw the same numbers whatever
         the values (:mod:`bullet_cbf.perception.sensing`)."""
+        if not isinstance(noise, NoiseParams):
+            noise = burst_noise(self.noise, noise, "set_noise")
         self.noise = noise
         self.sensor.set_params(noise)
 
@@ -236,8 +260,15 @@ class Simulation:
         return self.agents[vehicle].observe(self)
 
     def step(self) -> Tick:
-        """Advance one control tick and return its record."""
-        assert self.world is not None, "simulation is closed"
+        """Advance one control tick and return its record (:class:`SimulationError` once
+        the trial has ended or the simulation is closed: ``reset(seed)`` starts again)."""
+        if self.world is None:
+            raise SimulationError("step(): the simulation is closed; reset(seed) first")
+        if self.ended:
+            raise SimulationError(
+                f"step(): the trial has ended at t = {self.t:g} s "
+                f"({self.stop_reason or 'its duration'}); reset(seed) to run another"
+            )
         clock = time.perf_counter
         t0 = clock()
         self.scripts.before_control(self)
@@ -283,10 +314,10 @@ class Simulation:
         self.t = round((self.ticks + 1) * self.dt, 9)
         self.ticks += 1
         self._read_states()
-        new = self._record_contacts(contacts)
-        self._update_metrics()
+        new = record.contacts(self, contacts)
+        record.progress(self)
         rows = [record.trajectory_row(self, a) for a in self.agents.values()]
-        self._record_metrics(rows)
+        record.metrics(self, rows)
         done = self.t >= self.duration - 1e-9
         tick = Tick(self.t, rows, new, done)
         timing = self.timing
@@ -302,46 +333,15 @@ class Simulation:
         tick.done = tick.done or self.stop_reason is not None
         return tick
 
+    @property
+    def ended(self) -> bool:
+        """The trial is over: its duration has run, or :meth:`stop` was called."""
+        return self.stop_reason is not None or self.t >= self.duration - 1e-9
+
     def stop(self, reason: str) -> None:
         """End the trial after the current tick (``run()`` returns; ``tick.done`` is True)."""
         if self.stop_reason is None:
             self.stop_reason = reason
-
-    def _record_contacts(self, contacts: list) -> list[dict[str, Any]]:
-        touching = {(c.a, c.b) for c in contacts}
-        new = []
-        for c in contacts:
-            if (c.a, c.b) not in self._touching:
-                ev = {"t": round(c.t, 4), "a": c.a, "b": c.b, "impulse": round(c.impulse, 3)}
-                self.collisions.append(ev)
-                new.append(ev)
-        self._touching = touching
-        return new
-
-    def _update_metrics(self) -> None:
-        if self._pairs:
-            d = self._pair_distances
-            k = int(np.argmin(d))
-            if d[k] < self.min_distance:
-                self.min_distance, self.min_distance_pair = float(d[k]), self._pairs[k]
-        for a in self.agents.values():
-            if a.completed is None and a.s >= a.goal_s():
-                a.completed = self.t
-            if not a.off_road and self.scenario.track.off_road(a.state.x, a.state.y, a.lateral):
-                a.off_road = True
-                self.events.append({"t": self.t, "event": "off_road", "vehicle": a.id})
-
-    def _record_metrics(self, rows: list[dict[str, Any]]) -> None:
-        state = np.array(
-            [
-                (r["x"], r["y"], r["yaw"], a.state.vx, a.state.vy, r["speed"], r["cmd_speed"],
-                 r["nominal_speed"], r["infeasible"])
-                for a, r in zip(self.agents.values(), rows, strict=True)
-            ]
-        )  # fmt: skip
-        done = np.array([a.completed is not None for a in self.agents.values()])
-        reach = np.array([a.unreachable for a in self.agents.values()], dtype=int)
-        self.metrics.record(self.t, state, done, reach)
 
     # -- whole runs ----------------------------------------------------------------------
     def run(
@@ -357,8 +357,12 @@ class Simulation:
         ``on_tick(tick)`` is called after every tick; ``keep``: return every tick (see
         :mod:`bullet_cbf.sim.output`), else none (memory flat over long runs);
         ``until``: stop earlier, at the first tick with t ≥ until [s] (no tick when the
-        simulation is there already).
+        simulation is there already; a number, not NaN).
         """
+        if until is not None and (
+            isinstance(until, bool) or not isinstance(until, int | float) or math.isnan(until)
+        ):
+            raise ScenarioError(f"run(until=...): must be a time in seconds, got {until!r}")
         end = math.inf if until is None else until - 1e-9
         ticks: list[Tick] = []
         bar = None
@@ -367,7 +371,7 @@ class Simulation:
 
             total = math.ceil(self.duration / self.dt - 1e-9)
             bar = tqdm(total=total, unit="tick", desc=self.scenario.spec.name, leave=False)
-        done = self.stop_reason is not None or self.t >= self.duration - 1e-9
+        done = self.ended
         while not done and self.t < end:
             tick = self.step()
             done = tick.done

@@ -19,6 +19,7 @@ import ctypes.util
 import itertools
 import os
 import sys
+import weakref
 from dataclasses import dataclass
 
 from bullet_cbf import import_pybullet
@@ -57,6 +58,14 @@ def require_display(hint: str) -> None:
     x11.XCloseDisplay(display)
 
 
+def _disconnect(client: int) -> None:
+    """Release pybullet client ``client`` (a world's finaliser: once, whatever the path)."""
+    try:
+        p.disconnect(physicsClientId=client)
+    except p.error:
+        pass
+
+
 @dataclass(frozen=True)
 class Contact:
     """A recorded collision: time [s], the two bodies' names, normal impulse [N·s]."""
@@ -82,6 +91,16 @@ class World:
         self.physics_dt = 1.0 / physics_rate
         self.substeps = round(physics_rate / control_rate)
         self.client = p.connect(p.GUI if gui else p.DIRECT)
+        c = self.client
+        # the client is released when the world is closed, collected, or fails to build
+        self._release = weakref.finalize(self, _disconnect, c)
+        try:
+            self._build(track, solver_iterations)
+        except BaseException:
+            self.close()
+            raise
+
+    def _build(self, track: Track, solver_iterations: int) -> None:
         c = self.client
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -161,10 +180,7 @@ class World:
 
     def close(self) -> None:
         if self.client >= 0:
-            try:
-                p.disconnect(physicsClientId=self.client)
-            except p.error:
-                pass
+            self._release()
             self.client = -1
 
     def __enter__(self) -> World:

@@ -20,7 +20,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from pydantic import ValidationError
 
 from bullet_cbf import scenario
 from bullet_cbf.cbf import barrier
@@ -291,9 +290,9 @@ def test_hooks_can_act_through_the_engine():
 
         sim.hooks.append(act)
         ticks = sim.run()
-        with pytest.raises(KeyError, match="no vehicle 'sx'"):
+        with pytest.raises(scenario.ScenarioError, match=r"action\.vehicle: no vehicle 'sx'"):
             sim.scripts.apply(sim, {"type": "release", "vehicle": "sx"})
-        with pytest.raises(ValidationError):
+        with pytest.raises(scenario.ScenarioError, match=r"action\.deceleration: Input should"):
             sim.scripts.apply(sim, {"type": "brake", "vehicle": "s1", "deceleration": -1})
     s1 = rows_of(ticks, "s1")
     assert s1[0.5]["cmd_speed"] == pytest.approx(20.0) and s1[0.55]["cmd_speed"] == 12.0
