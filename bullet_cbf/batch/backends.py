@@ -40,6 +40,9 @@ from bullet_cbf.batch.store import BatchError
 MAX_POOL_BREAKS = 3
 """Pool rebuilds before the remaining trials run one process each."""
 
+WORKER_EXIT = 10.0
+"""Seconds a worker may take to exit when the pool closes [s]; then it is terminated."""
+
 CONNECT_TIMEOUT = 3.0
 """Seconds to wait for a Ray address to accept a TCP connection [s]."""
 
@@ -210,9 +213,28 @@ class LocalBackend:
                 raise
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        """Stop the workers; one that does not exit within :data:`WORKER_EXIT` seconds (a
+        controller left a thread running in it, which the worker would wait for forever)
+        is terminated, its trials' rows being written already."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        procs = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False)
+        deadline = time.monotonic() + WORKER_EXIT
+        stuck = 0
+        for proc in procs:
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                stuck += 1
+                proc.terminate()
+        if stuck:
+            print(
+                f"warning: {stuck} worker process(es) did not exit (a thread left running by "
+                "a controller?); terminated them",
+                file=sys.stderr,
+            )
+        pool.shutdown(wait=True)
 
 
 def _check_reachable(address: str) -> None:

@@ -12,6 +12,12 @@ from typing import Any
 
 from bullet_cbf.batch.store import BatchError
 
+MAX_WORKERS = 1024
+"""The most parallel trials (processes or Ray tasks in flight)."""
+MAX_TRIALS = 100_000
+"""The most trials one batch may have (each is a row and, while it runs, a spec in
+memory: checked before anything is allocated)."""
+
 
 @dataclass(frozen=True)
 class BatchOptions:
@@ -40,8 +46,10 @@ class BatchOptions:
         t = self.trials
         if t is not None and (not isinstance(t, int) or isinstance(t, bool) or t < 1):
             raise BatchError(f"--trials: must be a whole number >= 1 (got {t})")
-        if self.workers is not None and self.workers < 1:
-            raise BatchError(f"--workers: must be >= 1 (got {self.workers})")
+        if t is not None and t > MAX_TRIALS:
+            raise BatchError(f"--trials: at most {MAX_TRIALS} trials per batch (got {t})")
+        if self.workers is not None and not 1 <= self.workers <= MAX_WORKERS:
+            raise BatchError(f"--workers: must be >= 1 and <= {MAX_WORKERS} (got {self.workers})")
         if self.seed < 0:
             raise BatchError(f"--seed: must be >= 0 (got {self.seed})")
         try:

@@ -40,8 +40,8 @@ process pool or Ray) is :mod:`bullet_cbf.batch.backends`.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
-import fcntl
 import json
 import sys
 import time
@@ -127,12 +127,13 @@ def run_batch(
         raise BatchError("--trials: must be a whole number >= 1 (got None)")
     controllers = dict(sorted((controllers or {}).items()))
     try:
-        scenario_mod.check_seconds(controller_timeout, "--controller-timeout")
+        scenario_mod.check_timeout(controller_timeout)
         if isinstance(scenario, scenario_mod.Scenario):
             sc, path = scenario, None
         else:
             path = scenario_mod.find(str(scenario))
             sc = scenario_mod.load(path)
+        scenario_mod.check_duration(sc, duration)
         scenario_mod.check_controllers(sc, controllers)
     except scenario_mod.ScenarioError as exc:
         raise BatchError(str(exc)) from None
@@ -149,104 +150,100 @@ def run_batch(
         output.check_writable(out)
     except output.FolderError as exc:
         raise BatchError(str(exc)) from None
-    manifest_path = out / MANIFEST
-    try:
-        old = json.loads(manifest_path.read_text()) if manifest_path.exists() else None
-    except ValueError:
-        raise BatchError(f"{manifest_path}: not valid JSON; refusing to guess") from None
-    if old is not None:
-        check_identity(out, old, identity)
-    elif (out / RESULTS).exists():
-        raise BatchError(f"{out}: has {RESULTS} but no {MANIFEST}; refusing to mix results")
-    elif out.is_dir() and any(out.iterdir()):
-        first = sorted(p.name for p in out.iterdir())[0]
-        raise BatchError(
-            f"--out {out}: is not empty ({first}) and holds no batch ({MANIFEST}); "
-            f"refusing to write into it: give a new or empty folder"
-        )
-    made_backend = isinstance(backend, str)
-    if made_backend:  # first: a bad --ray-address must leave no folder behind
-        backend = make_backend(backend, workers, ray_address)
-    out.mkdir(parents=True, exist_ok=True)
-    lock = open(out / ".lock", "w")
-    try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        lock.close()
+    with contextlib.ExitStack() as held:
+        try:  # first: a second writer is refused before it reads the folder
+            held.enter_context(output.folder_lock(out))
+        except output.FolderError as exc:
+            raise BatchError(str(exc)) from None
+        manifest_path = out / MANIFEST
+        try:
+            old = json.loads(manifest_path.read_text()) if manifest_path.exists() else None
+        except ValueError:
+            raise BatchError(f"{manifest_path}: not valid JSON; refusing to guess") from None
+        if old is not None:
+            check_identity(out, old, identity)
+        elif (out / RESULTS).exists():
+            raise BatchError(f"{out}: has {RESULTS} but no {MANIFEST}; refusing to mix results")
+        elif out.is_dir() and any(out.iterdir()):
+            first = sorted(p.name for p in out.iterdir())[0]
+            raise BatchError(
+                f"--out {out}: is not empty ({first}) and holds no batch ({MANIFEST}); "
+                f"refusing to write into it: give a new or empty folder"
+            )
+        made_backend = isinstance(backend, str)
         if made_backend:
-            backend.close()
-        raise BatchError(f"{out}: another batch is running in this folder") from None
-    try:
-        store = ResultsStore(out / RESULTS)
-        runs = (old or {}).get("runs", [])
-        run = {
-            "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "trials": trials,
-            "ran": None,  # filled in when the run ends (None: interrupted)
-            "backend": backend.name,
-            "workers": backend.workers,
-            "retry_failed": retry_failed,
-            "versions": versions(),
-            "git": git_commit(),
-            "code_sha256": code_sha256(),
-        }
-        manifest = {
-            "format": FORMAT,
-            "identity": identity,
-            "scenario_source": sc.source,
-            "scenario_path": None if path is None else str(path.resolve()),
-            "trials": max(trials, (old or {}).get("trials", 0)),
-            "trial_seed": "numpy.random.SeedSequence([seed, index]).generate_state(1)[0]",
-            "deadlock_time_s": metrics.DEADLOCK_TIME,
-            "runs": [*runs, run],
-        }
-
-        def save_manifest() -> None:
-            write_atomic(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-
-        save_manifest()
-        if not (out / SCENARIO_COPY).exists():
-            write_atomic(out / SCENARIO_COPY, sc.text)
-        if retry_failed:
-            store.drop([i for i, r in store.rows.items() if r.get("status") != "ok"])
-        todo = [i for i in range(trials) if i not in store.rows]
-        made = [r for r in runs if r.get("ran") != 0]
-        if todo and made:
-            for key, what in (("versions", "package versions"), ("code_sha256", "source code")):
-                if made[-1].get(key) != run[key]:
-                    print(
-                        f"warning: {out}: {what} differ from the run that made the last "
-                        f"rows: new rows may not match the old ones",
-                        file=sys.stderr,
-                    )
-        specs = [
-            {
-                "scenario_text": sc.text,
-                "scenario_source": sc.source,
-                "index": i,
-                "trial_seed": trial_seed(seed, i),
-                "controllers": controllers,
-                "duration": duration,
-                "controller_timeout": controller_timeout,
-                "scenario_dir": None if sc.base_dir is None else str(sc.base_dir),
+            backend = make_backend(backend, workers, ray_address)
+        try:
+            store = ResultsStore(out / RESULTS)
+            runs = (old or {}).get("runs", [])
+            run = {
+                "started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                "trials": trials,
+                "ran": None,  # filled in when the run ends (None: interrupted)
+                "backend": backend.name,
+                "workers": backend.workers,
+                "retry_failed": retry_failed,
+                "versions": versions(),
+                "git": git_commit(),
+                "code_sha256": code_sha256(),
             }
-            for i in todo
-        ]
-        t0 = time.perf_counter()
-        perf = _drive(backend, task, specs, store, trials, sc.spec.name, progress, on_row)
-        wall = time.perf_counter() - t0
-        run["ran"] = len(specs)
-        save_manifest()
-        rows = sorted(store.rows.values(), key=lambda r: r["index"])
-        write_atomic(out / "results.csv", rows_csv(rows))
-        doc = {"wall_s": wall, "backend": backend.name, "workers": backend.workers, "trials": perf}
-        write_atomic(out / "perf.json", json.dumps(doc, indent=1) + "\n")
-    finally:
-        if "store" in locals():
-            store.close()
-        if made_backend:
-            backend.close()
-        lock.close()
+            manifest = {
+                "format": FORMAT,
+                "identity": identity,
+                "scenario_source": sc.source,
+                "scenario_path": None if path is None else str(path.resolve()),
+                "trials": max(trials, (old or {}).get("trials", 0)),
+                "trial_seed": "numpy.random.SeedSequence([seed, index]).generate_state(1)[0]",
+                "deadlock_time_s": metrics.DEADLOCK_TIME,
+                "runs": [*runs, run],
+            }
+
+            def save_manifest() -> None:
+                write_atomic(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+
+            save_manifest()
+            if not (out / SCENARIO_COPY).exists():
+                write_atomic(out / SCENARIO_COPY, sc.text)
+            if retry_failed:
+                store.drop([i for i, r in store.rows.items() if r.get("status") != "ok"])
+            todo = [i for i in range(trials) if i not in store.rows]
+            made = [r for r in runs if r.get("ran") != 0]
+            if todo and made:
+                for key, what in (("versions", "package versions"), ("code_sha256", "source code")):
+                    if made[-1].get(key) != run[key]:
+                        print(
+                            f"warning: {out}: {what} differ from the run that made the last "
+                            f"rows: new rows may not match the old ones",
+                            file=sys.stderr,
+                        )
+            specs = [
+                {
+                    "scenario_text": sc.text,
+                    "scenario_source": sc.source,
+                    "index": i,
+                    "trial_seed": trial_seed(seed, i),
+                    "controllers": controllers,
+                    "duration": duration,
+                    "controller_timeout": controller_timeout,
+                    "scenario_dir": None if sc.base_dir is None else str(sc.base_dir),
+                }
+                for i in todo
+            ]
+            t0 = time.perf_counter()
+            perf = _drive(backend, task, specs, store, trials, sc.spec.name, progress, on_row)
+            wall = time.perf_counter() - t0
+            run["ran"] = len(specs)
+            save_manifest()
+            rows = sorted(store.rows.values(), key=lambda r: r["index"])
+            write_atomic(out / "results.csv", rows_csv(rows))
+            doc = {"wall_s": wall, "backend": backend.name, "workers": backend.workers}
+            doc["trials"] = perf
+            write_atomic(out / "perf.json", json.dumps(doc, indent=1) + "\n")
+        finally:
+            if "store" in locals():
+                store.close()
+            if made_backend:
+                backend.close()
     failed = sum(r.get("status") != "ok" for r in rows)
     return BatchResult(out, rows, len(specs), failed, wall, perf)
 

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -58,21 +57,7 @@ class ResultsStore:
         if not self.path.exists():
             return
         data = self.path.read_bytes()
-        good = 0
-        for n, raw in enumerate(data.split(b"\n")[:-1] if data else [], start=1):
-            try:
-                row = json.loads(raw)
-                index = int(row["index"])
-            except (ValueError, KeyError, TypeError):
-                raise BatchError(
-                    f"{self.path}: line {n} is not a result row; refusing to guess "
-                    f"(move the file away to start over)"
-                ) from None
-            if index in self.rows:
-                raise BatchError(f"{self.path}: line {n}: a second row for trial {index}")
-            self.rows[index] = row
-            self.lines[index] = raw.decode()
-            good += len(raw) + 1
+        self.rows, self.lines, good = parse_rows(data, self.path)
         if good < len(data):  # a row cut short by a kill: drop it, the trial runs again
             with open(self.path, "r+b") as fh:
                 fh.truncate(good)
@@ -105,15 +90,39 @@ class ResultsStore:
         self._fh.close()
 
 
+def parse_rows(data: bytes, path: Path) -> tuple[dict[int, dict[str, Any]], dict[int, str], int]:
+    """The rows of ``results.jsonl`` bytes by trial index, their lines, and how many bytes
+    they fill; a last line without its newline (cut short by a kill) is left out.  Any
+    other line that is not a row (a JSON object with an integer ``index``), or a second
+    row for one index, is a :class:`BatchError` naming the file and the line."""
+    rows: dict[int, dict[str, Any]] = {}
+    lines: dict[int, str] = {}
+    good = 0
+    for n, raw in enumerate(data.split(b"\n")[:-1] if data else [], start=1):
+        try:
+            row = json.loads(raw)
+            index = row["index"]
+            if isinstance(index, bool) or not isinstance(index, int):
+                raise TypeError(index)
+        except (ValueError, KeyError, TypeError, RecursionError):
+            raise BatchError(
+                f"{path}: line {n} is not a result row; refusing to guess "
+                f"(move the file away to start over)"
+            ) from None
+        if index in rows:
+            raise BatchError(f"{path}: line {n}: a second row for trial {index}")
+        rows[index] = row
+        lines[index] = raw.decode()
+        good += len(raw) + 1
+    return rows, lines, good
+
+
 def read_rows(folder: Path) -> list[dict[str, Any]]:
-    """Every complete row of a batch folder, sorted by trial index."""
+    """Every complete row of a batch folder, sorted by trial index (read only; a damaged
+    line is a :class:`BatchError`, as when the batch resumes)."""
     path = Path(folder) / RESULTS
-    rows = []
-    for raw in path.read_text().splitlines(keepends=True):
-        if raw.endswith("\n"):
-            with contextlib.suppress(ValueError):
-                rows.append(json.loads(raw))
-    return sorted(rows, key=lambda r: r["index"])
+    rows, _, _ = parse_rows(path.read_bytes(), path)
+    return [rows[i] for i in sorted(rows)]
 
 
 def rows_csv(rows: list[dict[str, Any]]) -> str:
@@ -132,17 +141,23 @@ def rows_csv(rows: list[dict[str, Any]]) -> str:
 
 
 # -- manifest -------------------------------------------------------------------------------
-def git_commit() -> dict[str, Any] | None:
-    """The git commit of the package's checkout (None when not in one)."""
-    root = Path(__file__).resolve().parent.parent
+def git_commit() -> dict[str, Any]:
+    """Which code this is, as far as git can say: ``{"commit", "dirty"}`` of the package's
+    checkout; for an installed copy (``pip install .``, not a checkout) ``commit`` is
+    None and ``checkout`` False, with where pip installed it from (``installed_from``, and
+    the commit when that was a git URL: PEP 610's ``direct_url.json``).  The sources
+    themselves are identified by ``code_sha256`` either way."""
+    root = Path(__file__).resolve().parent.parent  # the package folder
     try:
-        commit = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"],
+        top, commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--show-toplevel", "HEAD"],
             capture_output=True,
             text=True,
             timeout=5,
             check=True,
-        ).stdout.strip()
+        ).stdout.split()
+        if Path(top).resolve() != root.parent:  # e.g. site-packages of a venv in a clone
+            return _installed_from()
         dirty = subprocess.run(
             ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
             capture_output=True,
@@ -150,9 +165,31 @@ def git_commit() -> dict[str, Any] | None:
             timeout=5,
             check=True,
         ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return {"commit": commit, "dirty": bool(dirty)}
+    except (OSError, subprocess.SubprocessError, ValueError):
+        return _installed_from()
+    return {"commit": commit, "dirty": bool(dirty), "checkout": True}
+
+
+def _installed_from() -> dict[str, Any]:
+    """The ``git`` record of a package that is not a git checkout (see :func:`git_commit`)."""
+    from importlib.metadata import PackageNotFoundError, distribution
+
+    out: dict[str, Any] = {"commit": None, "dirty": None, "checkout": False}
+    try:
+        text = distribution("bullet-cbf").read_text("direct_url.json")
+        url = json.loads(text) if text else None
+    except (PackageNotFoundError, ValueError, OSError):
+        url = None
+    if isinstance(url, dict):
+        out["installed_from"] = url.get("url")
+        vcs = url.get("vcs_info")
+        if isinstance(vcs, dict):
+            out["commit"] = vcs.get("commit_id")
+    out["note"] = (
+        "not a git checkout (an installed copy): the commit is unknown unless pip installed "
+        "it from a git URL; code_sha256 identifies the sources"
+    )
+    return out
 
 
 def code_sha256(package: Path | None = None, controllers: Path | None = None) -> str:

@@ -59,9 +59,9 @@ def trial(
     * ``ttc_min`` / ``pet_min`` [s]: SUMO's surrogate safety measures, the smallest
       over all pairs, and the pair (``ttc_min_pair``, ``pet_min_pair``);
     * ``cmd_deviation.<v>`` [m/s]: mean |commanded − nominal speed| over the task
-      window, with ``cmd_deviation_ego`` and ``cmd_deviation_others`` (mean over the
-      others); ``speed_deviation_integral.<v>`` [m]: ∫|speed − nominal| dt over the
-      same window, and its ``_ego`` / ``_others`` forms.  The task window is
+      window (the ego's: ``cmd_deviation.<ego>``, ``ego`` naming it), with
+      ``cmd_deviation_others`` (mean over the others); ``speed_deviation_integral.<v>``
+      [m]: ∫|speed − nominal| dt over the same window, and its ``_others`` form.  The task window is
       [0, task_time], or the whole run when the task did not complete, so both
       methods of a comparison are measured over the same interaction;
     * ``off_road``, ``controller_errors`` (counts), ``sim_time`` [s].
@@ -136,9 +136,7 @@ def _run_trial(
         "off_road": len(summary["off_road"]),
         "controller_errors": len(summary["controller_errors"]),
         "sim_time": _r(summary["duration"]),
-        "cmd_deviation_ego": _r(cmd[ego]),
         "cmd_deviation_others": _r(sum(cmd[v] for v in others) / len(others)) if others else None,
-        "speed_deviation_integral_ego": _r(spd[ego]),
         "speed_deviation_integral_others": (
             _r(sum(spd[v] for v in others) / len(others)) if others else None
         ),
@@ -188,18 +186,45 @@ def folder_trial(folder: Path, index: int) -> FolderTrial:
     ``scenario.toml`` (relative controller paths resolve where the original file was).
     Loading the scenario imports the controllers it names: this is for re-running.
     Raises :class:`BatchError` when ``folder`` holds no batch or no such trial."""
-    from bullet_cbf.scenario import from_text
+    from bullet_cbf.scenario import MAX_FILE_BYTES, ScenarioError, from_text, read_regular
 
     folder = Path(folder)
-    if not (folder / MANIFEST).is_file():
-        raise BatchError(f"{folder}: no {MANIFEST} (not a batch folder)")
-    manifest = json.loads((folder / MANIFEST).read_text())
+    manifest = check_trial(folder, index)
     ident = manifest["identity"]
-    if not 0 <= index < manifest["trials"]:
-        raise BatchError(f"--trial: {folder} has trials 0..{manifest['trials'] - 1}")
     original = manifest.get("scenario_path")
     base = Path(original).parent if isinstance(original, str) else None
-    sc = from_text((folder / SCENARIO_COPY).read_text(), manifest["scenario_source"], base)
+    copy = folder / SCENARIO_COPY
+    try:
+        text = read_regular(copy, MAX_FILE_BYTES).decode("utf-8")
+        sc = from_text(text, str(manifest.get("scenario_source", copy.name)), base)
+    except (OSError, ValueError) as exc:  # ScenarioError too
+        raise BatchError(str(exc) if isinstance(exc, ScenarioError) else f"{copy}: {exc}") from None
     return FolderTrial(
         sc, trial_seed(ident["seed"], index), ident["controllers"], ident["duration"]
     )
+
+
+def check_trial(folder: Path, index: int) -> dict[str, Any]:
+    """The manifest of the batch folder ``folder``, which has a trial ``index`` (read
+    without loading its scenario); BatchError otherwise."""
+    if not (Path(folder) / MANIFEST).is_file():
+        raise BatchError(f"{folder}: no {MANIFEST} (not a batch folder)")
+    manifest = _manifest(Path(folder) / MANIFEST)
+    if not 0 <= index < manifest["trials"]:
+        raise BatchError(f"--trial: {folder} has trials 0..{manifest['trials'] - 1}, not {index}")
+    return manifest
+
+
+def _manifest(path: Path) -> dict[str, Any]:
+    """A batch folder's ``manifest.json``, checked enough to re-run a trial of it."""
+    try:
+        manifest = json.loads(path.read_text())
+        ident, trials = manifest["identity"], manifest["trials"]
+        if not isinstance(ident, dict) or not isinstance(trials, int):
+            raise TypeError
+        seed, controllers = ident["seed"], ident["controllers"]
+        if not isinstance(seed, int) or not isinstance(controllers, dict):
+            raise TypeError
+    except (OSError, ValueError, KeyError, TypeError):
+        raise BatchError(f"{path}: not the manifest of a batch") from None
+    return manifest

@@ -50,33 +50,68 @@ def add_plot_command(sub: argparse._SubParsersAction) -> None:
 def cmd_plot(args: argparse.Namespace) -> None:
     from bullet_cbf.batch import BatchError
     from bullet_cbf.figures import plots
+    from bullet_cbf.figures.folders import PLOT_LAYOUT
     from bullet_cbf.sim import output
 
     out = args.out if args.out is not None else args.folder / output.FIGURES
     try:
         if not args.folder.is_dir():
             raise plots.PlotError(f"{args.folder}: no such folder")
-        output.check_writable(out)
-        if args.fig2:  # before anything is written
-            from bullet_cbf.experiments.alpha_table.layout import form_folders
-
-            if not form_folders(args.folder):
-                raise plots.PlotError(f"--fig2: {args.folder} is not an alpha-table folder")
-        written = plots.plot_folder(args.folder, args.out)
-        if args.video:
-            from bullet_cbf.figures import video
-
-            trial = 0 if args.trial is None else args.trial
-            written.append(video.video_of_folder(args.folder, args.out, trial, announce=print))
-        if args.fig2:
-            from bullet_cbf.experiments.alpha_table.table import rerun_figures
-
-            print(
-                f"--fig2: re-running a trial of {args.folder}: this loads and runs the "
-                f"controllers its scenario names"
-            )
-            written += rerun_figures(args.folder, out, args.trial)
+        if args.trial is not None and not (args.video or args.fig2):
+            raise plots.PlotError("--trial: only with --video or --fig2 (which re-run a trial)")
+        if args.fig2:  # before anything is written or announced
+            _check_fig2(args.folder, args.trial)
+        if args.video and args.trial is not None:
+            _check_trial(args.folder, args.trial)
+        foreign = lambda f: output.foreign_in(f, PLOT_LAYOUT)  # noqa: E731
+        with output.writing(out, foreign, "a folder of bullet-cbf figures"):
+            written = _draw(args, out)
     except (plots.PlotError, output.FolderError, BatchError) as exc:
         raise UserError(str(exc)) from None
     for path in written:
         print(f"wrote {path}")
+
+
+def _draw(args: argparse.Namespace, out: Path) -> list[Path]:
+    """Every figure the options ask for, into ``out`` (held locked)."""
+    from bullet_cbf.figures import plots
+
+    written = plots.plot_folder(args.folder, out)
+    if args.video:
+        from bullet_cbf.figures import video
+
+        trial = 0 if args.trial is None else args.trial
+        written.append(video.video_of_folder(args.folder, out, trial, announce=print))
+    if args.fig2:
+        from bullet_cbf.experiments.alpha_table.table import rerun_figures
+
+        print(
+            f"--fig2: re-running a trial of {args.folder}: this loads and runs the "
+            f"controllers its scenario names"
+        )
+        written += rerun_figures(args.folder, out, args.trial)
+    return written
+
+
+def _check_fig2(folder: Path, trial: int | None) -> None:
+    """--fig2 needs an alpha-table folder, and ``trial`` (if given) one of its trials."""
+    from bullet_cbf.experiments.alpha_table.layout import form_folders
+    from bullet_cbf.figures import plots
+
+    forms = form_folders(folder)
+    if not forms:
+        raise plots.PlotError(f"--fig2: {folder} is not an alpha-table folder")
+    if trial is not None:
+        for form in forms:
+            _check_trial(form / "trials", trial)
+
+
+def _check_trial(folder: Path, trial: int) -> None:
+    """``trial`` is a trial of the batch folder ``folder`` (a run folder has none)."""
+    from bullet_cbf.batch import MANIFEST
+    from bullet_cbf.batch.trial import check_trial
+    from bullet_cbf.figures import plots
+
+    if not (folder / MANIFEST).is_file():
+        raise plots.PlotError(f"--trial: {folder} is not a batch folder (it has no trials)")
+    check_trial(folder, trial)  # BatchError naming the trials it has

@@ -10,7 +10,8 @@ from bullet_cbf import scenario as scenario_mod
 from bullet_cbf.batch.options import BatchOptions
 from bullet_cbf.batch.store import BatchError
 from bullet_cbf.experiments import causality_eval
-from bullet_cbf.sim.output import jsonable
+from bullet_cbf.experiments.report import Column, report_folder, write_table
+from bullet_cbf.sim.output import FILE, jsonable
 
 
 def reproduce_causality(
@@ -19,21 +20,29 @@ def reproduce_causality(
     """Evaluate ``options.trials`` (default 20) trials of ``scenario`` (trial ``i`` with
     the batch rule's seed ``trial_seed(options.seed, i)``) and write
     ``causality.{md,csv,json}`` into ``out``: the AUC per pair type, and the whole
-    :func:`~bullet_cbf.experiments.causality_eval.evaluate` report in the JSON's ``meta``."""
-    from bullet_cbf.batch.trial import trial_seed
-    from bullet_cbf.experiments.report import Column, write_table
-    from bullet_cbf.sim.output import FolderError, check_writable
-
+    :func:`~bullet_cbf.experiments.causality_eval.evaluate` report in the JSON's ``meta``;
+    ``out`` is new, empty or an earlier causality report's folder, and held locked."""
     options = (options or BatchOptions()).with_trials(20)
     if options.retry_failed:
         raise BatchError("--retry-failed: reproduce causality stores no trial rows to retry")
     try:
-        check_writable(out)
         sc = scenario_mod.load(scenario)
         if sc.spec.learning.target is None:
             raise scenario_mod.ScenarioError(f"{sc.source}: the scenario has no [learning] target")
-    except (FolderError, scenario_mod.ScenarioError) as exc:
+    except scenario_mod.ScenarioError as exc:
         raise BatchError(str(exc)) from None
+    with report_folder(Path(out), "causality", CAUSALITY_LAYOUT, "causality.json"):
+        return _evaluate(Path(out), sc, options)
+
+
+CAUSALITY_LAYOUT = {f"causality.{ext}": FILE for ext in ("md", "csv", "json")}
+"""What ``reproduce causality`` writes into its folder (its trials keep no rows)."""
+
+
+def _evaluate(out: Path, sc: scenario_mod.Scenario, options: BatchOptions) -> dict[str, Path]:
+    """The trials, their evaluation and the report (in the guarded folder ``out``)."""
+    from bullet_cbf.batch.trial import trial_seed
+
     seeds = [trial_seed(options.seed, i) for i in range(options.trials)]
     trials = causality_eval.run_trials(
         sc, seeds, options.workers, options.backend, options.ray_address, options.duration
@@ -71,7 +80,7 @@ def reproduce_causality(
         f"{options.trials} {sc.spec.name} trials, seed {options.seed}"
     )
     meta = {"experiment": "causality", "seed": options.seed, "duration": options.duration}
-    return write_table(Path(out), "causality", title, columns, rows, notes, meta | jsonable(rep))
+    return write_table(out, "causality", title, columns, rows, notes, meta | jsonable(rep))
 
 
 def _fmt(x: float | None) -> str:

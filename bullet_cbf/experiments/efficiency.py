@@ -27,7 +27,9 @@ import numpy as np
 
 from bullet_cbf.batch import BatchError, BatchOptions, read_rows, run_batch
 from bullet_cbf.batch.backends import make_backend
-from bullet_cbf.experiments.report import Column, Stat, write_table
+from bullet_cbf.experiments.report import Column, Stat, report_folder, write_table
+from bullet_cbf.figures.folders import PLOT_LAYOUT
+from bullet_cbf.sim.output import FIGURES, FILE, FOLDER
 
 EFFICIENCY_SCENARIOS: dict[str, str] = {
     "ramp_merge_cautious": "ramp: the efficiency scenario (cautious main-lane car)",
@@ -55,6 +57,15 @@ PAPER_EFFICIENCY: dict[str, dict[str, Any]] = {
 }
 """The paper's task completion times, mean ± std [s], 100 trials, and its improvement [%],
 beside each of our scenarios of that experiment (ramp or roundabout)."""
+
+
+EFFICIENCY_LAYOUT = (
+    {f"efficiency.{ext}": FILE for ext in ("md", "csv", "json")}
+    | {FIGURES: PLOT_LAYOUT}
+    | {form: {"*": dict.fromkeys(EFFICIENCY_METHODS, FOLDER)} for form in EFFICIENCY_FORMS}
+)
+"""What ``reproduce efficiency`` writes into its folder: the report, ``figures/``, and one
+batch folder per form, scenario and method (guarded by :func:`run_batch` itself)."""
 
 
 def paper_efficiency(key: str) -> dict[str, Any]:
@@ -122,8 +133,10 @@ def grid_provenance(out: Path, keys: list[tuple[str, str]]) -> tuple[dict[str, A
 
 
 # -- the efficiency experiment --------------------------------------------------------------
-def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
-    v = [r[key] for r in rows if r.get(key) is not None]
+def _mean(rows: list[dict[str, Any]], key: str, ego: bool = False) -> float | None:
+    """The mean of ``key`` over the rows that have it (``ego``: of ``key.<the row's ego>``)."""
+    v = [r.get(f"{key}.{r.get('ego')}" if ego else key) for r in rows]
+    v = [x for x in v if x is not None]
     return float(np.mean(v)) if v else None
 
 
@@ -197,7 +210,7 @@ def efficiency_rows(
             "task_time": Stat.of([censored_time(r) for r in ok]),
             "task_time_paper": paper.get(method),
             "task_time_both": Stat.of([r["task_time"] for r in done if r["index"] in both]),
-            "cmd_deviation_ego": _mean(ok, "cmd_deviation_ego"),
+            "cmd_deviation_ego": _mean(ok, "cmd_deviation", ego=True),
             "cmd_deviation_others": _mean(ok, "cmd_deviation_others"),
             "speed_deviation_integral_others": _mean(ok, "speed_deviation_integral_others"),
             "min_distance": _min(ok, "min_distance"),
@@ -300,31 +313,32 @@ def reproduce_efficiency(
     from bullet_cbf.sim.output import versions
 
     options = (options or BatchOptions()).with_trials(100)
-    trials, seed = options.trials, options.seed
-    keys = efficiency_scenarios(scenarios, forms)
-    grid = run_grid(out, keys, EFFICIENCY_METHODS, options)
-    rows = efficiency_rows(grid)
-    provenance, warnings = grid_provenance(out, list(grid))
-    meta = {
-        "batches": provenance,
-        "experiment": "efficiency",
-        "trials": trials,
-        "seed": seed,
-        "duration": options.duration,
-        "methods": EFFICIENCY_METHODS,
-        "scenarios": {k: EFFICIENCY_SCENARIOS.get(k.rsplit("/", 1)[-1], "") for k in keys},
-        "versions": versions(),
-        "git": git_commit(),
-    }
-    title = f"Task efficiency: impact-aware vs CBF-QP ego ({trials} paired trials, seed {seed})"
-    notes = [*warnings, *EFFICIENCY_NOTES]
-    paths = write_table(out, "efficiency", title, EFFICIENCY_COLUMNS, rows, notes, meta)
-    if figure:
-        from bullet_cbf.figures.efficiency import representative_figure
+    with report_folder(out, "efficiency", EFFICIENCY_LAYOUT, "efficiency.json"):
+        trials, seed = options.trials, options.seed
+        keys = efficiency_scenarios(scenarios, forms)
+        grid = run_grid(out, keys, EFFICIENCY_METHODS, options)
+        rows = efficiency_rows(grid)
+        provenance, warnings = grid_provenance(out, list(grid))
+        meta = {
+            "batches": provenance,
+            "experiment": "efficiency",
+            "trials": trials,
+            "seed": seed,
+            "duration": options.duration,
+            "methods": EFFICIENCY_METHODS,
+            "scenarios": {k: EFFICIENCY_SCENARIOS.get(k.rsplit("/", 1)[-1], "") for k in keys},
+            "versions": versions(),
+            "git": git_commit(),
+        }
+        title = f"Task efficiency: impact-aware vs CBF-QP ego ({trials} paired trials, seed {seed})"
+        notes = [*warnings, *EFFICIENCY_NOTES]
+        paths = write_table(out, "efficiency", title, EFFICIENCY_COLUMNS, rows, notes, meta)
+        if figure:
+            from bullet_cbf.figures.efficiency import representative_figure
 
-        paths |= representative_figure(
-            out, grid, keys, EFFICIENCY_METHODS, duration=options.duration
-        )
+            paths |= representative_figure(
+                out, grid, keys, EFFICIENCY_METHODS, duration=options.duration
+            )
     return paths
 
 

@@ -1,20 +1,42 @@
 """A report of our numbers with the paper's beside them: one table written as Markdown,
 CSV and JSON (:func:`write_table`; :class:`Column`, :class:`Stat`), shared by every
-paper experiment."""
+paper experiment; and the guard of a ``reproduce`` folder (:func:`report_folder`)."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bullet_cbf.batch.store import BatchError
+from bullet_cbf.sim import output
 from bullet_cbf.sim.output import write_atomic
+
+
+@contextlib.contextmanager
+def report_folder(out: Path, experiment: str, layout: output.Layout, report: str) -> Iterator[Path]:
+    """The guard of ``reproduce experiment``'s folder ``out``, the one every writing
+    command uses (:func:`bullet_cbf.sim.output.writing`): ``out`` is new, empty or this
+    experiment's own earlier output (nothing but ``layout``, and its JSON report
+    ``report``, when there, is this experiment's), and is held locked for the block.
+    A refusal is the :class:`~bullet_cbf.batch.BatchError` of a user error."""
+    try:
+        with output.writing(
+            out,
+            lambda f: output.report_entry(f, layout, report, experiment),
+            f"a 'reproduce {experiment}' folder",
+        ) as held:
+            yield held
+    except output.FolderError as exc:
+        raise BatchError(str(exc)) from None
 
 
 @dataclass(frozen=True)

@@ -5,8 +5,6 @@ CMS index of every pair of the target over time, the truly active intervals shad
 
 from __future__ import annotations
 
-import csv
-import json
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -14,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from bullet_cbf import scenario as scenario_mod
+from bullet_cbf.figures.reading import read_json, read_table
 
 
 def _read_records(source: str | Path | list[dict[str, Any]]) -> tuple[list[dict], dict]:
@@ -26,27 +25,27 @@ def _read_records(source: str | Path | list[dict[str, Any]]) -> tuple[list[dict]
     if path.is_dir():
         summary = path / "summary.json"
         if summary.exists():
-            learning = json.loads(summary.read_text()).get("learning") or {}
-            meta = {k: learning[k] for k in ("threshold", "lag", "gate_h_max") if k in learning}
+            learning = read_json(summary).get("learning") or {}
+            if isinstance(learning, dict):
+                meta = {k: learning[k] for k in ("threshold", "lag", "gate_h_max") if k in learning}
         path = path / "causality.csv"
     if not path.exists():
         raise FileNotFoundError(
             f"{path}: no causality.csv (run a scenario with a [learning] target)"
         )
-    rows = []
-    with open(path, newline="") as fh:
-        for r in csv.DictReader(fh):
-            rows.append(
-                {
-                    "t": float(r["t"]),
-                    "target": r["target"],
-                    "neighbour": r["neighbour"],
-                    "h": float(r["h"]) if r["h"] not in ("", "None") else None,
-                    "index": float(r["index"]) if r["index"] not in ("", "None") else 0.0,
-                    "causal": int(float(r["causal"] or 0)),
-                    "truth_active": int(float(r["truth_active"] or 0)),
-                }
-            )
+    numbers = ("t", "h", "index", "causal", "truth_active")
+    rows = [
+        {
+            "t": float(r["t"]),
+            "target": r["target"],
+            "neighbour": r["neighbour"],
+            "h": float(r["h"]) if r["h"] not in ("", "None") else None,
+            "index": float(r["index"]) if r["index"] not in ("", "None") else 0.0,
+            "causal": int(float(r["causal"] or 0)),
+            "truth_active": int(float(r["truth_active"] or 0)),
+        }
+        for r in read_table(path, ("target", "neighbour", *numbers), numbers)
+    ]
     return rows, meta
 
 

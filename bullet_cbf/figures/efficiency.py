@@ -12,7 +12,6 @@ without running anything.
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 from typing import Any
 
@@ -93,8 +92,10 @@ def representative_figure(
 
 
 def _read(path: Path) -> list[dict[str, Any]]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
+    from bullet_cbf.figures.reading import read_table
+
+    numbers = ("t", "speed", "cmd_speed", "nominal_speed", "safety_radius")
+    return read_table(path, ("method", "vehicle", "distance_to_ego", *numbers), numbers)
 
 
 def draw(path: Path, folder: Path, title: str = "") -> list[Path]:

@@ -8,6 +8,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from bullet_cbf.sim.output import FILE, Layout
+
 
 def run_scenario_files(folder: Path, summary: dict[str, Any]) -> list[tuple[Path, Path | None]]:
     """The files that may hold a run folder's scenario, in the order to try them, each
@@ -32,3 +34,26 @@ def run_scenario_files(folder: Path, summary: dict[str, Any]) -> list[tuple[Path
     if isinstance(name, str) and name.isidentifier():
         found.append((SCENARIOS_DIR / f"{name}.toml", None))
     return [(path, base) for path, base in found if path.is_file()]
+
+
+FIGURE_STEMS = (
+    "control_deviation",
+    "distance",
+    "causality",
+    "completion_times",
+    "alpha_errors",
+    "representative_seed",
+    "alpha_plane_*",
+    "alpha_time_*",
+)
+"""Every figure ``plot`` and ``reproduce`` draw (``.png``, ``.pdf``)."""
+FIGURE_FILES: Layout = {f"{s}.{e}": FILE for s in FIGURE_STEMS for e in ("png", "pdf")} | {
+    "*.gif": FILE,
+    "representative_seed.csv": FILE,
+    "alpha_trace_*.csv": FILE,
+}
+"""The files of a figures folder (a :data:`bullet_cbf.sim.output.Layout`): the figures,
+``--video``'s GIFs and the data files drawn beside two of them."""
+PLOT_LAYOUT: Layout = FIGURE_FILES | {"*": FIGURE_FILES}
+"""What ``plot`` writes into its ``--out`` folder: figures, and one subfolder of them per
+barrier form of an alpha-table folder."""

@@ -23,14 +23,17 @@ and plotting a results folder someone sent must not run their code.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bullet_cbf.figures.reading import (
+    PlotError,
+    read_json,
+    read_trajectory,
+)
 from bullet_cbf.figures.style import (  # noqa: F401 (re-exported: the figures' style)
     DPI,
     EGO_COLOUR,
@@ -43,34 +46,7 @@ from bullet_cbf.figures.style import (  # noqa: F401 (re-exported: the figures' 
 )
 
 
-class PlotError(ValueError):
-    """The folder has nothing to plot (a user error: exit 2)."""
-
-
 # -- run folders ----------------------------------------------------------------------------
-def read_trajectory(folder: Path) -> dict[str, dict[str, np.ndarray]]:
-    """``trajectory.csv`` as {vehicle: {column: array}} (empty cells are NaN)."""
-    path = folder / "trajectory.csv"
-    per: dict[str, dict[str, list]] = {}
-    with open(path, newline="") as fh:
-        for row in csv.DictReader(fh):
-            cols = per.setdefault(row["vehicle"], {})
-            for k, v in row.items():
-                if k == "vehicle":
-                    continue
-                cols.setdefault(k, []).append(v)
-    out = {}
-    for vid, cols in per.items():
-        arrays = {}
-        for k, vs in cols.items():
-            try:
-                arrays[k] = np.array([float(v) if v != "" else math.nan for v in vs])
-            except ValueError:
-                arrays[k] = np.array(vs, dtype=object)  # text columns (``active``)
-        out[vid] = arrays
-    return out
-
-
 def safety_radius(folder: Path, summary: dict[str, Any], ego: str) -> tuple[float, str]:
     """R_safe of the ego [m] and where it came from.
 
@@ -102,9 +78,10 @@ def _radius_in_toml(path: Path, ego: str) -> float | None:
     import tomllib
 
     from bullet_cbf.scenario import Defaults
+    from bullet_cbf.scenario.load import MAX_FILE_BYTES, read_regular
 
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = tomllib.loads(read_regular(path, MAX_FILE_BYTES).decode("utf-8"))
         vehicle = next(v for v in data["vehicles"] if v.get("id") == ego)
         radius = vehicle.get("safety_radius", data.get("defaults", {}).get("safety_radius"))
     except (OSError, ValueError, KeyError, TypeError, AttributeError, StopIteration):
@@ -118,7 +95,7 @@ def plot_run(folder: Path, out: Path) -> list[Path]:
     for name in ("trajectory.csv", "summary.json"):
         if not (folder / name).exists():
             raise PlotError(f"{folder}: no {name} (not a run folder)")
-    summary = json.loads((folder / "summary.json").read_text())
+    summary = read_json(folder / "summary.json")
     traj = read_trajectory(folder)
     ids = list(traj)
     ego, others = ids[0], ids[1:]
@@ -344,11 +321,15 @@ def plot_folder(folder: Path, out: Path | None = None) -> list[Path]:
     if not folder.is_dir():
         raise PlotError(f"{folder}: no such folder")
     out = Path(out) if out is not None else folder / "figures"
+    from bullet_cbf.batch import BatchError
+
     try:
         return _plot_folder(folder, out)
     except PlotError:
         raise
-    except (ValueError, KeyError, TypeError, IndexError) as exc:  # a damaged or foreign file
+    except BatchError as exc:  # a damaged results.jsonl (read_rows names the line)
+        raise PlotError(str(exc)) from None
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:  # a damaged file
         raise PlotError(f"{folder}: cannot read its files: {type(exc).__name__}: {exc}") from None
 
 
@@ -360,8 +341,9 @@ def _plot_folder(folder: Path, out: Path) -> list[Path]:
     if (folder / "trajectory.csv").exists():
         return plot_run(folder, out)
     if (folder / RESULTS).exists():
-        manifest = json.loads((folder / "manifest.json").read_text())
-        ident = manifest["identity"]
+        ident = read_json(folder / "manifest.json").get("identity")
+        if not isinstance(ident, dict) or not isinstance(ident.get("scenario"), str):
+            raise PlotError(f"{folder / 'manifest.json'}: no 'identity' of a batch")
         method = (ident.get("controllers") or {}).get("ego") or "scenario controllers"
         return plot_completion({(ident["scenario"], method): read_rows(folder)}, out)
     forms = form_folders(folder)

@@ -12,13 +12,14 @@ figures of :mod:`bullet_cbf.figures.plots`, a video executes the folder's scenar
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from PIL import Image
+
+from bullet_cbf.figures.reading import read_json
 
 FRAME_SIZE = 480
 """Frame width and height [px]: 3 px/m on the roundabout, 7 px/m on the ramp."""
@@ -101,7 +102,7 @@ def _run_source(folder: Path) -> tuple[Any, int, dict[str, str], float | None, s
     from bullet_cbf.figures.folders import run_scenario_files
     from bullet_cbf.figures.plots import PlotError
 
-    summary = json.loads((folder / "summary.json").read_text())
+    summary = read_json(folder / "summary.json")
     want = summary.get("scenario_sha256")
     candidates = run_scenario_files(folder, summary)
     for cand, base in candidates:
@@ -154,7 +155,7 @@ def video_of_folder(
     out = Path(out) if out is not None else folder / "figures"
     if (folder / "summary.json").exists():
         what = "the run"
-        given = json.loads((folder / "summary.json").read_text()).get("controllers")
+        given = read_json(folder / "summary.json").get("controllers")
     elif (folder / MANIFEST).exists():
         what = f"trial {trial}"
         given = None

@@ -139,8 +139,10 @@ def test_the_deviation_metrics_are_means_and_integrals_over_the_task_window() ->
     row = trial("ramp_merge", trial_seed(0, 1), duration=SHORT)
     # the task does not complete in 3 s: the window is the whole run (60 ticks of 0.05 s)
     assert row["task_time"] is None
-    assert row["cmd_deviation_ego"] == row["cmd_deviation.ego"] >= 0
+    assert row["ego"] == "ego" and row["cmd_deviation.ego"] >= 0
     assert row["cmd_deviation_others"] == row["cmd_deviation.s1"]
+    # one column per quantity: no second name for the ego's value (results.csv)
+    assert not [k for k in row if k.endswith("_ego")]
     # ∫|s − s̄| dt over 3 s is at most 3 s × the largest speed gap (speed ≤ 25 m/s)
     assert 0 <= row["speed_deviation_integral.ego"] <= SHORT * 25
 
@@ -245,7 +247,8 @@ def test_a_trial_that_raises_is_recorded_as_failed_and_the_batch_goes_on(
     assert 0 < len(odd) < n  # both kinds in this batch
     assert {r["index"] for r in res.rows if r["status"] == "failed"} == odd
     bad = next(r for r in res.rows if r["status"] == "failed")
-    assert bad["error"].startswith("RuntimeError: odd seed")
+    # the controller's reset raised: a controller error naming the car and the method
+    assert bad["error"].startswith("ControllerError: s1's controller: Boom.reset: RuntimeError")
     assert "Traceback" in bad["traceback"] and "boom.py" in bad["traceback"]
     assert res.failed == len(odd)
     # deterministic failures are not retried by a plain rerun ...

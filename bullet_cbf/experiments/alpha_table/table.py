@@ -43,6 +43,9 @@ from bullet_cbf.experiments.alpha_table.trial import (
     run_trial,
     trial_row,
 )
+from bullet_cbf.experiments.report import report_folder
+from bullet_cbf.figures.folders import PLOT_LAYOUT
+from bullet_cbf.sim.output import FIGURES, FILE, FOLDER
 
 __all__ = [  # the trial's names stay importable from here (PaceCar: the scenarios' "controller")
     "LAYOUT",
@@ -217,6 +220,13 @@ def _notes(counts: dict[str, Any], layout: TableLayout, duration: float | None) 
 
 ALPHA_FORMS = ("hocbf", "paper")
 """Barrier forms of the drivers, one table each (every car of a trial in the same form)."""
+ALPHA_TABLE_LAYOUT = {"alpha_table.md": FILE, FIGURES: PLOT_LAYOUT} | {
+    form: {f"alpha_table.{e}": FILE for e in ("md", "csv", "json")}
+    | {"trials": FOLDER, FIGURES: PLOT_LAYOUT}
+    for form in ALPHA_FORMS
+}
+"""What ``reproduce alpha-table`` writes into its folder: both tables, and per form its
+table, its trials' batch folder (guarded by :func:`run_batch` itself) and figures."""
 
 
 def reproduce_alpha_table(
@@ -234,11 +244,12 @@ def reproduce_alpha_table(
     options = (options or BatchOptions()).with_trials(200)
     paths: dict[str, Path] = {}
     parts = []
-    for form in forms:
-        mine = _reproduce_form(out / form, form, options, figures)
-        parts.append(mine["md"].read_text())
-        paths |= {f"{form}_{k}": v for k, v in mine.items()}
-    write_atomic(out / "alpha_table.md", "\n".join(parts))
+    with report_folder(out, "alpha-table", ALPHA_TABLE_LAYOUT, "hocbf/alpha_table.json"):
+        for form in forms:
+            mine = _reproduce_form(out / form, form, options, figures)
+            parts.append(mine["md"].read_text())
+            paths |= {f"{form}_{k}": v for k, v in mine.items()}
+        write_atomic(out / "alpha_table.md", "\n".join(parts))
     return {"md": out / "alpha_table.md"} | paths
 
 
