@@ -129,6 +129,12 @@ def on_sigint(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+def listen_for_ctrl_c() -> Any:
+    """Install :func:`on_sigint` (no Ctrl-C seen yet); returns the handler it replaced."""
+    _USER_INTERRUPT.clear()
+    return signal.signal(signal.SIGINT, on_sigint)
+
+
 def contained(exc: BaseException) -> bool:
     """True when ``exc``, raised out of a controller's code, is that controller's error
     (its car brakes, the error is logged and the run goes on): any Exception, an overrun

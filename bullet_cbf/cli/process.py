@@ -23,9 +23,9 @@ def user_interrupts() -> Any:
         return None
     if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         return None
-    from bullet_cbf.containment import on_sigint
+    from bullet_cbf.containment import listen_for_ctrl_c
 
-    return signal.signal(signal.SIGINT, on_sigint)
+    return listen_for_ctrl_c()
 
 
 def restore_interrupts(previous: Any) -> None:
