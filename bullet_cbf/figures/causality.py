@@ -15,7 +15,7 @@ from bullet_cbf import scenario as scenario_mod
 from bullet_cbf.figures.reading import read_json, read_table
 
 
-def _read_records(source: str | Path | list[dict[str, Any]]) -> tuple[list[dict], dict]:
+def read_records(source: str | Path | list[dict[str, Any]]) -> tuple[list[dict], dict]:
     """(records, learning summary: threshold, lag, gate_h_max when known) from a run
     folder, a causality.csv or a list of records."""
     if not isinstance(source, str | Path):
@@ -81,7 +81,7 @@ def figure_cms(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records, meta = _read_records(run_dir_or_records)
+    records, meta = read_records(run_dir_or_records)
     if not records:
         raise ValueError("no causality records to plot")
     thr = threshold if threshold is not None else meta.get("threshold", 0.5)

@@ -97,6 +97,10 @@ def plot_run(folder: Path, out: Path) -> list[Path]:
             raise PlotError(f"{folder}: no {name} (not a run folder)")
     summary = read_json(folder / "summary.json")
     traj = read_trajectory(folder)
+    if (folder / "causality.csv").exists():  # every file read before anything is drawn
+        from bullet_cbf.figures.causality import read_records
+
+        read_records(folder)
     ids = list(traj)
     ego, others = ids[0], ids[1:]
     colours = dict(zip(others, others_colours(len(others)), strict=True))

@@ -289,6 +289,19 @@ def test_truncation_at_the_duration():
     env.close()
 
 
+def test_stepping_past_the_end_of_an_episode_raises_like_the_pettingzoo_env():
+    env = gym.make("bullet_cbf/Roundabout-v0", duration=0.2)
+    env.reset(seed=0)
+    for _ in range(4):
+        *_, terminated, truncated, _ = env.step(np.array([0.0], dtype=np.float32))
+    assert truncated and not terminated
+    with pytest.raises(gym.error.ResetNeeded, match="the episode has ended"):
+        env.step(np.array([0.0], dtype=np.float32))
+    env.reset(seed=1)  # and a reset starts the next one
+    env.step(np.array([0.0], dtype=np.float32))
+    env.close()
+
+
 def test_scripted_events_take_the_ego_and_end_the_episode():
     """A scripted set_speed on the ego overrides the agent (info says so) and a scripted
     end_trial truncates the episode; the filter keeps reporting throughout."""
@@ -352,6 +365,44 @@ def test_close_releases_the_pybullet_client():
     obs, _ = env.reset(seed=0)  # and the env can start again
     assert obs in env.observation_space
     env.close()
+
+
+def _clients() -> int:
+    return sum(p.getConnectionInfo(i)["isConnected"] for i in range(256))
+
+
+def test_no_client_leaks_from_50_dropped_envs_or_failed_constructions(tmp_path):
+    """Envs dropped without close() (the gymnasium wrapper, the bare env and the PettingZoo
+    env) release their pybullet clients, and so does every env that fails to start."""
+    pytest.importorskip("pettingzoo")
+    from bullet_cbf.envs import parallel_env
+
+    before = _clients()
+    for k in range(50):
+        if k % 3 == 0:
+            env = gym.make("bullet_cbf/RampMerge-v0")
+            env.reset(seed=k)
+        elif k % 3 == 1:
+            env = ScenarioEnv("ramp_merge")
+            env.reset(seed=k)
+        else:
+            env = parallel_env("ramp_merge")
+            env.reset(seed=k)
+        del env
+    assert _clients() == before
+    raises = tmp_path / "raises.py"
+    raises.write_text(
+        "class InReset:\n    def reset(self):\n        raise RuntimeError('no')\n"
+        "    def act(self, obs):\n        return 1.0\n"
+    )
+    for _ in range(5):
+        with pytest.raises(ValueError):  # refused when made
+            ScenarioEnv("ramp_merge", controllers={"s1": "no_such_controller"})
+        env = ScenarioEnv("ramp_merge", controllers={"s1": f"{raises}:InReset"})
+        with pytest.raises(ValueError, match=r"InReset\.reset: RuntimeError: no"):
+            env.reset(seed=0)  # the simulation failed to start: its world is released
+        del env
+    assert _clients() == before
 
 
 def test_bad_arguments_are_clear_errors():

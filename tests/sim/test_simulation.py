@@ -1,0 +1,160 @@
+"""The Simulation's API used wrongly, and what it owns (bullet_cbf.sim.simulation, issue 24).
+
+* Misuse is an error that names the thing: a bad seed, a noise change that is not
+  noise, an unknown scripted action, a step after ``close()`` or after the trial ended,
+  ``run(until=nan)``, a duration shorter than one tick.
+* Every pybullet client is released: after failed constructions and after dropped
+  simulations (the world's finaliser), whatever the path.
+* A controller gets read-only views: one that mutates its observation changes nothing
+  that the log, the learner or the other cars read.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+
+import pytest
+from test_scenario_cli import ramp_text
+
+import bullet_cbf
+from bullet_cbf import scenario
+from bullet_cbf.scenario import ScenarioError
+from bullet_cbf.sim import Simulation, output
+from bullet_cbf.sim.simulation import SimulationError
+
+p = bullet_cbf.import_pybullet()
+
+
+def ramp() -> scenario.Scenario:
+    return scenario.loads(ramp_text(), "ramp_merge.toml")
+
+
+def clients() -> int:
+    """pybullet clients connected in this process."""
+    return sum(p.getConnectionInfo(i)["isConnected"] for i in range(256))
+
+
+@pytest.mark.parametrize("seed", ["x", -1, 1.5, True, None])
+def test_a_bad_seed_names_the_seed(seed: object) -> None:
+    if seed is None:  # the scenario's own seed
+        with Simulation(ramp(), seed=seed, duration=0.1) as sim:
+            assert sim.seed == ramp().spec.seed
+        return
+    with pytest.raises(ScenarioError, match=r"^seed: must be a whole number >= 0, got "):
+        Simulation(ramp(), seed=seed)
+
+
+def test_misuse_of_a_running_simulation_names_the_call() -> None:
+    sim = Simulation(ramp(), seed=1, duration=0.1)
+    with pytest.raises(ScenarioError, match=r"^set_noise: position_stdd: unknown key"):
+        sim.set_noise({"position_stdd": 1.0})
+    with pytest.raises(ScenarioError, match=r"^set_noise: position_std: Input should be"):
+        sim.set_noise({"position_std": -1.0})
+    with pytest.raises(ScenarioError, match=r"^set_noise: expected NoiseParams or a mapping"):
+        sim.set_noise(0.5)
+    sim.set_noise({"position_std": 1.5})  # what a noise event may change
+    assert sim.noise.position_std == 1.5 and sim.sensor.params.position_std == 1.5
+    with pytest.raises(ScenarioError, match=r"^scripts\.apply: action: unknown action type"):
+        sim.scripts.apply(sim, {"type": "teleport", "vehicle": "s1"})
+    with pytest.raises(ScenarioError, match=r"^run\(until=\.\.\.\): must be a time"):
+        sim.run(until=math.nan)
+    ticks = sim.run()
+    assert len(ticks) == 2 and sim.ended  # 0.1 s: two ticks
+    with pytest.raises(SimulationError, match=r"^step\(\): the trial has ended at t = 0\.1 s"):
+        sim.step()
+    assert sim.run() == []  # run() at the end: no tick, no error
+    sim.close()
+    with pytest.raises(SimulationError, match=r"^step\(\): the simulation is closed"):
+        sim.step()
+    sim.reset(2)  # and it starts again
+    assert sim.step().t == pytest.approx(0.05)
+    sim.close()
+
+
+def test_a_duration_shorter_than_one_tick_is_refused_everywhere(tmp_path, capsys) -> None:
+    from test_scenario_cli import one_error, run_cli, write_ramp
+
+    with pytest.raises(ScenarioError, match=r"^duration: 1e-09 s is shorter than one control"):
+        Simulation(ramp(), duration=1e-9)
+    rc, _, err = run_cli(capsys, "run", write_ramp(tmp_path), "--duration", "1e-9", "--out", "o")
+    assert rc == 2 and one_error(err).startswith("--duration: 1e-09 s is shorter than one")
+    text = ramp_text().replace("duration = 12.0", "duration = 0.01")
+    with pytest.raises(ScenarioError, match=r"^ramp_merge\.toml: duration: 0\.01 s is shorter"):
+        scenario.loads(text, "ramp_merge.toml")
+
+
+def test_no_client_is_left_by_failed_constructions_or_dropped_simulations(tmp_path) -> None:
+    raises = tmp_path / "raises.py"
+    raises.write_text(
+        "class InReset:\n    def reset(self):\n        raise RuntimeError('no')\n"
+        "    def act(self, obs):\n        return 1.0\n"
+    )
+    gc.collect()
+    before = clients()
+    sc = ramp()
+    for bad in (
+        {"seed": "x"},
+        {"seed": -1},
+        {"controllers": {"ego": "no_such_controller"}},
+        {"controllers": {"ego": f"{raises}:InReset"}},
+    ):
+        for _ in range(12):  # 48 failed constructions
+            with pytest.raises(ValueError):  # ScenarioError, ControllerError
+                Simulation(sc, **bad)
+    assert clients() == before
+    for _ in range(50):  # dropped without close(), mid-trial
+        sim = Simulation(sc, seed=3)
+        sim.step()
+        del sim
+    assert clients() == before
+    gc.collect()
+    assert clients() == before
+
+
+# -- read-only observations ----------------------------------------------------------------------
+VANDAL = """
+class Polite:
+    def act(self, obs):
+        return 10.0
+
+
+class Vandal:
+    def act(self, obs):
+        for attempt in (
+            lambda: obs.others.clear(),
+            lambda: obs.learned.clear(),
+            lambda: obs.causality.clear(),
+            lambda: obs.alpha.__setitem__(0, 99.0),
+            lambda: obs.prior_alpha.__setitem__(0, 99.0),
+            lambda: next(iter(obs.others.values())).position.__setitem__(0, 0.0),
+        ):
+            try:
+                attempt()
+            except (TypeError, ValueError, AttributeError, StopIteration):
+                pass  # refused: read-only
+        mine = dict(obs.others)  # a copy of its own may be changed freely
+        mine.clear()
+        return 10.0
+"""
+
+
+def test_a_controller_that_mutates_its_observation_changes_nothing_else(tmp_path) -> None:
+    """The ego (whose estimates are logged and learned from) vandalises what it is
+    handed: the run writes the same bytes as with a controller that does not."""
+    path = tmp_path / "vandal.py"
+    path.write_text(VANDAL)
+    sc = ramp()
+    files = {}
+    for cls in ("Polite", "Vandal"):
+        with Simulation(sc, seed=4, duration=2.0, controllers={"ego": f"{path}:{cls}"}) as sim:
+            ticks = sim.run()
+            assert sim.controller_errors == []
+            files[cls] = (
+                output.trajectory_csv(ticks),
+                output.causality_csv(sim.online.records),
+                sim.agents["ego"].alpha.tolist(),
+            )
+    assert files["Vandal"] == files["Polite"]
+    rows = files["Vandal"][0].splitlines()
+    assert rows[-1].split(",")[14] != ""  # est_x of s1: the ego's estimate is logged
