@@ -13,14 +13,16 @@ def add_plot_command(sub: argparse._SubParsersAction) -> None:
     plot = sub.add_parser(
         "plot",
         help="paper-style figures of a run, batch or reproduce folder",
-        description="Figures into OUT (default FOLDER/figures), each as PNG (200 dpi) and "
-        "PDF. A run folder: control_deviation.png/.pdf, distance.png/.pdf, and with "
-        "causality.csv causality.png/.pdf. A batch or 'reproduce efficiency' folder: "
+        description="Figures into OUT (default FOLDER/figures). A run folder: "
+        "control_deviation.png/.pdf, distance.png/.pdf, and with causality.csv "
+        "causality.png/.pdf. A batch or 'reproduce efficiency' folder: "
         "completion_times.png/.pdf. A 'reproduce alpha-table' folder: alpha_errors.png/.pdf, "
-        "and with --fig2 Fig. 2a/2b (alpha_plane_trial<N>.png, alpha_time_trial<N>.png, "
-        "alpha_trace_trial<N>.csv). Plotting reads only the folder's files and never runs "
-        "its controllers; --video and --fig2 re-run a trial (running the scenario's "
-        "controllers).",
+        "and with --fig2 Fig. 2a/2b, PNG only (alpha_plane_trial<N>.png, "
+        "alpha_time_trial<N>.png) with the trace alpha_trace_trial<N>.csv; --video: a GIF. "
+        "PNGs are 200 dpi. OUT must be new, empty or a folder of such figures; it is locked "
+        "while written. Plotting reads only the folder's files (each checked: a damaged one "
+        "is an error naming it) and never runs its controllers; --video and --fig2 re-run a "
+        "trial (running the scenario's controllers).",
     )
     plot.add_argument(
         "folder", type=Path, help="a run, batch or reproduce (efficiency, alpha-table) folder"

@@ -314,6 +314,8 @@ def test_local_and_ray_backends_give_identical_rows(tmp_path: Path) -> None:
         (["--trials", "0"], ["--trials", ">= 1"]),
         (["--trials", "-3"], ["--trials", ">= 1"]),
         (["--trials", "2", "--workers", "0"], ["--workers", ">= 1"]),
+        (["--trials", "1000000000"], ["--trials", "at most 100000 trials"]),
+        (["--trials", "2", "--workers", "5000"], ["--workers", "<= 1024"]),
         (["--trials", "2", "--seed", "-1"], ["--seed"]),
         (["--trials", "2", "--duration", "0"], ["--duration"]),
         (["--trials", "2", "--controller", "nobody=cbf_qp"], ["nobody", "--controller"]),
@@ -476,3 +478,29 @@ def test_the_code_hash_covers_every_subpackage(tmp_path: Path) -> None:
     assert code_sha256(pkg, ctl) == before
     (pkg / "sub" / "b.py").rename(pkg / "b.py")  # the same text in another module
     assert code_sha256(pkg, ctl) != before
+
+
+def test_the_manifest_says_which_code_ran_also_when_not_a_checkout(monkeypatch) -> None:
+    """In a checkout: the commit; an installed copy (no git, or site-packages inside some
+    other repository) says it is not a checkout and where pip installed it from, never a
+    bare null."""
+    import subprocess
+
+    from bullet_cbf.batch import store
+
+    here = batch.git_commit()
+    assert here["checkout"] is True and len(here["commit"]) == 40
+
+    def no_git(*args, **kwargs):
+        raise FileNotFoundError("git")
+
+    def other_repo(*args, **kwargs):
+        return subprocess.CompletedProcess(args, 0, stdout="/somewhere/else\n" + "a" * 40 + "\n")
+
+    for fake in (no_git, other_repo):
+        monkeypatch.setattr(store.subprocess, "run", fake)
+        got = batch.git_commit()
+        assert got["checkout"] is False and got["commit"] is None, got
+        assert "not a git checkout" in got["note"]
+        source = got.get("installed_from")  # pip's direct_url.json, when pip installed it
+        assert source is None or source.startswith(("file://", "http", "git"))

@@ -67,6 +67,52 @@ def test_batch_and_plot_help_list_their_outputs(capsys) -> None:
     assert "alpha-table" in text and "never runs its controllers" in text
 
 
+def test_the_readme_names_every_option_of_every_command() -> None:
+    """The README's synopses and prose name every option each command takes (--no-progress,
+    bench --quick, --retry-failed were missing once)."""
+    import argparse
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    missing = [
+        f"{name} {opt}"
+        for name, command in sub.choices.items()
+        for action in command._actions
+        for opt in action.option_strings
+        if opt.startswith("--") and opt != "--help" and f"{opt}" not in readme
+    ]
+    assert missing == []
+    synopsis = next(ln for ln in readme.splitlines() if ln.startswith("`bullet-cbf run SCENARIO"))
+    for opt in sub.choices["run"]._option_string_actions:
+        if opt.startswith("--") and opt != "--help":
+            assert opt in synopsis, opt
+
+
+def test_plot_help_says_which_figures_have_no_pdf(capsys) -> None:
+    text = help_text(capsys, "plot")
+    assert "alpha_plane_trial<N>.png" in text and "PNG only" in text
+    assert "alpha_plane_trial<N>.png/.pdf" not in text
+
+
+def test_a_trial_that_is_not_there_is_refused_before_any_rerun_is_announced(
+    tmp_path: Path, capsys
+) -> None:
+    from bullet_cbf import batch
+
+    folder = tmp_path / "b"
+    folder.mkdir()
+    ident = {"scenario": "ramp_merge", "controllers": {}, "seed": 0, "duration": None}
+    (folder / batch.MANIFEST).write_text(json.dumps({"identity": ident, "trials": 2}))
+    (folder / batch.RESULTS).write_text(batch.encode_row({"index": 0, "status": "ok"}) + "\n")
+    rc, out, err = run_cli(capsys, "plot", folder, "--video", "--trial", 99)
+    assert rc == 2
+    assert one_error(err) == f"--trial: {folder} has trials 0..1, not 99"
+    assert "re-running" not in out and not (folder / "figures").exists()
+    rc, _, err = run_cli(capsys, "plot", folder, "--trial", 1)
+    assert rc == 2 and "--trial: only with --video or --fig2" in one_error(err)
+
+
 @pytest.mark.parametrize(
     ("simulated", "wall", "text"),
     [(12.0, 1.0, "12x"), (3.0, 2.0, "1.5x"), (1.0, 3.2, "0.31x"), (0.05, 100.0, "0.0005x")],
