@@ -74,6 +74,27 @@ class CtrlC:
         return 10.0
 
 
+class Weird:
+    def act(self, obs):
+        class Speed:
+            def __float__(self):
+                raise SystemExit("from __float__")
+
+        return Speed()
+
+
+class BadKey:
+    def batch_key(self):
+        raise SystemExit("from batch_key")
+
+    @classmethod
+    def act_batch(cls, controllers, view, cars):
+        return [1.0] * len(controllers)
+
+    def act(self, obs):
+        return 1.0
+
+
 class Threads:
     def __init__(self):
         threading.Thread(target=time.sleep, args=(3600,), name="forever").start()
@@ -158,6 +179,15 @@ def test_a_controller_that_exits_or_interrupts_itself_is_a_controller_error(
     with Simulation(scenario.load(ramp), controllers={"ego": f"{bad}:Exits"}) as sim:
         sim.step()  # the API too (no CLI handler): an exit in act is contained
         assert sim.controller_errors[0]["error"] == "SystemExit: 3"
+
+
+def test_an_exit_from_the_controllers_other_code_is_contained_too(bad: Path, tmp_path) -> None:
+    """Its output's ``__float__`` and its ``batch_key`` are the controller's code as well."""
+    sc = scenario.load(write_ramp(tmp_path))
+    for cls, said in (("Weird", "from __float__"), ("BadKey", "from batch_key")):
+        with Simulation(sc, controllers={"s1": f"{bad}:{cls}"}, duration=0.2) as sim:
+            sim.run()
+            assert [e["error"] for e in sim.controller_errors] == [f"SystemExit: {said}"] * 4
 
 
 def test_exits_while_loading_are_controller_errors_naming_the_controller(

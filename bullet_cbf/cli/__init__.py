@@ -305,12 +305,15 @@ def _options(args: argparse.Namespace) -> BatchOptions:
 
 @contextlib.contextmanager
 def _batch_errors() -> Iterator[None]:
-    """Batch input errors exit 2; Ctrl-C keeps the finished rows and exits 130."""
+    """Batch input errors (and a scenario's or controller's, wherever they surface) exit
+    2; Ctrl-C keeps the finished rows and exits 130."""
     from bullet_cbf.batch import BatchError
+    from bullet_cbf.control import ControllerError
+    from bullet_cbf.scenario import ScenarioError
 
     try:
         yield
-    except BatchError as exc:
+    except (BatchError, ScenarioError, ControllerError) as exc:
         raise UserError(str(exc)) from None
     except KeyboardInterrupt:
         print(

@@ -24,9 +24,12 @@ from bullet_cbf import control
 from bullet_cbf.envs.config import apply_config
 from bullet_cbf.envs.encoding import ObservationEncoder, encoder_for
 from bullet_cbf.envs.seats import DRIVER_SPEC, RewardWeights, Seat, fallback_controller
-from bullet_cbf.scenario import Scenario, ScenarioError, load, shipped_names
+from bullet_cbf.scenario import MAX_VEHICLES, Scenario, ScenarioError, load, shipped_names
 from bullet_cbf.sim import Simulation, Tick
 from bullet_cbf.world import render
+
+MAX_RENDER_SIZE = 4096
+"""The largest ``rgb_array`` frame [px] (checked before anything is allocated)."""
 
 
 def display_available() -> bool:
@@ -110,8 +113,13 @@ class EnvOptions:
 
     def __post_init__(self) -> None:
         check_render_mode(self.render_mode)
-        if not self.render_half_width > 0 or self.render_size < 16:
-            raise ValueError("render_half_width > 0 and render_size >= 16 required")
+        if not self.render_half_width > 0 or not 16 <= self.render_size <= MAX_RENDER_SIZE:
+            raise ValueError(
+                f"render_half_width > 0 and 16 <= render_size <= {MAX_RENDER_SIZE} required"
+            )
+        k = self.neighbours
+        if k is not None and not 0 <= k <= MAX_VEHICLES:  # checked before spaces are built
+            raise ValueError(f"neighbours: must be from 0 to {MAX_VEHICLES} (got {k})")
         d = self.duration
         if d is not None and not (math.isfinite(d) and d > 0):
             raise ValueError(f"duration: must be a positive number of seconds (got {d})")

@@ -27,6 +27,7 @@ def reproduce_causality(
         raise BatchError("--retry-failed: reproduce causality stores no trial rows to retry")
     try:
         sc = scenario_mod.load(scenario)
+        scenario_mod.check_duration(sc, options.duration)
         if sc.spec.learning.target is None:
             raise scenario_mod.ScenarioError(f"{sc.source}: the scenario has no [learning] target")
     except scenario_mod.ScenarioError as exc:

@@ -169,7 +169,9 @@ class Agent:
                     speed, infeasible = float(out), False
                 if not math.isfinite(speed):
                     raise ValueError(f"returned a non-finite speed ({speed})")
-            except Exception as bad:
+            except BaseException as bad:  # its output's own __float__ may raise anything
+                if not control.contained(bad):
+                    raise
                 exc = bad
         if exc is not None:
             a.errors += 1
@@ -237,17 +239,23 @@ def tick_arrays(sim: Simulation) -> TickArrays:
 def decide_batches(sim: Simulation) -> dict[str, Any]:
     """Run the batched controllers (:meth:`~bullet_cbf.control.Controller.batch_key`):
     one call per group, within one time budget; each car's output (or the exception
-    of its group's call) by id."""
+    of its group's call, or of its own ``batch_key``) by id."""
     groups: dict[tuple, list[int]] = {}
     agents = list(sim.agents.values())
+    out: dict[str, Any] = {}
     for k, a in enumerate(agents):
-        key = control.batch_key(a.controller)
+        try:
+            key = control.batch_key(a.controller)
+        except BaseException as exc:  # the controller's own code: its error, its car brakes
+            if not control.contained(exc):
+                raise
+            out[a.id] = exc
+            continue
         if key is not None:
             groups.setdefault((type(a.controller), key, a.barrier), []).append(k)
     if not groups:
-        return {}
+        return out
     view = tick_arrays(sim)
-    out: dict[str, Any] = {}
     for (cls, _, _), cars in groups.items():
         members = [agents[k] for k in cars]
         try:

@@ -165,6 +165,24 @@ def test_a_batch_folder_with_a_users_file_is_refused_and_its_own_resumed(
     assert not (folder / ".lock").exists()  # the lock is on the folder itself
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [("run",), ("batch", "--trials", "1"), *(("reproduce", e, "--trials", "1") for e in REPRODUCE)],
+    ids=lambda a: " ".join(a[:2]),
+)
+def test_every_verb_refuses_a_duration_shorter_than_one_tick(
+    argv: tuple, made: dict[str, Path], tmp_path: Path, capsys
+) -> None:
+    scenario = () if argv[0] == "reproduce" else (made["ramp"],)
+    out = tmp_path / "out"
+    rc, _, err = run_cli(
+        capsys, *argv[:1], *scenario, *argv[1:], "--duration", "1e-9", "--out", out
+    )
+    assert rc == 2, err
+    assert one_error(err).startswith("--duration: 1e-09 s is shorter than one control tick")
+    assert not out.exists()
+
+
 # -- a folder being written is locked ---------------------------------------------------------
 WRITERS = {
     "run": lambda ramp, out, made: ("run", ramp, "--duration", "1", "--no-progress", "--out", out),

@@ -405,6 +405,17 @@ def test_no_client_leaks_from_50_dropped_envs_or_failed_constructions(tmp_path):
     assert _clients() == before
 
 
+def test_sizes_are_bounded_before_anything_is_allocated():
+    import time
+
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match="render_size <= 4096"):
+        ScenarioEnv("ramp_merge", render_size=10**6)
+    with pytest.raises(ValueError, match=r"neighbours: must be from 0 to 100 \(got 1000000000\)"):
+        ScenarioEnv("ramp_merge", neighbours=10**9)
+    assert time.perf_counter() - t0 < 5.0
+
+
 def test_bad_arguments_are_clear_errors():
     with pytest.raises(ValueError, match="scenario") as err:
         gym.make("bullet_cbf/Scenario-v0")
