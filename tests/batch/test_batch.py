@@ -139,8 +139,10 @@ def test_the_deviation_metrics_are_means_and_integrals_over_the_task_window() ->
     row = trial("ramp_merge", trial_seed(0, 1), duration=SHORT)
     # the task does not complete in 3 s: the window is the whole run (60 ticks of 0.05 s)
     assert row["task_time"] is None
-    assert row["cmd_deviation_ego"] == row["cmd_deviation.ego"] >= 0
+    assert row["ego"] == "ego" and row["cmd_deviation.ego"] >= 0
     assert row["cmd_deviation_others"] == row["cmd_deviation.s1"]
+    # one column per quantity: no second name for the ego's value (results.csv)
+    assert not [k for k in row if k.endswith("_ego")]
     # ∫|s − s̄| dt over 3 s is at most 3 s × the largest speed gap (speed ≤ 25 m/s)
     assert 0 <= row["speed_deviation_integral.ego"] <= SHORT * 25
 
@@ -245,7 +247,8 @@ def test_a_trial_that_raises_is_recorded_as_failed_and_the_batch_goes_on(
     assert 0 < len(odd) < n  # both kinds in this batch
     assert {r["index"] for r in res.rows if r["status"] == "failed"} == odd
     bad = next(r for r in res.rows if r["status"] == "failed")
-    assert bad["error"].startswith("RuntimeError: odd seed")
+    # the controller's reset raised: a controller error naming the car and the method
+    assert bad["error"].startswith("ControllerError: s1's controller: Boom.reset: RuntimeError")
     assert "Traceback" in bad["traceback"] and "boom.py" in bad["traceback"]
     assert res.failed == len(odd)
     # deterministic failures are not retried by a plain rerun ...
@@ -311,6 +314,8 @@ def test_local_and_ray_backends_give_identical_rows(tmp_path: Path) -> None:
         (["--trials", "0"], ["--trials", ">= 1"]),
         (["--trials", "-3"], ["--trials", ">= 1"]),
         (["--trials", "2", "--workers", "0"], ["--workers", ">= 1"]),
+        (["--trials", "1000000000"], ["--trials", "at most 100000 trials"]),
+        (["--trials", "2", "--workers", "5000"], ["--workers", "<= 1024"]),
         (["--trials", "2", "--seed", "-1"], ["--seed"]),
         (["--trials", "2", "--duration", "0"], ["--duration"]),
         (["--trials", "2", "--controller", "nobody=cbf_qp"], ["nobody", "--controller"]),
@@ -473,3 +478,29 @@ def test_the_code_hash_covers_every_subpackage(tmp_path: Path) -> None:
     assert code_sha256(pkg, ctl) == before
     (pkg / "sub" / "b.py").rename(pkg / "b.py")  # the same text in another module
     assert code_sha256(pkg, ctl) != before
+
+
+def test_the_manifest_says_which_code_ran_also_when_not_a_checkout(monkeypatch) -> None:
+    """In a checkout: the commit; an installed copy (no git, or site-packages inside some
+    other repository) says it is not a checkout and where pip installed it from, never a
+    bare null."""
+    import subprocess
+
+    from bullet_cbf.batch import store
+
+    here = batch.git_commit()
+    assert here["checkout"] is True and len(here["commit"]) == 40
+
+    def no_git(*args, **kwargs):
+        raise FileNotFoundError("git")
+
+    def other_repo(*args, **kwargs):
+        return subprocess.CompletedProcess(args, 0, stdout="/somewhere/else\n" + "a" * 40 + "\n")
+
+    for fake in (no_git, other_repo):
+        monkeypatch.setattr(store.subprocess, "run", fake)
+        got = batch.git_commit()
+        assert got["checkout"] is False and got["commit"] is None, got
+        assert "not a git checkout" in got["note"]
+        source = got.get("installed_from")  # pip's direct_url.json, when pip installed it
+        assert source is None or source.startswith(("file://", "http", "git"))
