@@ -3,6 +3,9 @@
 A backend takes a task (a module-level function, picklable by name: by default
 :func:`bullet_cbf.batch.trial.run_task`) and picklable trial specs, and yields each
 trial's result (``{"row": ..., "perf": ...}``) as it finishes, in completion order.
+The specs are pulled lazily, at most ``workers`` ahead of the finished ones, so that
+a caller can make the next spec from the results so far (a falsification search asks
+its optimiser for the next point after it has told it the last result).
 Both call the same task on the same specs, so the rows are the same whichever backend
 runs them.
 
@@ -24,13 +27,14 @@ runs them.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import multiprocessing
 import os
 import resource
 import socket
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol
@@ -55,7 +59,7 @@ class Backend(Protocol):
     workers: int
 
     def map_unordered(
-        self, specs: list[dict[str, Any]], task: Task
+        self, specs: Iterable[dict[str, Any]], task: Task
     ) -> Iterator[dict[str, Any]]: ...
 
     def close(self) -> None: ...
@@ -168,16 +172,32 @@ class LocalBackend:
                 proc.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
 
-    def map_unordered(self, specs: list[dict[str, Any]], task: Task) -> Iterator[dict[str, Any]]:
-        pending = {s["index"]: s for s in specs}
+    def map_unordered(
+        self, specs: Iterable[dict[str, Any]], task: Task
+    ) -> Iterator[dict[str, Any]]:
+        source = iter(specs)
+        pending: dict[int, dict[str, Any]] = {}  # pulled from ``source``, not finished
+
+        def pull() -> Iterator[dict[str, Any]]:
+            # lazily, at most ``workers`` in flight: a spec may depend on earlier results
+            while len(pending) < self.workers:
+                spec = next(source, None)
+                if spec is None:
+                    return
+                pending[spec["index"]] = spec
+                yield spec
+
         breaks = 0
         with _worker_env():
             try:
-                while pending and breaks <= MAX_POOL_BREAKS:
+                while breaks <= MAX_POOL_BREAKS:
                     pool = self._get_pool()
                     futures: dict[Future, int] = {
                         pool.submit(task, s): i for i, s in pending.items()
                     }
+                    futures |= {pool.submit(task, s): s["index"] for s in pull()}
+                    if not futures:
+                        break
                     try:
                         while futures:
                             done, _ = wait(futures, return_when=FIRST_COMPLETED)
@@ -186,6 +206,7 @@ class LocalBackend:
                                 result = fut.result()  # BrokenProcessPool propagates
                                 del pending[i]
                                 yield result
+                            futures |= {pool.submit(task, s): s["index"] for s in pull()}
                     except BrokenProcessPool:
                         breaks += 1
                         print(
@@ -194,14 +215,15 @@ class LocalBackend:
                             file=sys.stderr,
                         )
                         self._discard_pool()
-                for i, spec in list(pending.items()):  # isolation: one process per trial
+                # isolation: one process per trial, the unfinished ones and the rest
+                for spec in itertools.chain(list(pending.values()), source):
                     pool = self._get_pool(1)
                     try:
                         result = pool.submit(task, spec).result()
                     except BrokenProcessPool:
                         result = died(spec, "WorkerDied: the worker process died in this trial")
                         self._discard_pool()
-                    del pending[i]
+                    pending.pop(spec["index"], None)
                     yield result
                 if breaks > MAX_POOL_BREAKS:
                     self._discard_pool()  # the one-process pool is not the batch's size
@@ -272,18 +294,24 @@ class RayBackend:
         self.workers = workers or max(cpus, 1)
         self._remotes: dict[Task, Any] = {}
 
-    def map_unordered(self, specs: list[dict[str, Any]], task: Task) -> Iterator[dict[str, Any]]:
+    def map_unordered(
+        self, specs: Iterable[dict[str, Any]], task: Task
+    ) -> Iterator[dict[str, Any]]:
         ray = self._ray
         if task not in self._remotes:
             self._remotes[task] = ray.remote(num_cpus=1, max_retries=2)(task)
         remote = self._remotes[task]
-        queue = list(reversed(specs))
+        source = iter(specs)
         inflight: dict[Any, dict[str, Any]] = {}
         try:
-            while queue or inflight:
-                while queue and len(inflight) < self.workers:
-                    spec = queue.pop()
+            while True:
+                while len(inflight) < self.workers:
+                    spec = next(source, None)
+                    if spec is None:
+                        break
                     inflight[remote.remote(spec)] = spec
+                if not inflight:
+                    break
                 ready, _ = ray.wait(list(inflight), num_returns=1)
                 spec = inflight.pop(ready[0])
                 try:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import time
 import traceback
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -37,6 +38,8 @@ def trial(
     index: int = 0,
     catch: bool = True,
     controller_timeout: float | None = None,
+    hooks: Sequence[Callable[[Any, Any], None]] = (),
+    fields: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Run one trial and return its result row (flat: ``name`` or ``name.vehicle`` keys).
 
@@ -66,16 +69,16 @@ def trial(
       methods of a comparison are measured over the same interaction;
     * ``off_road``, ``controller_errors`` (counts), ``sim_time`` [s].
 
-    With ``catch`` an exception becomes a row with ``status = "failed"``, ``error``
-    and ``traceback``; otherwise it propagates.
+    ``hooks`` are added to the simulation's (``f(sim, tick)`` after every tick) and
+    ``fields(summary)`` adds its columns to the row (how a falsification search measures
+    its objective in the same trial).  With ``catch`` an exception (in them too) becomes
+    a row with ``status = "failed"``, ``error`` and ``traceback``; otherwise it
+    propagates.
     """
     head = {"index": int(index), "trial_seed": int(seed)}
     try:
-        return (
-            head
-            | {"status": "ok"}
-            | _run_trial(scenario, seed, controllers, duration, controller_timeout)
-        )
+        row = _run_trial(scenario, seed, controllers, duration, controller_timeout, hooks, fields)
+        return head | {"status": "ok"} | row
     except Exception as exc:
         if not catch:
             raise
@@ -88,6 +91,8 @@ def _run_trial(
     controllers: dict[str, str] | None,
     duration: float | None,
     controller_timeout: float | None = None,
+    hooks: Sequence[Callable[[Any, Any], None]] = (),
+    fields: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     from bullet_cbf import scenario as scenario_mod
     from bullet_cbf.sim import Simulation
@@ -106,6 +111,7 @@ def _run_trial(
         duration=duration,
         controller_timeout=controller_timeout,
     ) as sim:
+        sim.hooks.extend(hooks)
         sim.run(keep=False)
         summary = sim.summary()
     ids = list(summary["completion_time"])[:-1]  # every vehicle, then "task"
@@ -151,6 +157,8 @@ def _run_trial(
         row[f"cmd_deviation.{v}"] = _r(cmd[v])
         row[f"speed_deviation_integral.{v}"] = _r(spd[v])
     row["ego"] = ego
+    if fields is not None:
+        row.update(fields(summary))
     return row
 
 

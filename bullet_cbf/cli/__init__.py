@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from bullet_cbf.cli.errors import USAGE_ERROR, UserError
+from bullet_cbf.cli.falsify import add_falsify_command
 from bullet_cbf.cli.plot import add_plot_command
 from bullet_cbf.cli.run import run_trial
 
@@ -248,6 +249,7 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
     rep.set_defaults(func=_cmd_reproduce, trials=None)  # None: the experiment's own default
 
     add_plot_command(sub)
+    add_falsify_command(sub)
 
 
 TRIALS_FAILED = 1

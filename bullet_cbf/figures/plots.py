@@ -359,6 +359,12 @@ def _plot_folder(folder: Path, out: Path) -> list[Path]:
 
     if (folder / "trajectory.csv").exists():
         return plot_run(folder, out)
+    from bullet_cbf.falsify.folder import is_falsify_folder
+
+    if is_falsify_folder(folder):
+        from bullet_cbf.figures.falsify import plot_falsify_folder
+
+        return plot_falsify_folder(folder, out)
     if (folder / RESULTS).exists():
         manifest = json.loads((folder / "manifest.json").read_text())
         ident = manifest["identity"]

@@ -52,6 +52,12 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def written_number(v: float) -> float:
+    """``v`` as the CSV files of a run hold it (six decimals; NaN for an empty cell)."""
+    text = _fmt(v)
+    return float(text) if text else math.nan
+
+
 def rows_csv(rows: Iterable[dict[str, Any]], columns: list[str]) -> str:
     """CSV text of ``rows`` (dicts) in ``columns`` order, with byte-stable number formats."""
     buf = io.StringIO()
