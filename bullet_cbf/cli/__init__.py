@@ -219,15 +219,19 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
 
     rep = sub.add_parser(
         "reproduce",
-        help="reproduce a paper experiment: efficiency, alpha-table, causality",
+        help="reproduce an experiment: efficiency, alpha-table, causality, falsification",
         description="Reproduce a paper experiment and write its report beside the paper's "
         "numbers (Markdown, CSV, JSON): efficiency (Sec. IV-B, efficiency.*), alpha-table "
         "(Table I, alpha_table.* and Fig. 2a/2b), causality (the ego's CMS labels scored "
         "against the target's active constraints, ROC AUC per pair type: causality.*; "
-        "its trials are not stored, so a rerun runs them all again).",
+        "its trials are not stored, so a rerun runs them all again), falsification (random, tpe "
+        "and cmaes searches of a space, --trials evaluations each, --searches seeds from "
+        "--seed: falsification.*, one falsify folder per search).",
     )
     rep.add_argument(
-        "experiment", choices=["efficiency", "alpha-table", "causality"], help="which experiment"
+        "experiment",
+        choices=["efficiency", "alpha-table", "causality", "falsification"],
+        help="which experiment",
     )
     rep.add_argument(
         "--barrier",
@@ -241,10 +245,18 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
         help="causality: a scenario with a [learning] target, file or shipped name "
         "(default roundabout)",
     )
+    rep.add_argument(
+        "--space",
+        help="falsification: a space file or shipped space (default ramp_paper_form)",
+    )
+    rep.add_argument(
+        "--searches", type=int, help="falsification: search seeds per sampler (default 3)"
+    )
     _batch_options(
         rep,
         100,
-        "trials (>= 1; default as in the paper: efficiency 100, alpha-table 200; causality 20)",
+        "trials (>= 1; default as in the paper: efficiency 100, alpha-table 200; causality "
+        "20; falsification: evaluations per search, 200)",
     )
     rep.set_defaults(func=_cmd_reproduce, trials=None)  # None: the experiment's own default
 
@@ -324,16 +336,24 @@ def _batch_errors() -> Iterator[None]:
 def _cmd_reproduce(args: argparse.Namespace) -> None:
     from bullet_cbf import experiments
 
-    own = {"barrier": args.barrier, "scenario": args.scenario}
-    takes = {"causality": ("scenario",)}.get(args.experiment, ("barrier",))
+    own = {
+        "barrier": args.barrier,
+        "scenario": args.scenario,
+        "space": args.space,
+        "searches": args.searches,
+    }
+    takes = {"causality": ("scenario",), "falsification": ("space", "searches")}.get(
+        args.experiment, ("barrier",)
+    )
     for name, value in own.items():
         if value is not None and name not in takes:
             raise UserError(f"--{name}: not an option of 'reproduce {args.experiment}'")
     kwargs: dict[str, object] = {}
     if args.barrier:
         kwargs["forms"] = tuple(dict.fromkeys(args.barrier))
-    if args.scenario is not None:
-        kwargs["scenario"] = args.scenario
+    for name in ("scenario", "space", "searches"):
+        if own[name] is not None:
+            kwargs[name] = own[name]
     with _batch_errors():
         paths = experiments.reproduce(args.experiment, args.out, _options(args), **kwargs)
     print(paths["md"].read_text(), end="")

@@ -19,10 +19,11 @@ EXPERIMENTS = {
     "efficiency": "bullet_cbf.experiments.efficiency:reproduce_efficiency",
     "alpha-table": "bullet_cbf.experiments.alpha_table.table:reproduce_alpha_table",
     "causality": "bullet_cbf.experiments.causality_report:reproduce_causality",
+    "falsification": "bullet_cbf.experiments.falsification:reproduce_falsification",
 }
 """``bullet-cbf reproduce NAME`` → ``module:function`` that runs it and writes its report
 (paper Sec. IV-B; paper Table I, α-estimation accuracy; the CMS labels of Fig. 1 scored
-against the target's active constraints)."""
+against the target's active constraints; the falsification samplers compared, issue 25)."""
 
 
 def reproduce(

@@ -157,7 +157,16 @@ def loads_space(text: str, source: str = "<space>", path: Path | None = None) ->
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return space_from_dict(data, source, text, path)
+
+
+def space_from_dict(
+    data: Any, source: str = "<space>", text: str | None = None, path: Path | None = None
+) -> Space:
+    """Validate a space given as a dict (as :func:`loads_space` does its parsed text)."""
     try:
+        if not isinstance(data, dict):
+            raise ScenarioError(f"(top level): must be a table, got {type(data).__name__}")
         spec = validate_strict(SpaceSpec, data)
     except ScenarioError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
@@ -179,6 +188,10 @@ def loads_space(text: str, source: str = "<space>", path: Path | None = None) ->
             trial = copy.deepcopy(base)
             _apply(trial, p.path, float(end), f"{source}: param[{i}].path")
             _validate(trial, f"{source}: param[{i}] ({p.path} = {end:g})", sc)
+    if text is None:
+        import json
+
+        text = json.dumps(data, sort_keys=True, default=str)
     space = Space(spec, source, text, path, sc, base)
     if spec.objective == "stl":
         from bullet_cbf.falsify.objective import check_formula
@@ -191,7 +204,11 @@ def _scenario_of(name: str, folder: Path, source: str) -> Scenario:
     """The space's scenario: a file relative to the space's folder, else a shipped name."""
     local = folder / name
     try:
-        if local.is_file():
+        is_file = local.is_file()
+    except (OSError, ValueError):  # a name no file can have (a NUL byte, too long)
+        is_file = False
+    try:
+        if is_file:
             return scenario_mod.load(local)
         if name in scenario_mod.shipped_names():
             return scenario_mod.load(name)

@@ -219,3 +219,34 @@ def plot_falsify_folder(folder: Path, out: Path) -> list[Path]:
         fig = counterexample_figure(cx, base, f"Counterexample 01 of {title}")
         written += save_figure(fig, out, "counterexample")
     return written
+
+
+SAMPLER_COLOURS = {"random": "0.45", "tpe": EGO_COLOUR, "cmaes": "#d8401f"}
+
+
+def save_convergence_by_sampler(
+    curves: dict[str, list[list[float]]], objective: str, title: str, out: Path
+) -> Path:
+    """Best objective so far per sampler: the median over its searches and the min–max
+    band, into ``out/figures/convergence_by_sampler.png`` (and ``.pdf``)."""
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        for sampler, runs in curves.items():
+            if not runs:
+                continue
+            n = min(len(r) for r in runs)
+            y = np.array([r[:n] for r in runs], dtype=float)
+            x = np.arange(1, n + 1)
+            colour = SAMPLER_COLOURS.get(sampler, "0.2")
+            ax.fill_between(x, np.nanmin(y, 0), np.nanmax(y, 0), color=colour, alpha=0.15, lw=0)
+            label = f"{sampler} (median of {len(runs)})"
+            ax.step(x, np.nanmedian(y, 0), where="post", color=colour, lw=1.8, label=label)
+        ax.axhline(0.0, color="k", ls="--", lw=1.0, label=THRESHOLD.get(objective, "0"))
+        ax.set(
+            xlabel="evaluations",
+            ylabel=f"best so far: {UNITS.get(objective, objective)}",
+            title=f"Falsification — {title}",
+        )
+        ax.legend(loc="upper right", framealpha=0.9)
+        fig.tight_layout()
+        return save_figure(fig, out / "figures", "convergence_by_sampler")[0]
