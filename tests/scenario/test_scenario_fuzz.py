@@ -4,10 +4,12 @@ Three kinds of input (hypothesis, a bounded number of examples each, in the defa
 suite): random bytes as a scenario *file*; the shipped ramp text with random edits
 (cut, inserted, replaced characters); and the ramp scenario as a dict with random
 changes over its schema — any value replaced by a random one (wrong types, NaN/inf,
-huge numbers, nested tables), keys deleted, unknown keys added.  Whatever comes in,
-the loader either returns a Scenario or raises a ScenarioError with a one-line
-message naming the source; any other exception (or a RuntimeWarning, which pytest
-turns into an error for bullet_cbf modules) fails the test.
+huge numbers, nested tables), keys deleted, unknown keys added.  The same three for
+the falsify space loader (:mod:`bullet_cbf.falsify.space`), with paths into every kind
+of scenario field.  Whatever comes in, the loader either returns a Scenario (a Space)
+or raises a ScenarioError with a one-line message naming the source; any other
+exception (or a RuntimeWarning, which pytest turns into an error for bullet_cbf
+modules) fails the test.
 """
 
 from __future__ import annotations
@@ -206,3 +208,75 @@ def test_random_bytes_in_a_file_load_or_fail_cleanly(
     path = Path(tmp_path_factory.mktemp("fuzz")) / "fuzz.toml"
     path.write_bytes(raw)
     _outcome(lambda: scenario.load(path), "fuzz.toml")
+
+
+# -- the falsify space loader (bullet_cbf.falsify.space) -----------------------------------
+SPACE_TEXT = """scenario = "ramp_merge"
+objective = "min_h"
+[overrides]
+"defaults.barrier" = "paper"
+"noise.motion_std" = 0.0
+[[param]]
+path = "vehicles.s1.speed"
+low = 15.0
+high = 25.0
+[[param]]
+path = "vehicles.s1.alpha.0"
+low = 0.2
+high = 3.0
+log = true
+[[param]]
+path = "vehicles.ego.start.distance_to_merge"
+low = 50.0
+high = 60.0
+"""
+SPACE = tomllib.loads(SPACE_TEXT)
+SPACE_PATHS = st.sampled_from(
+    [
+        "vehicles.s1.speed", "vehicles.ego.alpha.1", "vehicles.s1.alpha.7", "vehicles.sx.speed",
+        "vehicles.s1.controller", "vehicles.s1.start", "vehicles.s1.start.s", "noise.x",
+        "defaults.safety_radius", "track.radius", "events.0.action.deceleration", "seed",
+        "physics.solver_iterations", "vehicles", "duration", "vehicles.s1.speed.0", "", ".",
+    ]
+)  # fmt: skip
+"""What a fuzzed ``path`` becomes: paths into every kind of field, and broken ones."""
+SPACE_FUZZ = settings(FUZZ, max_examples=25)  # each load validates the scenario 7 times
+
+
+def _space_outcome(data: Any) -> None:
+    from bullet_cbf.falsify.space import space_from_dict
+
+    _outcome(lambda: space_from_dict(data, "space.toml"), "space.toml")
+
+
+@SPACE_FUZZ
+@given(st.data())
+def test_random_changes_to_a_space_load_or_fail_cleanly(data: st.DataObject) -> None:
+    mutated = _mutate(SPACE, data.draw)
+    for entry in mutated.get("param", []) if isinstance(mutated.get("param"), list) else []:
+        if isinstance(entry, dict) and "path" in entry and data.draw(st.booleans()):
+            entry["path"] = data.draw(SPACE_PATHS)
+    _space_outcome(mutated)
+
+
+@SPACE_FUZZ
+@given(st.data())
+def test_values_of_the_right_type_in_a_space_load_or_fail_cleanly(data: st.DataObject) -> None:
+    nudged = _nudge(SPACE, data.draw)
+    for entry in nudged["param"]:
+        if data.draw(st.booleans()):
+            entry["path"] = data.draw(SPACE_PATHS)
+    _space_outcome(nudged)
+
+
+@SPACE_FUZZ
+@given(st.data())
+def test_random_edits_of_a_space_text_load_or_fail_cleanly(data: st.DataObject) -> None:
+    from bullet_cbf.falsify.space import loads_space
+
+    text = SPACE_TEXT
+    for _ in range(data.draw(st.integers(1, 4))):
+        i = data.draw(st.integers(0, len(text)))
+        j = data.draw(st.integers(i, min(len(text), i + 12)))
+        text = text[:i] + data.draw(st.text(max_size=6)) + text[j:]
+    _outcome(lambda: loads_space(text, "space.toml"), "space.toml")
