@@ -77,7 +77,7 @@ def save_convergence(rows: list[dict[str, Any]], objective: str, title: str, pat
 
 def counterexample_figure(cx: Path, base: Path, title: str) -> plt.Figure:
     """Counterexample 01's run folder ``cx`` beside the unperturbed run ``base``."""
-    from bullet_cbf.figures.plots import read_trajectory
+    from bullet_cbf.figures.folders import read_trajectory
 
     runs = [("unperturbed scenario", base), ("counterexample 01", cx)]
     data = [

@@ -23,7 +23,6 @@ and plotting a results folder someone sent must not run their code.
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from bullet_cbf.figures.folders import read_trajectory
 from bullet_cbf.figures.style import (  # noqa: F401 (re-exported: the figures' style)
     DPI,
     EGO_COLOUR,
@@ -48,29 +48,6 @@ class PlotError(ValueError):
 
 
 # -- run folders ----------------------------------------------------------------------------
-def read_trajectory(folder: Path) -> dict[str, dict[str, np.ndarray]]:
-    """``trajectory.csv`` as {vehicle: {column: array}} (empty cells are NaN)."""
-    path = folder / "trajectory.csv"
-    per: dict[str, dict[str, list]] = {}
-    with open(path, newline="") as fh:
-        for row in csv.DictReader(fh):
-            cols = per.setdefault(row["vehicle"], {})
-            for k, v in row.items():
-                if k == "vehicle":
-                    continue
-                cols.setdefault(k, []).append(v)
-    out = {}
-    for vid, cols in per.items():
-        arrays = {}
-        for k, vs in cols.items():
-            try:
-                arrays[k] = np.array([float(v) if v != "" else math.nan for v in vs])
-            except ValueError:
-                arrays[k] = np.array(vs, dtype=object)  # text columns (``active``)
-        out[vid] = arrays
-    return out
-
-
 def safety_radius(folder: Path, summary: dict[str, Any], ego: str) -> tuple[float, str]:
     """R_safe of the ego [m] and where it came from.
 
