@@ -229,19 +229,19 @@ def test_an_evaluation_is_the_trial_of_its_scenario_text_and_seed() -> None:
 
 @pytest.mark.slow
 def test_two_drivers_search_one_study_to_exactly_n(tmp_path: Path) -> None:
-    space, n = space_file(tmp_path), 8
+    space, n = space_file(tmp_path), 12
     out = tmp_path / "shared"
     out.mkdir()
-    first = subprocess.Popen(falsify_cmd(space, out, n), env=env(), stdout=subprocess.DEVNULL)
-    while finished(out) < 1 and first.poll() is None:
-        time.sleep(0.2)
-    second = subprocess.run(falsify_cmd(space, out, n), env=env(), capture_output=True, text=True)
-    assert first.wait() == 0 and second.returncode == 0, second.stderr
+    drivers = [
+        subprocess.Popen(falsify_cmd(space, out, n), env=env(), stdout=subprocess.DEVNULL)
+        for _ in range(2)
+    ]  # started together: each asks while the other runs
+    assert [d.wait() for d in drivers] == [0, 0]
     subprocess.run(falsify_cmd(space, out, n), env=env(), check=True)  # the outputs, once all done
     table = rows(out)
     assert [int(r["number"]) for r in table] == list(range(n))
-    drivers = {json.dumps(t.user_attrs["driver"]["pid"]) for t in open_study(out).get_trials()}
-    assert len(drivers) == 2  # both searched
+    pids = {json.dumps(t.user_attrs["driver"]["pid"]) for t in open_study(out).get_trials()}
+    assert len(pids) == 2  # both searched
 
 
 @pytest.mark.slow
