@@ -93,13 +93,14 @@ class SearchResult:
 def open_study(out: Path) -> optuna.Study:
     """The study of a falsify folder (created if new)."""
     optuna.logging.set_verbosity(optuna.logging.ERROR)
-    storage = optuna.storages.RDBStorage(
-        f"sqlite:///{Path(out).resolve() / STUDY}",
-        engine_kwargs={"connect_args": {"timeout": 60}},  # [s]: other drivers' writes
-    )
-    return optuna.create_study(
-        storage=storage, study_name=STUDY_NAME, direction="minimize", load_if_exists=True
-    )
+    with locked(out):  # two drivers creating the tables at once: one would fail
+        storage = optuna.storages.RDBStorage(
+            f"sqlite:///{Path(out).resolve() / STUDY}",
+            engine_kwargs={"connect_args": {"timeout": 60}},  # [s]: other drivers' writes
+        )
+        return optuna.create_study(
+            storage=storage, study_name=STUDY_NAME, direction="minimize", load_if_exists=True
+        )
 
 
 def is_evaluation(t: FrozenTrial) -> bool:
