@@ -36,9 +36,24 @@ Two ways of enforcing the row ψ_jk = ḣ_jk + α·H(h_jk) ≥ 0 (``barrier``):
   k_v (s_j − u_j) ∈ [−:data:`MODEL_DECEL`, :data:`MODEL_ACCEL`] (:func:`speed_box`).
   ψ̇ is affine in s_j, so this is the same 1-D QP (:func:`hocbf_rows`).
 
-α keeps its meaning in both: the specification is the paper's row ψ ≥ 0, and
-Algorithm 2 regresses ḣ on H where a row binds.  β, γ and the speed-loop model are
-physical constants shared by every driver (below), not part of α.
+* ``"brake"`` — feasible by construction (:mod:`bullet_cbf.backup`): the emergency brake
+  is the *certificate*.  Each car keeps, against every car ahead of or beside it, a
+  braking-distance barrier (backup CBF / RSS: if it commands s now and brakes at
+  a_b = ``LowLevelParams.decel_max`` from the next tick on, and the other car brakes at
+  a_b too, the two stop at least R + 0.5 m apart along their line of centres).  Each
+  such row is an upper bound on s, clipped to be ≥ the brake command, so the hard set
+  [brake, min bounds] is never empty; the behaviour rows (those of ``"hocbf"``) are met
+  when they fit inside it and are overridden (least violation within the hard set,
+  counted) when they do not.  No tick is infeasible; a tick at which even the brake
+  fails the certificate (the model was wrong) is counted as a certificate violation.
+  Chosen over a feasibility-guaranteed HOCBF (Xiao et al. 2022, one extra constraint
+  per row) because the car's true backup, the brake, has a closed-form rollout: the
+  certificate is exact in 1-D under the model, not a sufficient condition on ψ.
+
+α keeps its meaning in all three: the specification is the paper's row ψ ≥ 0, and
+Algorithm 2 regresses ḣ on H where a row binds (for ``"brake"``, a behaviour row).  β, γ
+and the speed-loop model are physical constants shared by every driver (below), not part
+of α.
 """
 
 from __future__ import annotations
@@ -49,7 +64,7 @@ from numpy.typing import ArrayLike, NDArray
 DEFAULT_Q = 2
 """Number of terms of the parametric basis H (the paper's figures use q = 2)."""
 
-BARRIERS = ("hocbf", "paper")
+BARRIERS = ("hocbf", "paper", "brake")
 """The enforcement forms of the row ψ = ḣ + α·H ≥ 0 (see the module docstring)."""
 DEFAULT_BARRIER = "hocbf"
 
@@ -161,9 +176,10 @@ def speed_constraint_rows(
 def speed_box(barrier_form: str, speed: ArrayLike, lo: float, hi: float) -> tuple[NDArray, NDArray]:
     """Bounds of the command s [m/s] of a car at speed u [m/s] within [lo, hi].
 
-    ``"paper"``: [lo, hi].  ``"hocbf"``: also u − MODEL_DECEL/k_v ≤ s ≤ u + MODEL_ACCEL/k_v,
-    so that the modelled acceleration k_v (s − u) is one the car has (a car slower
-    than MODEL_DECEL/k_v may still command lo: it can always stop).  Vectorised over u.
+    ``"paper"``: [lo, hi].  ``"hocbf"`` (and the behaviour rows of ``"brake"``): also
+    u − MODEL_DECEL/k_v ≤ s ≤ u + MODEL_ACCEL/k_v, so that the modelled acceleration
+    k_v (s − u) is one the car has (a car slower than MODEL_DECEL/k_v may still command
+    lo: it can always stop).  Vectorised over u.
     """
     u = np.maximum(np.asarray(speed, dtype=float), 0.0)
     if barrier_form == "paper":
@@ -235,7 +251,8 @@ def unreachable(barrier_form: str, speed: float, command: float, dt: float, dece
     In the form's own reading of the command s [m/s]: ``paper`` — s is the velocity
     the row assumes the car has now, so it is unreachable when u − s > decel·dt (one
     control period); ``hocbf`` — s is a speed-loop target asking k_v (s − u), which is
-    unreachable when k_v (u − s) > decel (never inside :func:`speed_box`).
+    unreachable when k_v (u − s) > decel (never inside :func:`speed_box`); ``brake``
+    reads it as ``hocbf`` does (its behaviour rows are hocbf's).
     """
     if barrier_form == "paper":
         return speed - command > decel * dt + 1e-9

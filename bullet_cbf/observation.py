@@ -99,7 +99,8 @@ class Observation:
     speed_range: tuple[float, float]
     """Admissible speeds (min, max) along the route [m/s]."""
     barrier: str = "hocbf"
-    """How this car enforces its CBF rows: ``"hocbf"`` or ``"paper"`` (:mod:`bullet_cbf.cbf`)."""
+    """How this car enforces its CBF rows: ``"hocbf"``, ``"paper"`` or ``"brake"``
+    (:mod:`bullet_cbf.cbf`)."""
     learned: dict[str, LearnedAlpha] = field(default_factory=dict)
     """Learned α of other cars (ego only)."""
     causality: dict[tuple[str, str], float] = field(default_factory=dict)

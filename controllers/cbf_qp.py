@@ -25,7 +25,10 @@ the QP states only what is safe to *want*; the speed range is its only bound, an
 every infeasible tick reported is a genuine conflict of the CBF rows.
 
 Infeasible ⇒ ``Decision(speed=0.0, infeasible=True)``: the low level treats it as
-an emergency brake (the paper's fallback).
+an emergency brake (the paper's fallback).  In the ``brake`` form (:mod:`bullet_cbf.backup`)
+no tick is infeasible: the braking-distance certificates are hard upper bounds that always
+admit the brake command, the hocbf rows are the behaviour, and a tick at which they cannot
+be met inside the certificate's set is an *override* (``info["override"]``).
 
 How it is solved (``solver``): the QP has one variable, so its feasible set is an
 interval and the answer is s̄ clipped onto it.  The default ``"interval"`` computes
@@ -45,6 +48,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from bullet_cbf import backup
 from bullet_cbf.cbf import BOX_ABOVE, BOX_BELOW, DEFAULT_Q
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.observation import Observation, TickArrays
@@ -96,6 +100,8 @@ class CbfQp(Controller):
         self.qp = None if interval else SpeedQp(solver=self.params.solver)
 
     def act(self, obs: Observation) -> Decision:
+        if obs.barrier == backup.BRAKE:
+            return self._act_brake(obs)
         lo, hi = command_bounds(obs)
         nominal = float(obs.nominal_speed)
         # Own α padded to q terms (α = [γ] is the linear κ = γh).
@@ -122,6 +128,22 @@ class CbfQp(Controller):
         info["speed"] = res.x
         return Decision(speed=res.x, infeasible=False, info=info)
 
+    def _act_brake(self, obs: Observation) -> Decision:
+        """:meth:`act` in the ``brake`` form: certificate hard, behaviour rows when they fit."""
+        t0 = time.perf_counter()
+        lbx, ubx = command_bounds(obs)  # the behaviour's box (hocbf's)
+        nominal = float(obs.nominal_speed)
+        ids, a, c = observation_rows(obs, padded_alpha(obs.alpha, self.params.q))
+        bound, bad = backup.observation_bound(obs)
+        x, override, label, status = backup.decide(
+            self.qp, 2.0, -2.0 * nominal, a, c, lbx, ubx, float(obs.speed_range[0]), bound,
+            self.params.active_tol,
+        )  # fmt: skip
+        n_active, active = active_ids(ids, label)
+        info = backup.brake_info(nominal, len(ids), status, (time.perf_counter() - t0) * 1e6, x,
+                          override, bound, bad, n_active, active)  # fmt: skip
+        return Decision(speed=x, infeasible=False, emergency_brake=False, info=info)
+
     def batch_key(self) -> tuple | None:
         """Interval drivers with the same q and tolerance decide together (one call a tick)."""
         if self.params.solver != "interval":
@@ -144,6 +166,8 @@ class CbfQp(Controller):
         alpha = np.array([padded_alpha(view.alpha[i], par.q) for i in cars])
         rows, a, c = tick_rows(view, cars, alpha, form)
         nominal = view.nominal_speed[cars]
+        if form == backup.BRAKE:
+            return _brake_batch(view, cars, rows, a, c, nominal, par.active_tol, t0)
         # speed_box, feasible_intervals, the clipped nominal speed and the binding rows
         lo, hi = (float(v) for v in view.speed_range)  # floats: the one compiled signature
         lbx, ubx, _, _, x, ok, active = kernels.closed_forms(
@@ -184,3 +208,36 @@ class CbfQp(Controller):
             info["speed"] = xg
             out.append(Decision(speed=xg, infeasible=False, info=info))
         return out
+
+
+def _brake_batch(view, cars, rows, a, c, nominal, tol, t0) -> list[Decision]:
+    """:meth:`CbfQp.act_batch` in the ``brake`` form: the certificate bounds of every car
+    (:func:`bullet_cbf.backup_kernels.tick_bounds`) and the lexicographic closed forms."""
+    from bullet_cbf import backup_kernels, kernels
+    from bullet_cbf.qp import BEHIND_COS
+
+    lo, hi = (float(v) for v in view.speed_range)
+    live, pos, vel, _ = view.estimates.dense()
+    arrays = (kernels.c_array(x) for x in (pos, vel, view.position, view.tangent, view.speed,
+                                           view.safety_radius))  # fmt: skip
+    bound, bad = backup_kernels.tick_bounds(
+        kernels.c_array(cars, np.int64), kernels.c_array(live, np.bool_), *arrays,
+        float(view.dt), lo, hi, BEHIND_COS, *backup.constants(),
+    )  # fmt: skip
+    x, override, label = backup_kernels.closed_forms(
+        rows, a, c, kernels.c_array(view.speed[cars]), lo, hi, kernels.c_array(nominal),
+        float(tol), BOX_BELOW, BOX_ABOVE, bound,
+    )  # fmt: skip
+    t_us = (time.perf_counter() - t0) * 1e6 / len(cars)
+    ids = view.ids
+    by_name = sorted(range(len(ids)), key=ids.__getitem__)
+    out = []
+    for g, count in enumerate(rows.sum(axis=1).tolist()):
+        names = [ids[k] for k in by_name if label[g, k]]
+        status = "override" if override[g] else "closed form"
+        info = backup.brake_info(
+            float(nominal[g]), count, status, t_us, x[g], override[g], bound[g], bad[g],
+            len(names), ";".join(names),
+        )  # fmt: skip
+        out.append(Decision(speed=float(x[g]), infeasible=False, emergency_brake=False, info=info))
+    return out

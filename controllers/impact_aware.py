@@ -62,6 +62,13 @@ Choices the paper leaves open (documented defaults):
   resolve it alone; the gain still applies to m_j.  Limitations: the ego only
   knows the cars in *its* sensing range, and a target slower than
   ``min_target_speed`` has no measurable heading, so it is not checked.
+* **The ``brake`` form** (:mod:`bullet_cbf.backup`).  The ego's rows above are its
+  behaviour; its braking-distance certificates (cars not behind it) are hard, and the QP
+  is solved over the behaviour rows inside the certificate's set, or overridden (least
+  violation within it) when they do not fit: never infeasible.  In the lookahead a target
+  of the ``brake`` form is predicted to need an override instead of being infeasible:
+  its behaviour rows do not fit inside its own certificate set at t_f
+  (:func:`bullet_cbf.backup_kernels.lookahead`); the rule above is otherwise the same.
 """
 
 from __future__ import annotations
@@ -72,6 +79,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, field_validator, model_validator
 
+from bullet_cbf import backup
 from bullet_cbf.cbf import (
     BOX_ABOVE,
     BOX_BELOW,
@@ -133,7 +141,7 @@ class ImpactAwareParams(Params):
     active_tol: float = Field(
         1e-6, gt=0.0, description="Row active when margin ≤ active_tol·(1 + |c_k|) [1/s]"
     )
-    target_barrier: Literal["same", "hocbf", "paper"] = Field(
+    target_barrier: Literal["same", "hocbf", "paper", "brake"] = Field(
         "same",
         description="The barrier form the ego assumes for its targets' QPs in the "
         "lookahead's feasibility check: 'same' = the ego's own (obs.barrier)",
@@ -226,6 +234,16 @@ class ImpactAware(Controller):
         # speed).  One numba kernel, the arithmetic of cbf.hocbf_rows / speed_constraint_rows,
         # cbf.speed_box and qp.feasible_intervals.
         acc = np.array([np.zeros(2)] + [obs.others[k].acceleration for k in ids], dtype=float)
+        s_max = float(par.target_max_speed or obs.speed_range[1])
+        if self.target_barrier(obs) == backup.BRAKE:
+            from bullet_cbf import backup_kernels
+
+            return backup_kernels.lookahead(
+                pos, vel, acc, kernels.c_array(col, np.int64), kernels.c_array(alphas),
+                float(r) ** 2, float(r), float(par.min_target_speed), s_max, BEHIND_COS,
+                HOCBF_BETA, HOCBF_GAMMA, SPEED_LOOP_GAIN, BOX_BELOW, BOX_ABOVE, float(obs.dt),
+                *backup.constants(),
+            )  # fmt: skip
         return kernels.lookahead(
             self.target_barrier(obs) != "paper", pos, vel, acc, kernels.c_array(col, np.int64),
             kernels.c_array(alphas), float(r) ** 2, float(par.min_target_speed),
@@ -266,6 +284,8 @@ class ImpactAware(Controller):
             g += par.c2 * float(m @ a_all[[row[j] for j in targets]])
             flagged = [j for j, bad in zip(targets, infeasible, strict=True) if bad]
 
+        if obs.barrier == backup.BRAKE:
+            return self._decide_brake(obs, ids, a, c, g, lo, hi, targets, m, flagged)
         res = self.qp.solve(2.0 * par.c1, g, a, c, lo, hi)
         info = {
             "nominal_speed": nominal,
@@ -288,3 +308,25 @@ class ImpactAware(Controller):
         info["n_active"], info["active"] = active_ids(ids, res.active(par.active_tol))
         info["speed"] = self._previous = res.x
         return Decision(speed=res.x, infeasible=False, info=info)
+
+    def _decide_brake(self, obs, ids, a, c, g, lbx, ubx, targets, m, flagged) -> Decision:
+        """The ``brake`` form's decision (:func:`bullet_cbf.backup.decide`): the QP over the
+        behaviour rows inside the certificate's set [lo, U], or the override."""
+        par = self.params
+        bound, bad = backup.observation_bound(obs)
+        x, override, label, status = backup.decide(
+            self.qp, 2.0 * par.c1, g, a, c, lbx, ubx, float(obs.speed_range[0]), bound,
+            par.active_tol,
+        )  # fmt: skip
+        self._previous = x
+        info = backup.brake_info(
+            float(obs.nominal_speed), len(ids), status, 0.0, x, override, bound, bad,
+            *active_ids(ids, label),
+        )  # fmt: skip
+        info.update(
+            m=dict(zip(targets, m.tolist(), strict=True)),
+            m_min=float(m.min(initial=0.0)),
+            predicted_infeasible=bool(flagged),
+            predicted_infeasible_targets=";".join(flagged),
+        )
+        return Decision(speed=x, infeasible=False, emergency_brake=False, info=info)

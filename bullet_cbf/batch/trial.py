@@ -54,6 +54,9 @@ def trial(
     * ``infeasible_steps`` / ``emergency_brakes`` (infeasibility onsets) /
       ``unreachable_commands`` (:func:`bullet_cbf.cbf.unreachable`): totals and
       ``.<v>`` per vehicle;
+    * ``car_ticks`` (cars × control ticks) and ``infeasible_share`` (infeasible ticks per
+      car-tick); ``override_steps`` / ``certificate_violations``: the ``brake`` form's
+      counters (:mod:`bullet_cbf.backup`; 0 for the other forms);
     * ``deadlock`` and ``deadlock_t`` [s], when it began (on commanded speeds, see
       :mod:`bullet_cbf.metrics`);
     * ``ttc_min`` / ``pet_min`` [s]: SUMO's surrogate safety measures, the smallest
@@ -114,6 +117,7 @@ def _run_trial(
     cmd, spd = summary["cmd_deviation"], summary["speed_deviation_integral"]
     ttc = {k: v for k, v in summary["ttc_min"].items() if v is not None}
     pet = {k: v for k, v in summary["pet_min"].items() if v is not None}
+    car_ticks = len(ids) * round(summary["duration"] * summary["control_rate"])
     row: dict[str, Any] = {
         "task_time": _r(task_time),
         "task_time_censored": _r(summary["duration"] if task_time is None else task_time),
@@ -127,6 +131,10 @@ def _run_trial(
         "infeasible_steps": sum(summary["infeasible_steps"].values()),
         "emergency_brakes": sum(summary["emergency_brakes"].values()),
         "unreachable_commands": sum(summary["unreachable_commands"].values()),
+        "car_ticks": car_ticks,
+        "infeasible_share": round(sum(summary["infeasible_steps"].values()) / max(car_ticks, 1), 6),
+        "override_steps": sum(summary.get("override_steps", {}).values()),
+        "certificate_violations": sum(summary.get("certificate_violations", {}).values()),
         "deadlock": summary["deadlock"],
         "deadlock_t": _r(summary["deadlock_t"]),
         "ttc_min": _r(min(ttc.values())) if ttc else None,
@@ -148,6 +156,7 @@ def _run_trial(
         row[f"infeasible_steps.{v}"] = summary["infeasible_steps"][v]
         row[f"emergency_brakes.{v}"] = summary["emergency_brakes"][v]
         row[f"unreachable_commands.{v}"] = summary["unreachable_commands"][v]
+        row[f"override_steps.{v}"] = summary.get("override_steps", {}).get(v, 0)
         row[f"cmd_deviation.{v}"] = _r(cmd[v])
         row[f"speed_deviation_integral.{v}"] = _r(spd[v])
     row["ego"] = ego

@@ -231,7 +231,7 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
     rep.add_argument(
         "--barrier",
         action="append",
-        choices=["hocbf", "paper"],
+        choices=["hocbf", "paper", "brake"],
         help="efficiency, alpha-table: the drivers' barrier form (repeatable; default both: "
         "hocbf, then paper)",
     )

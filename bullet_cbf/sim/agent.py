@@ -48,7 +48,7 @@ class Agent:
     alpha: np.ndarray
     radius: float
     barrier: str
-    """``hocbf`` or ``paper``: how the car's CBF controller enforces its rows."""
+    """``hocbf``, ``paper`` or ``brake``: how the car's CBF controller enforces its rows."""
     nominal: float
     s: float
     state: CarState | None = None
@@ -60,6 +60,10 @@ class Agent:
     unreachable: bool = False
     """This tick's command is one the car cannot follow (:func:`bullet_cbf.cbf.unreachable`)."""
     emergency_brakes: int = 0
+    override_steps: int = 0
+    """Ticks at which the ``brake`` form overrode the behaviour rows (:mod:`bullet_cbf.backup`)."""
+    certificate_violations: int = 0
+    """Ticks at which even the brake failed a ``brake`` certificate (h_c < 0)."""
     errors: int = 0
     overruns: int = 0
     """Consecutive ticks at which the controller overran its time budget."""
@@ -182,6 +186,8 @@ class Agent:
                 if len(sim.infeasible_onsets) < ONSETS_KEPT:
                     sim.infeasible_onsets.append({"t": round(sim.t, 4), "vehicle": a.id})
         a.emergency = infeasible
+        a.override_steps += bool(a.info.get("override"))
+        a.certificate_violations += bool(a.info.get("certificate_violations"))
         a.cmd = min(max(speed, 0.0), sim.speed_range[1])
         a.unreachable = not infeasible and unreachable(
             a.barrier, a.state.speed, a.cmd, sim.dt, sim.lowlevel_params.decel_max

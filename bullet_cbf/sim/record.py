@@ -81,6 +81,7 @@ def summary(sim: Simulation) -> dict[str, Any]:
         "emergency_brakes": {a.id: a.emergency_brakes for a in sim.agents.values()},
         "infeasible_onsets": sim.infeasible_onsets,
         "barrier": {a.id: a.barrier for a in sim.agents.values()},
+        **_brake_summary(sim),
         **sim.metrics.summary(task_time),
         "off_road": [e for e in sim.events if e["event"] == "off_road"],
         "events": sim.events,
@@ -88,6 +89,19 @@ def summary(sim: Simulation) -> dict[str, Any]:
         "controller_errors": sim.controller_errors,
         "estimation": dict(sim.trackers.stats),
         "learning": _learning_summary(sim),
+    }
+
+
+def _brake_summary(sim: Simulation) -> dict[str, Any]:
+    """The ``brake`` form's counters (:mod:`bullet_cbf.backup`), when a car uses it: per car,
+    ticks at which the behaviour rows were overridden and ticks at which even the brake
+    failed a certificate.  Absent otherwise (the other forms' outputs stay as they were)."""
+    agents = sim.agents.values()
+    if not any(a.barrier == "brake" for a in agents):
+        return {}
+    return {
+        "override_steps": {a.id: a.override_steps for a in agents},
+        "certificate_violations": {a.id: a.certificate_violations for a in agents},
     }
 
 

@@ -60,6 +60,7 @@ class Simulation:
         check_seconds(duration, "duration")
         check_seconds(controller_timeout, "controller_timeout")
         # numba's kernels are compiled (or loaded) now, not inside a controller's budget
+        import bullet_cbf.backup_kernels
         import bullet_cbf.kernels
         import bullet_cbf.world.kernels  # noqa: F401
 

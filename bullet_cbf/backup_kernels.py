@@ -1,0 +1,179 @@
+"""numba kernels of the ``"brake"`` form (:mod:`bullet_cbf.backup`): the certificate bounds
+of one car or of every driver of a tick, the drivers' lexicographic closed forms
+(``CbfQp.act_batch``) and the impact-aware lookahead of the targets' problems.
+
+The pair arithmetic is :func:`bullet_cbf.backup.pair_bound` itself, compiled; the behaviour
+rows are those of the ``hocbf`` form (:mod:`bullet_cbf.kernels`).  Importing this module
+compiles (or loads) every kernel for the types the tick passes, as :mod:`bullet_cbf.kernels`
+does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bullet_cbf import backup
+from bullet_cbf.jit import kernel
+from bullet_cbf.kernels import _behind, _kappa, interval, one_speed_box, target_rows
+
+_pair = kernel(backup.pair_bound)
+
+
+@kernel
+def car_bound(p_i, t_i, u, p, v, radius, dt, lo, hi, decel, lag, accel, buffer):
+    """(U, certificates violated) of one car against neighbours at p, v (n, 2)."""
+    bound, bad = hi, 0
+    for k in range(p.shape[0]):
+        b, value = _pair(
+            p_i[0], p_i[1], t_i[0], t_i[1], u, p[k, 0], p[k, 1], v[k, 0], v[k, 1], radius, dt,
+            lo, hi, decel, lag, accel, buffer,
+        )  # fmt: skip
+        bound = min(bound, b)
+        bad += value < 0.0
+    return bound, bad
+
+
+@kernel
+def tick_bounds(
+    cars, live, pos, vel, position, tangent, speed, radius, dt, lo, hi, cos_limit, decel, lag,
+    accel, buffer,
+):  # fmt: skip
+    """:func:`car_bound` of cars ``cars`` (G,) against the tracked cars not behind them
+    (the arrays of :func:`bullet_cbf.qp.tick_rows`): (U, violated), (G,) each."""
+    g_n, n = cars.shape[0], live.shape[1]
+    bound = np.full(g_n, hi)
+    bad = np.zeros(g_n, dtype=np.int64)
+    for g in range(g_n):
+        i = cars[g]
+        pi0, pi1, t0, t1 = position[i, 0], position[i, 1], tangent[i, 0], tangent[i, 1]
+        for k in range(n):
+            if not live[i, k]:
+                continue
+            pk0, pk1 = pos[i, k, 0], pos[i, k, 1]
+            if _behind(pi0, pi1, t0, t1, pk0, pk1, cos_limit):
+                continue
+            b, value = _pair(
+                pi0, pi1, t0, t1, speed[i], pk0, pk1, vel[i, k, 0], vel[i, k, 1], radius[i],
+                dt, lo, hi, decel, lag, accel, buffer,
+            )  # fmt: skip
+            bound[g] = min(bound[g], b)
+            bad[g] += value < 0.0
+    return bound, bad
+
+
+@kernel
+def least_violation(a, c, lbx, ubx):
+    """:func:`bullet_cbf.qp.least_violation` of one problem (rows with |a| ≤ 1e-12 ignored)."""
+    low, high = -np.inf, np.inf
+    for k in range(a.shape[0]):
+        if abs(a[k]) <= 1e-12:
+            continue
+        r = c[k] / a[k]
+        if a[k] > 0.0:
+            low = max(low, r)
+        else:
+            high = min(high, r)
+    if np.isinf(low) and np.isinf(high):
+        return lbx
+    s = high if np.isinf(low) else low if np.isinf(high) else 0.5 * (low + high)
+    return min(max(s, lbx), ubx)
+
+
+@kernel
+def closed_forms(keep, a, c, speed, lo, hi, nominal, tol, down, up, bound):
+    """The drivers' lexicographic decisions of one tick (:func:`bullet_cbf.backup.decide`
+    with the closed form): per car g the command x, override, and its label rows (binding
+    behaviour rows, or the violated ones in an override)."""
+    g_n, n = a.shape
+    x = np.empty(g_n)
+    override = np.zeros(g_n, dtype=np.bool_)
+    label = np.zeros((g_n, n), dtype=np.bool_)
+    for g in range(g_n):
+        lbx, ubx = one_speed_box(True, speed[g], lo, hi, down, up)
+        low, high = interval(a[g], c[g], max(lbx, lo), min(ubx, bound[g]), 1e-12)
+        if low <= high:
+            x[g] = min(max(nominal[g], low), high)
+            for k in range(n):
+                margin = a[g, k] * x[g] - c[g, k]
+                label[g, k] = keep[g, k] and margin <= tol * (1.0 + abs(c[g, k]))
+            continue
+        override[g] = True
+        x[g] = min(max(least_violation(a[g], c[g], lbx, ubx), lo), bound[g])
+        for k in range(n):
+            margin = a[g, k] * x[g] - c[g, k]
+            label[g, k] = keep[g, k] and margin < -tol * (1.0 + abs(c[g, k]))
+    return x, override, label
+
+
+@kernel
+def lookahead(
+    pos, vel, acc, col, alphas, rr, radius, min_speed, s_max, cos_limit, beta, gamma, gain,
+    down, up, dt, decel, lag, accel, buffer,
+):  # fmt: skip
+    """:func:`bullet_cbf.kernels.lookahead` for targets of the ``brake`` form: m_j [1/s];
+    the target's problem predicted to need an override (its behaviour rows, hocbf, against
+    its certificate set [0, U_j] at t_f: empty); and the ego's deficit d_j [1/s] (its
+    behaviour row's shortfall at the target's best speed without the ego's rows)."""
+    n_j, n = col.shape[0], pos.shape[0]
+    m = np.empty(n_j)
+    flagged = np.zeros(n_j, dtype=np.bool_)
+    deficit = np.zeros(n_j)
+    p_j = np.empty((n_j, 2))
+    t_j = np.empty((n_j, 2))
+    speed = np.empty(n_j)
+    curv = np.empty(n_j)
+    known = np.empty(n_j, dtype=np.bool_)
+    for j in range(n_j):
+        k = col[j]
+        d0, d1 = pos[0, 0] - pos[k, 0], pos[0, 1] - pos[k, 1]
+        h = (d0 * d0 + d1 * d1 - rr) / rr
+        f = 2.0 * (d0 * (vel[0, 0] - vel[k, 0]) + d1 * (vel[0, 1] - vel[k, 1])) / rr
+        m[j] = min(f + _kappa(h, alphas[j])[0], 0.0)
+        p_j[j, 0], p_j[j, 1] = pos[k, 0], pos[k, 1]
+        speed[j] = np.hypot(vel[k, 0], vel[k, 1])
+        known[j] = speed[j] >= max(min_speed, 1e-9)
+        norm = speed[j] if known[j] else 1.0
+        t_j[j, 0], t_j[j, 1] = vel[k, 0] / norm, vel[k, 1] / norm
+        cube = max(speed[j], 1e-9)
+        cross = vel[k, 0] * acc[k, 1] - vel[k, 1] * acc[k, 0]
+        curv[j] = cross / (cube * cube * cube) if known[j] else 0.0
+    a, c = target_rows(
+        True, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, rr, cos_limit, beta, gamma, gain
+    )
+    for j in range(n_j):
+        bound, rest = s_max, s_max  # the certificate set, with and without the ego (node 0)
+        for k in range(n):
+            if k == col[j] or _behind(p_j[j, 0], p_j[j, 1], t_j[j, 0], t_j[j, 1], pos[k, 0],
+                                      pos[k, 1], cos_limit):  # fmt: skip
+                continue
+            b, _ = _pair(
+                p_j[j, 0], p_j[j, 1], t_j[j, 0], t_j[j, 1], speed[j], pos[k, 0], pos[k, 1],
+                vel[k, 0], vel[k, 1], radius, dt, 0.0, s_max, decel, lag, accel, buffer,
+            )  # fmt: skip
+            bound = min(bound, b)
+            if k > 0:
+                rest = min(rest, b)
+        lbx, ubx = one_speed_box(True, speed[j], 0.0, s_max, down, up)
+        lo_, hi_ = interval(a[j], c[j], lbx, min(ubx, bound), 1e-12)
+        flagged[j] = known[j] and lo_ > hi_
+        lo_r, hi_r = interval(a[j, 1:], c[j, 1:], lbx, min(ubx, rest), 1e-12)
+        best = min(max(hi_r if a[j, 0] > 0.0 else lo_r, lbx), ubx)
+        if flagged[j] and lo_r <= hi_r:
+            deficit[j] = max(c[j, 0] - a[j, 0] * best, 0.0)
+    return m, flagged, deficit
+
+
+def _warm() -> None:
+    """Compile (or load) every kernel for the types of the tick."""
+    f2, f3 = np.zeros((1, 2)), np.zeros((1, 1, 2))
+    w, one, idx = np.ones((1, 2)), np.ones(1), np.zeros(1, dtype=np.int64)
+    live = np.ones((1, 1), dtype=np.bool_)
+    consts = backup.constants()
+    car_bound(f2[0], f2[0], 1.0, f2, f2, 6.0, 0.05, 0.0, 1.0, *consts)
+    tick_bounds(idx, live, f3, f3, f2, f2, one, one, 0.05, 0.0, 1.0, -0.3, *consts)
+    closed_forms(live, f2[:, :1], f2[:, :1], one, 0.0, 1.0, one, 1e-6, 1.0, 1.0, one)
+    lookahead(f2, f2, f2, idx, w, 1.0, 6.0, 0.5, 20.0, -0.3, 5.0, 0.1, 2.0, 3.5, 1.5, 0.05,
+              *consts)  # fmt: skip
+
+
+_warm()
