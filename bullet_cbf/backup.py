@@ -13,15 +13,24 @@ c_i = t_i·e and c_k = v_k·e/|v_k|:
            = (Δt + τ)·w + w²/(2a_b),  w = min(u, v_i + a_acc·Δt)     (u ≥ v_i)
            = Δt·v_i + τ·w + w²/(2a_b), w = max(u, v_i − a_b·Δt)       (u < v_i)
            (never below T_b = τ·v_i + v_i²/(2a_b), the brake applied now)
-    s_k    = c_k |v_k|²/(2a_b) + min(c_k, 0)·(Δt + τ)·|v_k|
+    s_k    = c_k |v_k|²/(2a_b)                      (k moves away, c_k ≥ 0)
+
+and, when k comes towards i (c_k < 0), a shared budget instead:
+
+    h_c(u) = d − D − (c_i + |c_k|)·T_i(u) ≥ 0,  i.e. T_i(u) ≤ T* = (d − D)/(c_i + |c_k|)
 
 D = R + :data:`CERT_BUFFER`, Δt the control period, τ = :data:`BRAKE_LAG` the lag of the
 speed loop behind its reference (measured: the car stops from a brake command at v within
 v²/(2·8) + 0.05·v on the ramp and the ring, 5–20 m/s), a_acc = ``LowLevelParams.accel_max``.
 i's stopping travel projected on the line of centres bounds the final distance from below
-(|x| ≥ x·e); k is assumed to brake at a_b too: at once when it moves away (c_k > 0: the
-worst case for a leader, no credit for its reaction time), after Δt + τ when it comes
-towards i (c_k < 0).  T_i is nondecreasing in u, so {u : h_c(u) ≥ 0} = [lo, U_k], an UPPER
+(|x| ≥ x·e); a k that moves away is assumed to brake at a_b at once (the worst case for a
+leader, no credit for its reaction time).  A k that comes towards i sees i ahead of it (a
+forward-driving car closing on i has i within 90° of its heading), so it keeps the same
+certificate against i: the two share d − D in proportion to their direction cosines and
+each may travel T* before it stops, so that c_i T_i + |c_k| T_k ≤ d − D when both keep
+theirs (both compute the same T*).  A car that contributes little to the closing (c_i
+small: k closes on it from beside-behind) gets a large T* and is not made to brake for a
+car that must brake itself.  T_i is nondecreasing in u, so {u : h_c(u) ≥ 0} = [lo, U_k], an UPPER
 bound on the command; with c_i ≤ 0 braking does not shorten the projected gap and the
 pair puts no bound on i (k's own certificate covers it).
 
@@ -90,17 +99,20 @@ def pair_bound(
     ci = t0 * e0 + t1 * e1
     vk = math.sqrt(vk0 * vk0 + vk1 * vk1)
     along = vk0 * e0 + vk1 * e1  # c_k |v_k|
-    rho = dt + lag
-    credit = along * vk / (2.0 * decel) + min(along, 0.0) * rho
-    budget = dist - radius - buffer + credit  # B: h_c = B − c_i T_i
     v = max(u, 0.0)
     t_brake = lag * v + v * v / (2.0 * decel)
     if ci <= 1e-9:  # braking does not shorten the projected gap: no bound, not i's to keep
         return hi, math.inf
-    value = budget - ci * t_brake
+    if along >= 0.0:  # k moves away: its braking distance at a_b is credited
+        share = ci
+        q = (dist - radius - buffer + along * vk / (2.0 * decel)) / ci
+    else:  # k comes towards i: each may travel T* = (d − D)/(c_i + |c_k|) before it stops
+        share = ci - along / max(vk, 1e-9)
+        q = (dist - radius - buffer) / share
+    value = share * (q - t_brake)  # h_c: the projected gap left if both brake now
     if value < 0.0:
         return lo, value
-    q = budget / ci  # T_i(u) ≤ q
+    rho = dt + lag
     w_up = v + accel * dt
     if q >= rho * w_up + w_up * w_up / (2.0 * decel):
         return hi, value
