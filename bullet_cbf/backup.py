@@ -13,32 +13,31 @@ c_i = t_i·e and c_k = v_k·e/|v_k|:
            = (Δt + τ)·w + w²/(2a_b),  w = min(u, v_i + a_acc·Δt)     (u ≥ v_i)
            = Δt·v_i + τ·w + w²/(2a_b), w = max(u, v_i − a_b·Δt)       (u < v_i)
            (never below T_b = τ·v_i + v_i²/(2a_b), the brake applied now)
-    s_k    = c_k |v_k|²/(2a_b)                      (k moves away, c_k ≥ 0)
-
-and, when k comes towards i (c_k < 0), a shared budget instead:
-
-    h_c(u) = d − D − (c_i + |c_k|)·T_i(u) ≥ 0,  i.e. T_i(u) ≤ T* = (d − D)/(c_i + |c_k|)
+    s_k    = c_k |v_k|²/(2a_b) + min(c_k, 0)·(Δt + τ)·|v_k|
 
 D = R + :data:`CERT_BUFFER`, Δt the control period, τ = :data:`BRAKE_LAG` the lag of the
 speed loop behind its reference (measured: the car stops from a brake command at v within
 v²/(2·8) + 0.05·v on the ramp and the ring, 5–20 m/s), a_acc = ``LowLevelParams.accel_max``.
 i's stopping travel projected on the line of centres bounds the final distance from below
 (|x| ≥ x·e); a k that moves away is assumed to brake at a_b at once (the worst case for a
-leader, no credit for its reaction time).  A k that comes towards i sees i ahead of it (a
-forward-driving car closing on i has i within 90° of its heading), so it keeps the same
-certificate against i: the two share d − D in proportion to their direction cosines and
-each may travel T* before it stops, so that c_i T_i + |c_k| T_k ≤ d − D when both keep
-theirs (both compute the same T*).  A car that contributes little to the closing (c_i
-small: k closes on it from beside-behind) gets a large T* and is not made to brake for a
-car that must brake itself.  T_i is nondecreasing in u, so {u : h_c(u) ≥ 0} = [lo, U_k], an UPPER
+leader, no credit for its reaction time), one that comes towards i to brake after Δt + τ
+(i keeps the whole conflict alone, as if k were not filtered: when both cars are
+responsible, both count the closing in full).  At the ramp's merge this makes the merging
+car brake while the main-lane car closes on it from beside-behind (its straight stopping
+path runs into the main lane); sharing the budget instead (each may travel
+(d − D)/(c_i + |c_k|), first choice or fallback) stalled 5 and 2 of 10 development ramp
+trials with a CBF-QP ego in a standoff at the merge, both cars stopped at d ≈ D.  T_i is
+nondecreasing in u, so {u : h_c(u) ≥ 0} = [lo, U_k], an UPPER
 bound on the command; with c_i ≤ 0 braking does not shorten the projected gap and the
 pair puts no bound on i (k's own certificate covers it).
 
 Feasible by construction.  U_k is clipped to be ≥ lo, the brake command, so the hard set
 [lo, min_k U_k] is never empty.  Under the model the clip never bites: if the command of
 the last tick passed the certificate, braking now is its own continuation (T_b ≤ what the
-last tick's T_i left, for τ ≥ Δt/2), so lo passes.  A tick where even T_b fails (the
-model was wrong: h_c(lo) < 0) is counted as a *certificate violation*, not hidden.
+last tick's T_i left, for τ ≥ Δt/2), so lo passes.  A tick where even T_b fails
+(h_c(lo) < 0: at spawn, or where the model is wrong — curved roads, a car coming towards
+i, estimated headings) is counted as a *certificate violation*, not hidden; the car
+brakes then.
 
 Who is responsible.  As in RSS a car closing from behind is the follower's: the leader
 keeps no row against it, and the follower's certificate assumes the leader may brake at
@@ -103,16 +102,14 @@ def pair_bound(
     t_brake = lag * v + v * v / (2.0 * decel)
     if ci <= 1e-9:  # braking does not shorten the projected gap: no bound, not i's to keep
         return hi, math.inf
-    if along >= 0.0:  # k moves away: its braking distance at a_b is credited
-        share = ci
-        q = (dist - radius - buffer + along * vk / (2.0 * decel)) / ci
-    else:  # k comes towards i: each may travel T* = (d − D)/(c_i + |c_k|) before it stops
-        share = ci - along / max(vk, 1e-9)
-        q = (dist - radius - buffer) / share
-    value = share * (q - t_brake)  # h_c: the projected gap left if both brake now
+    rho = dt + lag
+    # k's braking distance at a_b (c_k ≥ 0, credited) or its travel towards i if it brakes
+    # only after Δt + τ (c_k < 0, charged)
+    budget = dist - radius - buffer + along * (vk / (2.0 * decel) + (0.0 if along >= 0.0 else rho))
+    value = budget - ci * t_brake  # h_c at the brake: the projected gap left
     if value < 0.0:
         return lo, value
-    rho = dt + lag
+    q = budget / ci  # T_i(u) ≤ q
     w_up = v + accel * dt
     if q >= rho * w_up + w_up * w_up / (2.0 * decel):
         return hi, value

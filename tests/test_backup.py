@@ -74,11 +74,12 @@ def test_the_bound_inverts_the_travel(v, u, cos, px, py, vk, yaw):
     ci = float(t_i @ e)
     if ci <= 1e-9 or value < 0.0:
         return
-    share = ci + max(-float(v_k @ e) / max(vk, 1e-9), 0.0)  # c_i (+ |c_k| if k comes closer)
-    budget = value + share * (backup.BRAKE_LAG * v + v * v / (2 * backup.BRAKE_DECEL))
-    assert share * backup.travel(u_max, v, DT) <= budget + 1e-6
-    if u_max < HI and u_max > v - backup.BRAKE_DECEL * DT + 1e-6:
-        assert share * backup.travel(u_max + 0.01, v, DT) > budget - 1e-6
+    a_b, rho, along = backup.BRAKE_DECEL, DT + backup.BRAKE_LAG, float(v_k @ e)
+    free = d - R - backup.CERT_BUFFER
+    q = (free + along * (vk / (2 * a_b) + (rho if along < 0 else 0.0))) / ci
+    assert backup.travel(u_max, v, DT) <= q + 1e-6
+    if u_max < HI and u_max > v - a_b * DT + 1e-6:
+        assert backup.travel(u_max + 0.01, v, DT) > q - 1e-6
     assert backup.travel(min(u, u_max), v, DT) <= backup.travel(u_max, v, DT) + 1e-12
 
 
