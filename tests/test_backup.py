@@ -133,10 +133,14 @@ def brake_scenario(name: str) -> scenario.Scenario:
 @pytest.mark.parametrize(("name", "duration"), [("ramp_merge", 8.0), ("roundabout", 12.0)])
 def test_a_noise_free_run_of_the_brake_form_is_never_infeasible_and_safe(name, duration):
     """0 infeasible ticks, no emergency brake, no collision and h ≥ 0 on every pair and
-    tick; the form's counters are in the summary."""
+    tick; the form's counters are in the summary; no kernel compiles inside the run."""
+    dispatchers = [getattr(backup_kernels, n) for n in dir(backup_kernels)]
+    dispatchers = [d for d in dispatchers if hasattr(d, "signatures")]
+    before = {d.__name__: len(d.signatures) for d in dispatchers}
     with Simulation(brake_scenario(name), seed=1, duration=duration) as sim:
         sim.run(keep=False)
         s = sim.summary()
+    assert {d.__name__: len(d.signatures) for d in dispatchers} == before
     assert sum(s["infeasible_steps"].values()) == 0
     assert sum(s["emergency_brakes"].values()) == 0
     assert not s["collisions"]

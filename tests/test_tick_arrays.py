@@ -19,7 +19,11 @@ from bullet_cbf.sim import Simulation
 
 @pytest.mark.parametrize(
     ("name", "form", "seconds"),
-    [("roundabout_entry", "hocbf", 6.0), ("ramp_merge_paper", "paper", 8.0)],
+    [
+        ("roundabout_entry", "hocbf", 6.0),
+        ("ramp_merge_paper", "paper", 8.0),
+        ("roundabout_entry", "brake", 6.0),
+    ],
 )
 def test_batched_drivers_decide_as_each_car_alone(monkeypatch, name, form, seconds):
     cls = control.resolve("cbf_qp")
@@ -43,6 +47,7 @@ def test_batched_drivers_decide_as_each_car_alone(monkeypatch, name, form, secon
             assert dec.info["active"] == alone.info["active"]
             assert dec.info["n_constraints"] == alone.info["n_constraints"]
             assert dec.emergency_brake == alone.emergency_brake
+            assert dec.info.get("override") == alone.info.get("override")
             counts["decisions"] += 1
             counts["infeasible"] += dec.infeasible
             counts["active"] += bool(dec.info["active"])

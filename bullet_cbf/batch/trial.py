@@ -132,7 +132,7 @@ def _run_trial(
         "emergency_brakes": sum(summary["emergency_brakes"].values()),
         "unreachable_commands": sum(summary["unreachable_commands"].values()),
         "car_ticks": car_ticks,
-        "infeasible_share": round(sum(summary["infeasible_steps"].values()) / max(car_ticks, 1), 6),
+        "infeasible_share": _r(sum(summary["infeasible_steps"].values()) / max(car_ticks, 1)),
         "override_steps": sum(summary.get("override_steps", {}).values()),
         "certificate_violations": sum(summary.get("certificate_violations", {}).values()),
         "deadlock": summary["deadlock"],
