@@ -251,9 +251,12 @@ def unreachable(barrier_form: str, speed: float, command: float, dt: float, dece
     In the form's own reading of the command s [m/s]: ``paper`` — s is the velocity
     the row assumes the car has now, so it is unreachable when u − s > decel·dt (one
     control period); ``hocbf`` — s is a speed-loop target asking k_v (s − u), which is
-    unreachable when k_v (u − s) > decel (never inside :func:`speed_box`); ``brake``
-    reads it as ``hocbf`` does (its behaviour rows are hocbf's).
+    unreachable when k_v (u − s) > decel (never inside :func:`speed_box`); ``brake`` —
+    never: a command below the behaviour's box is the brake itself, the backup the
+    certificate assumes (:mod:`bullet_cbf.backup`).
     """
+    if barrier_form == "brake":
+        return False
     if barrier_form == "paper":
         return speed - command > decel * dt + 1e-9
     return SPEED_LOOP_GAIN * (speed - command) > decel + 1e-9

@@ -146,6 +146,7 @@ def test_a_noise_free_run_of_the_brake_form_is_never_infeasible_and_safe(name, d
     assert not s["collisions"]
     assert s["min_h"] >= 0.0, (s["min_h"], s["min_h_pair"], s["min_h_t"])
     assert set(s["override_steps"]) == set(s["certificate_violations"]) == set(sim.agents)
+    assert sum(s["unreachable_commands"].values()) == 0  # a command below the box is the brake
 
 
 def test_the_tick_kernel_agrees_with_one_car_at_a_time():
