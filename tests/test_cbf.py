@@ -108,8 +108,9 @@ def test_speed_box_keeps_the_model_within_the_car():
 
 @pytest.mark.parametrize("form", cbf.BARRIERS)
 def test_casadi_qp_agrees_with_closed_form_on_cbf_rows(form):
-    """Both forms' rows from random observations: the DAQP solve is the exact answer."""
-    rng = np.random.default_rng({"hocbf": 1, "paper": 2}[form])
+    """Every form's rows from random observations (``brake``: its behaviour rows, hocbf's):
+    the DAQP solve is the exact answer."""
+    rng = np.random.default_rng({"hocbf": 1, "paper": 2, "brake": 3}[form])
     qp = SpeedQp(max_rows=8)
     feasible = infeasible = 0
     for _ in range(500):
