@@ -71,6 +71,7 @@ class Simulation:
         check_duration(scenario, duration, "duration")
         check_timeout(controller_timeout, "controller_timeout")
         # numba's kernels are compiled (or loaded) now, not inside a controller's budget
+        import bullet_cbf.backup_kernels
         import bullet_cbf.kernels
         import bullet_cbf.world.kernels  # noqa: F401
 
