@@ -76,7 +76,7 @@ class Decision:
     infeasible: bool = False
     """True when the safety QP had no solution (counted and flagged)."""
     emergency_brake: bool | None = None
-    """Full-torque brake this tick; None: brake exactly when ``infeasible``."""
+    """Emergency brake this tick; None: brake exactly when ``infeasible``."""
     info: dict[str, Any] = field(default_factory=dict)
     """Extra per-tick log fields (active constraints, solve time, ...)."""
 

@@ -27,7 +27,7 @@ import pytest
 from bullet_cbf import scenario
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.sim import Simulation
-from bullet_cbf.world.lowlevel import LowLevelParams
+from bullet_cbf.world.lowlevel import BRAKE_GUARANTEED, LowLevelParams
 from bullet_cbf.world.track import TRACKS
 
 FAST_SEEDS = (0, 1, 2)
@@ -288,13 +288,14 @@ def test_infeasible_qp_brakes_and_is_flagged():
         assert all(r["cmd_speed"] == 0.0 for r in flagged), car
         assert summary["infeasible_steps"][car] == len(flagged) > 0
         assert summary["emergency_brakes"][car] >= 1
-        # the fallback really brakes, harder than the service brake (full torque)
+        # the fallback really brakes: as hard as the emergency brake does (BRAKE_GUARANTEED,
+        # less the onset of the first tick), never harder than friction allows
         first = next(k for k, r in enumerate(mine) if r["infeasible"])
         end = next((k for k in range(first, len(mine)) if not mine[k]["infeasible"]), len(mine))
         last = end - 1
         a, b = mine[first], mine[last]
         decel = (a["speed"] - b["speed"]) / (b["t"] - a["t"])
-        assert decel > decel_service, f"{car}: {decel:.2f} m/s² over the infeasible episode"
+        assert 0.9 * BRAKE_GUARANTEED <= decel <= 1.05 * decel_service, f"{car}: {decel:.2f} m/s²"
     assert summary["collisions"] == []
 
 

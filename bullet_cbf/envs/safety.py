@@ -30,8 +30,8 @@ when a CBF row demands it:
   nearest command that satisfies every row (``active`` names the binding
   neighbours).
 * ``"infeasible_brake"`` — no command satisfies every row and the conflict is with
-  cars ahead: emergency brake (command 0, full brake torque), as the ``cbf_qp``
-  driver and the paper do.
+  cars ahead: emergency brake (command 0: the low level's anti-lock brake at
+  ``decel_max``), as the ``cbf_qp`` driver and the paper do.
 * ``"infeasible_least_violation"`` — no command satisfies every row and braking
   would make it worse (the unmet rows bound s from below): the least-violating
   command (:func:`bullet_cbf.qp.fallback`).

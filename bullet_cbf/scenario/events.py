@@ -29,7 +29,8 @@ Actions:
   a ``release``), ``respect_curves`` (default true: capped by the curvature limit);
 * ``brake`` — ``vehicle``, ``deceleration`` [m/s²], optional ``duration`` [s] (default:
   stay stopped until a ``release``).  At or above the friction limit μg the car
-  brakes with full torque (the emergency brake: locked wheels, friction limited);
+  makes the emergency brake (the low level's anti-lock brake at its ``decel_max``,
+  8 m/s²: no car brakes harder than friction allows);
   below it the desired speed ramps down, v(t) = max(0, v_fire − a (t − t_fire)), and
   the car's service-brake limit (``LowLevelParams.decel_max``) is raised to
   a + :data:`bullet_cbf.sim.events.BRAKE_HEADROOM` while the brake runs so that the low
@@ -149,7 +150,7 @@ class Brake(Model):
     type: Literal["brake"]
     vehicle: str
     deceleration: Annotated[float, Field(gt=0, le=100)]
-    """Requested deceleration [m/s²]; ≥ μg ⇒ full-torque (emergency) brake."""
+    """Requested deceleration [m/s²]; ≥ μg ⇒ the emergency brake (anti-lock, ``decel_max``)."""
     duration: PosFloat | None = None
     """[s]; None: stay stopped until a ``release``."""
 

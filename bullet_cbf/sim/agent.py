@@ -73,7 +73,8 @@ class Agent:
     override: Override | None = None
     """A scripted command (bullet_cbf.sim.events) that replaces the controller's output."""
     hard_brake: bool = False
-    """Full-torque brake this tick (infeasible/failed controller, or a scripted hard brake)."""
+    """Emergency brake this tick (infeasible/failed controller, or a scripted hard brake):
+    the low level's anti-lock brake at ``decel_max``."""
 
     @property
     def id(self) -> str:

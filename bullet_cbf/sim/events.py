@@ -87,7 +87,7 @@ class Override:
     v_fire: float = 0.0
     """Speed when the brake fired [m/s]."""
     hard: bool = False
-    """Full-torque brake (decel ≥ μg)."""
+    """Emergency brake (decel ≥ μg asked: the car gives its anti-lock ``decel_max``)."""
 
     def command(self, sim: Simulation, a: Agent) -> tuple[float, bool]:
         """(desired speed [m/s], emergency brake?) for the tick starting at ``sim.t``."""

@@ -10,7 +10,7 @@ torque limit is the torque that produces ``accel_max`` (or ``decel_max``) plus t
 grade and rolling load, so acceleration and braking are torque limited at the
 wheels, as on a real car, and the wheels never push harder than commanded.
 Pybullet's velocity motor is the inner loop at the physics rate; this loop runs at
-the control rate.
+the control rate.  Braking never locks a wheel (see ``LowLevelParams.decel_max``).
 """
 
 from __future__ import annotations
@@ -27,6 +27,19 @@ G = 9.81
 """Gravity [m/s²]."""
 
 
+ABS_SLIP = 0.1
+"""Largest longitudinal wheel slip the emergency brake allows (an anti-lock brake's
+target band is 10–20 %); normal braking slips ≈ 3 % here."""
+
+
+BRAKE_GUARANTEED = 7.2
+"""Deceleration the emergency brake achieves on every track, speed, grade and curve
+of the shipped worlds [m/s²] (``decel_max`` = 8 on the flat and on the ring; 7.3 on
+the ramp's 7.5 % descent, where 8 m/s² along the slope needs 0.96 μ and the unloaded
+rear axle, released by the anti-lock floor, gives less).  What a filter may count
+on (tests/world/test_physics.py measures it on each track)."""
+
+
 @dataclass(frozen=True)
 class LowLevelParams:
     """Gains and limits of the low level (units in the field docs)."""
@@ -34,10 +47,15 @@ class LowLevelParams:
     accel_max: float = 3.0
     """Largest commanded acceleration [m/s²]."""
     decel_max: float = 8.0
-    """Largest commanded deceleration [m/s²] (μg ≈ 9.3; an emergency brake uses full torque).
-
-    Close to the friction limit so that the car can follow a CBF-QP speed drop; at
-    6 m/s² the lag let followers close in on a car that had stopped ahead."""
+    """Largest deceleration [m/s²], of the service brake and of the emergency brake alike
+    (μg ≈ 9.3).  The emergency brake is this torque-limited brake at once (wheel target
+    0, :meth:`LowLevel._brake_torque`), not locked wheels: a locked, sliding wheel in
+    Bullet keeps its full cross-wise grip beside μN along the slide (friction along two
+    directions, each clamped on its own), which let a car brake at 1.27 μg on the ring
+    and yawed it on the ramp's descent.  8 m/s² leaves the friction circle room for
+    the curves' 4 m/s² (√(8² + 4²) = 8.9 < μg) and the descent's grade, so it is what
+    the car achieves on every track (tests/world/test_physics.py) and what the filters
+    may assume.  At 6 m/s² the lag let followers close in on a car stopped ahead."""
     lat_accel_max: float = 4.0
     """Lateral acceleration allowed in curves [m/s²]: v ≤ √(a_lat/κ)."""
     preview_decel: float = 2.0
@@ -139,15 +157,27 @@ class LowLevel:
         radius = wb / math.tan(delta)
         return math.atan(wb / (radius - half)), math.atan(wb / (radius + half))
 
+    def _brake_torque(self, grade: float) -> float:
+        """Mean brake torque per wheel [N·m] that decelerates the car at ``decel_max``
+        on ``grade``: the tyre force (m + 4I/r²)·a − m·g·grade (the wheels' spin is
+        braked too; no rolling loss acts while the brake holds the wheels), torque
+        limited and split by axle load (:meth:`Car.command`), so the wheels roll on."""
+        car = self.car
+        force = car.rolling_mass * self.params.decel_max - car.mass * G * grade
+        return min(max(force, 0.5 * car.mass) * car.wheel_radius / 4, car.brake_torque)
+
     def wheel_command(
         self, st: CarState, v_cmd: float, grade: float, emergency: bool
     ) -> tuple[float, float, bool]:
         """(wheel target ω [rad/s], per-wheel torque limit [N·m], braking?) for one tick."""
         car, prm, dt = self.car, self.params, self.dt
-        if emergency:
+        if emergency:  # the hardest brake the filters count on, not a wheel lock
             self.v_ref = max(st.speed, 0.0)
             self.integral = 0.0
-            return 0.0, car.brake_torque, True
+            # anti-lock: the wheel motor holds no wheel below (1 − slip) of the speed the
+            # car has at the end of the tick (a wheel that starts to lock is released)
+            floor = (1.0 - ABS_SLIP) * max(st.speed - prm.decel_max * dt, 0.0)
+            return floor / car.wheel_radius, self._brake_torque(grade), True
         v_cmd = max(v_cmd, 0.0)
         # reference slews at the acceleration limits
         dv = v_cmd - self.v_ref
@@ -158,12 +188,11 @@ class LowLevel:
         self.integral = min(max(self.integral + prm.speed_ki * err * dt, -1.0), 1.0)
         v_wheel = max(self.v_ref + prm.speed_kp * err + self.integral, 0.0)
         omega = v_wheel / car.wheel_radius
-        load = G * (grade + car.rolling_resistance)
         braking = v_wheel < st.speed - 0.05 and self.v_ref < st.speed
         if braking:
-            force = car.mass * max(prm.decel_max - load, 0.5)
-            torque = min(force * car.wheel_radius / 4, car.brake_torque)
+            torque = self._brake_torque(grade)
         else:
+            load = G * (grade + car.rolling_resistance)
             force = car.mass * (prm.accel_max + max(load, 0.0)) * 1.2
             torque = min(force * car.wheel_radius / 2, car.drive_torque)
         return omega, torque, braking

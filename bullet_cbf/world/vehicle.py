@@ -26,6 +26,8 @@ class CarParams:
     """Total mass: chassis 1500 + four 20 kg wheels + two 5 kg hinges [kg]."""
     wheel_radius: float = 0.32
     """[m]"""
+    wheel_inertia: float = 1.024
+    """Spin inertia of one wheel about its axle [kg·m²] (``assets/car.urdf``)."""
     wheelbase: float = 2.7
     """[m]"""
     track: float = 1.55
@@ -52,11 +54,18 @@ class CarParams:
     drive_torque: float = 1500.0
     """Peak drive torque per rear wheel [N·m]."""
     brake_torque: float = 2500.0
-    """Peak brake torque per wheel [N·m] (enough to lock the wheels at μ ≈ 1)."""
+    """Peak brake torque per wheel [N·m] (enough to lock the wheels at μ ≈ 1; the low level
+    never asks for it: its brakes are torque limited, :mod:`bullet_cbf.world.lowlevel`)."""
     steer_force: float = 5000.0
     """Steering hinge motor force [N·m]."""
     steer_max: float = 0.6
     """Steering angle limit [rad]."""
+
+    @property
+    def rolling_mass(self) -> float:
+        """Mass that a force at the tyres accelerates along the road [kg]: the car and
+        its four wheels' spin, m + 4 I/r²."""
+        return self.mass + 4.0 * self.wheel_inertia / self.wheel_radius**2
 
 
 WHEELS = ("front_left", "front_right", "rear_left", "rear_right")
@@ -168,7 +177,7 @@ class Car:
         Under deceleration a the load moves forward, N_f/N = ½ + a·h/(g·L); equal torques
         lock the unloaded rear axle first (at ≈ 6.8 m/s² here, capping the car at
         7.1 m/s²), so the split follows the front share.  At the full brake torque
-        every wheel gets it (a friction-limited stop with locked wheels).
+        every wheel gets it (locked wheels; no brake of the low level asks for that).
         """
         prm = self.params
         if torque >= prm.brake_torque:
@@ -188,8 +197,8 @@ class Car:
         limit [N·m]: when driving, the rear wheels chase ``omega`` with at most
         ``torque`` and the front wheels roll free; when braking, all four wheels are
         held towards ``omega`` with a mean of ``torque``, split front/rear by load
-        (``omega`` = 0 and the full brake torque lock the wheels: a friction-limited
-        stop).
+        (the emergency brake: ``omega`` an anti-lock floor below the speed, and the
+        torque of ``decel_max``).
         """
         c = self.client
         p.setJointMotorControlArray(

@@ -62,9 +62,9 @@ def test_scripted_brake_fires_within_one_tick_and_decelerates_as_physics_allows(
     The event fires on the first tick whose state satisfies the trigger (0 ticks late;
     the claim allows 1), and the command of that same tick already brakes.  Over the
     following second s1 decelerates at the requested 8 m/s² (a ramp below the friction
-    limit μg = 0.95 · 9.81 = 9.32 m/s²; the low level's 6 m/s² service limit is raised
-    for it), or at μg for 12 m/s² (above the limit: full-torque emergency brake).  No
-    tick exceeds μg + 0.3 m/s².
+    limit μg = 0.95 · 9.81 = 9.32 m/s²; the low level's service limit is raised for it),
+    or, for 12 m/s² (above the limit), the emergency brake's ``decel_max`` (8 m/s²,
+    anti-lock: no car brakes harder than friction allows).  No tick exceeds μg + 0.3 m/s².
     """
     brake = {"type": "brake", "vehicle": "s1", "deceleration": decel}
     with Simulation(ramp([{"trigger": NEAR_MERGE_30, "action": brake}], 4.0), SEED) as sim:
@@ -95,7 +95,7 @@ def test_scripted_brake_fires_within_one_tick_and_decelerates_as_physics_allows(
     else:
         assert ev["mode"] == "emergency"
         assert next_cmd == 0.0
-        assert mean == pytest.approx(mu_g, abs=0.3), per_tick
+        assert mean == pytest.approx(sim.lowlevel_params.decel_max, abs=0.3), per_tick
     assert per_tick[0] > 0.5 * min(decel, mu_g), "braking must start on the firing tick"
 
 

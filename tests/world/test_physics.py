@@ -22,7 +22,7 @@ from bullet_cbf import scenario
 from bullet_cbf.sim import Simulation
 from bullet_cbf.world import road
 from bullet_cbf.world.geometry import Path
-from bullet_cbf.world.lowlevel import G, LowLevel, LowLevelParams
+from bullet_cbf.world.lowlevel import BRAKE_GUARANTEED, G, LowLevel, LowLevelParams
 from bullet_cbf.world.track import RampHighway, Roundabout, Route
 from bullet_cbf.world.vehicle import WHEELS, Car, CarParams, CarState
 from bullet_cbf.world.world import World
@@ -207,6 +207,51 @@ def test_emergency_brake_distance_is_friction_limited(highway, rate):
     limit = brake_v**2 / (2 * MU * G)
     ratio = distance / limit
     assert 0.99 <= ratio <= 1.5, (distance, limit, ratio)
+
+
+BRAKE_CASES = [
+    ("highway", "main", 40.0, 5.0), ("highway", "main", 40.0, 12.0),
+    ("highway", "main", 40.0, 20.0), ("highway", "main", 40.0, 25.0),
+    ("roundabout", "ring", 40.0, 5.0), ("roundabout", "ring", 40.0, 10.0),
+    ("highway", "ramp", 40.0, 5.0), ("highway", "ramp", 40.0, 12.0),
+    ("highway", "ramp", 40.0, 20.0),
+]  # fmt: skip
+"""(track, route, arc length where the brake starts [m], speed [m/s]) of the emergency
+brake tests: straight, the ring (κ = 1/30 m; 10 m/s is its curve limit √(a_lat/κ) ≈ 11),
+and the ramp's 7.5 % descent (s = 30…89 m), each at 5–25 m/s where the car can drive."""
+
+
+@pytest.mark.parametrize(("track", "route", "s_brake", "v0"), BRAKE_CASES)
+def test_emergency_brake_obeys_friction_and_keeps_the_lane(request, track, route, s_brake, v0):
+    """The emergency brake decelerates at most 1.05 μg in every tick, stops no shorter
+    than 0.95 v²/(2μg), keeps the car within 0.5 m of its lane centre, and gives the
+    deceleration the filters may count on (``BRAKE_GUARANTEED`` ≤ mean ≤ 1.05
+    ``decel_max``, over the stop)."""
+    tr = request.getfixturevalue(track)
+    path = tr.route(route).path
+    with World(tr) as w:
+        d = Driver(w, path, s_brake - v0 * 1.0, v0)
+        s_at = v_at = None
+        for _ in range(round((1.5 + v0 / LLP.decel_max + 2.0) / 0.05)):
+            st = d.observe()
+            if s_at is None and d.s >= s_brake:
+                s_at, v_at, k0 = d.s, st.speed, len(d.log.t) - 1
+            if s_at is not None and st.speed < 0.05:
+                break
+            d.drive(st, v0, emergency=s_at is not None)
+            w.step([])
+    a = d.log.arrays()
+    assert s_at is not None and a["speed"][-1] < 0.05, "did not stop"
+    assert abs(v_at - v0) < 0.6, v_at
+    t, v = a["t"][k0:], a["speed"][k0:]
+    w = 5  # 0.25 s: a friction force, not the jolt of a wheel on a descent's kink
+    decel = -(v[w:] - v[:-w]) / (t[w:] - t[:-w])
+    assert decel.max() <= 1.05 * MU * G, (decel.max(), MU * G)
+    distance = a["s"][-1] - s_at
+    assert distance >= 0.95 * v_at**2 / (2 * MU * G), distance
+    mean = v_at**2 / (2 * distance)
+    assert BRAKE_GUARANTEED <= mean <= 1.05 * LLP.decel_max, mean
+    assert np.abs(a["lateral"][k0:]).max() <= 0.5, np.abs(a["lateral"][k0:]).max()
 
 
 @pytest.mark.parametrize(
