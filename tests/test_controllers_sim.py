@@ -171,8 +171,9 @@ def paper_form_trial(seed: int) -> dict[str, Any]:
 def test_paper_form_leaves_the_safe_set_at_the_paper_spawn():
     """The paper's form on a physical car: commands that satisfy the row, a car that
     cannot follow them (unreachable commands), and h < 0; the acceleration-level form
-    on the same seed asks for nothing unreachable and stays closer to the boundary's
-    safe side (:data:`PAPER_FORM_FINDING`)."""
+    on the same seed asks for nothing unreachable (since the brake obeys friction it
+    too ends below h = 0 here: −0.011), and the brake form keeps h ≥ 0 with no
+    infeasible tick (:data:`PAPER_FORM_FINDING`)."""
     for seed in PAPER_FORM_UNSAFE_SEEDS:
         s = paper_form_trial(seed)
         assert s["min_h"] < -0.008, (seed, s["min_h"])
@@ -180,7 +181,13 @@ def test_paper_form_leaves_the_safe_set_at_the_paper_spawn():
         assert s["collisions"] == []
         hocbf = run_trial("ramp_merge_paper", True, seed, "cbf_qp").summary
         assert sum(hocbf["unreachable_commands"].values()) == 0, seed
-        assert hocbf["collisions"] == [] and hocbf["min_h"] > s["min_h"], (seed, hocbf["min_h"])
+        assert hocbf["collisions"] == [], seed
+        sc = scenario.with_barrier(load_scenario("ramp_merge_paper", True), "brake")
+        with Simulation(sc, seed, controllers={"ego": "cbf_qp"}) as sim:
+            sim.run()
+            brake = sim.summary()
+        assert brake["collisions"] == [] and brake["min_h"] >= 0.0, (seed, brake["min_h"])
+        assert sum(brake["infeasible_steps"].values()) == 0, seed
 
 
 # -- claim 2: the impact-aware ego is faster where it meets a car it can make room for -------
