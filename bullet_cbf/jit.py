@@ -13,8 +13,9 @@ does not load numba, ~1 s), and are compiled once per machine: ``cache=True``
 writes the machine code next to the source (``__pycache__``) or, when that is not
 writable, under numba's user cache (``NUMBA_CACHE_DIR`` chooses another place).
 numba checks a cached kernel against its own source file only: after editing a
-function that a kernel of another file calls (:func:`cholesky` here, the path search
-of :mod:`bullet_cbf.world.geometry`), delete the ``__pycache__/*.nbi``/``*.nbc`` files
+function that a kernel of another file calls (:func:`cholesky` here, the CMS
+factorisation of :mod:`bullet_cbf.causality.rippa`, the path search of
+:mod:`bullet_cbf.world.geometry`), delete the ``__pycache__/*.nbi``/``*.nbc`` files
 (a fresh install has none; the kernels' equality tests catch a stale one).
 """
 
@@ -41,7 +42,8 @@ def cholesky(m, low):
     ``m`` itself).  Returns (positive definite, det(m)/Π mⱼⱼ): False as soon as a pivot is
     ≤ 0 or NaN (LAPACK potrf's test); the scaled determinant is that of m with a unit
     diagonal (the trackers' margin, :func:`bullet_cbf.perception.kernels.cholesky_verdicts`).
-    Shared by the CMS closed form and the trackers."""
+    The CMS closed form has its own blocked factor with the same arithmetic
+    (:func:`bullet_cbf.causality.rippa.cholesky_upper`)."""
     det = 1.0
     for j in range(m.shape[0]):
         d = m[j, j]

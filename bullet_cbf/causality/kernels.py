@@ -1,7 +1,8 @@
 """numba kernel of :func:`bullet_cbf.causality.cms.cms_rows` with centres at every data point
 (the default): z-scores, delay embedding, Gaussian Gram matrix with the median width,
 Cholesky factor and its inverse, Rippa's leave-one-out residuals and the indices, in one
-call per tick instead of a few dozen numpy and LAPACK calls on 28×28 arrays.
+call per tick instead of a few dozen numpy and LAPACK calls on 28×28 arrays.  The O(n³)
+part (the factor, its inverse, the residuals) is :mod:`bullet_cbf.causality.rippa`.
 
 The arithmetic is that of the numpy reference (:func:`bullet_cbf.causality.cms._cms_rows_numpy`)
 written as loops; sums run in index order (numpy sums pairwise, LAPACK blocks), so the
@@ -15,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bullet_cbf.jit import cholesky, kernel
+from bullet_cbf.causality.rippa import rippa_residuals
+from bullet_cbf.jit import kernel
 
 OK = 0
 NOT_POSITIVE_DEFINITE = 1
@@ -74,6 +76,55 @@ def _select(a, k):
             return
 
 
+SAMPLED = 10000
+"""Above this many squared distances (n > 141 points) the median is bracketed by a sample
+(measured: quickselect alone is as fast at 5000, 2.5 × slower at 20000, 5 × at 80000)."""
+
+
+@kernel
+def _middle(a, k, even):
+    """(a's k-th smallest, and its (k−1)-th if even else 0.0), exactly; a is reordered.
+
+    Up to SAMPLED values: quickselect, and the (k−1)-th is the largest of the k below it.
+    Above: two order statistics of 1024 evenly spaced values bracket the k-th (±40
+    ranks of the sample, ≈ ±2.5σ of its rank error); one pass counts the values below
+    the bracket and copies those inside (≈ 8 % of a), and quickselect finishes there.
+    A bracket that misses (or holds the k-th at its bottom) falls back to all of a.
+    """
+    m = a.shape[0]
+    part = a
+    r = k
+    if m > SAMPLED:
+        s = 1024
+        sample = np.empty(s)
+        for i in range(s):
+            sample[i] = a[i * (m // s)]
+        sample.sort()
+        c = (k * s) // m
+        lo = sample[max(c - 40, 0)]
+        hi = sample[min(c + 40, s - 1)]
+        cap = m // 8
+        buf = np.empty(cap + 1)
+        below = 0
+        size = 0
+        for i in range(m):  # no branch on v: one would be mispredicted half the time
+            v = a[i]
+            below += v < lo
+            buf[min(size, cap)] = v  # kept only if inside: size moves on
+            size += (v >= lo) & (v <= hi)
+        if size <= cap and below < k < below + size:
+            part = buf[:size]
+            r = k - below
+    _select(part, r)
+    lower = 0.0
+    if even:
+        lower = part[0]  # the largest of the r below part[r]
+        for i in range(1, r):
+            if part[i] > lower:
+                lower = part[i]
+    return part[r], lower
+
+
 @kernel
 def _median_distance(d2):
     """Median pairwise distance from the squared distances d2 (exact; d2 is reordered).
@@ -83,8 +134,8 @@ def _median_distance(d2):
     """
     part = d2
     k = part.shape[0] // 2
-    _select(part, k)
-    if part[k] == 0.0:
+    mid, lower = _middle(part, k, part.shape[0] % 2 == 0)
+    if mid == 0.0:
         size = 0
         for i in range(d2.shape[0]):
             if d2[i] > 0.0:
@@ -97,15 +148,10 @@ def _median_distance(d2):
             if d2[i] > 0.0:
                 part[size] = d2[i]
                 size += 1
-        k = size // 2
-        _select(part, k)
+        mid, lower = _middle(part, size // 2, size % 2 == 0)
     if part.shape[0] % 2:
-        return np.sqrt(part[k])
-    lower = part[0]  # the lower middle: the largest of the k smallest
-    for i in range(1, k):
-        if part[i] > lower:
-            lower = part[i]
-    return 0.5 * (np.sqrt(lower) + np.sqrt(part[k]))
+        return np.sqrt(mid)
+    return 0.5 * (np.sqrt(lower) + np.sqrt(mid))
 
 
 @kernel
@@ -118,58 +164,41 @@ def _embed(z, embedding, delay, x):
 
 
 @kernel
-def _cholesky_inverse(g, inv):
-    """inv ← L⁻¹ of G = LLᵀ (lower triangle of g used, overwritten by L); False if G is
-    not positive definite (a pivot ≤ 0 or NaN, LAPACK potrf's test)."""
-    n = g.shape[0]
-    if not cholesky(g, g)[0]:
-        return False
-    for j in range(n):
-        inv[j, j] = 1.0 / g[j, j]
-        for i in range(j + 1, n):
-            s = 0.0
-            for k in range(j, i):
-                s += g[i, k] * inv[k, j]
-            inv[i, j] = -s / g[i, i]
-    return True
-
-
-@kernel
-def cms_rows_rippa(S, u, embedding, delay, standardize, width, ridge, sigma, rtol, out):
-    """out[p] ← CMS index of row p of S driving u (centres at every point); a status.
-
-    S: (P, T) sources, u: (T,) target, both finite; width ≤ 0 means the median
-    pairwise distance.  Constant rows (and every row, if u or its embedding is
-    constant) keep out's value (0).  Returns OK or NOT_POSITIVE_DEFINITE.
-    """
+def gram(S, u, embedding, delay, standardize, width, ridge, rtol):
+    """(g, y, rows, p): G = Φ + λI of the target's delay vectors in the upper triangle of g
+    (the lower one is not set), Y = [H_1 | H_2 | …] (n × pE) of the p varying rows of S,
+    and their indices rows[:p].  p = 0 when there is nothing to score: a constant target
+    or embedding, or no varying source.  Arguments as :func:`cms_rows_rippa`'s."""
     p_all, t = S.shape
     n = t - (embedding - 1) * delay
+    g = np.empty((n, n))
+    rows = np.empty(p_all, dtype=np.int64)
+    nothing = (g, np.empty((n, 0)), rows, 0)
     z = np.empty(t)
     if not _standardise_row(u, rtol, standardize, z):
-        return OK
+        return nothing
     x = np.empty((n, embedding))
     _embed(z, embedding, delay, x)
-    # squared distances: the full matrix for Φ, a condensed copy for the median
-    d2 = np.empty((n, n))
+    # squared distances: the upper triangle of g (Φ's place), a condensed copy for the median
     cond = np.empty(n * (n - 1) // 2)
     c = 0
+    base = (embedding - 1) * delay
     for i in range(n):
-        d2[i, i] = 0.0
-        for j in range(i + 1, n):
-            s = 0.0
-            for e in range(embedding):
-                d = x[i, e] - x[j, e]
-                s += d * d
-            d2[i, j] = s
-            d2[j, i] = s
-            cond[c] = s
-            c += 1
+        row = g[i, i + 1 :]
+        row[:] = 0.0
+        for e in range(embedding):  # Σ_e (x_ie − x_je)² in e order, a row of j at a time
+            a = x[i, e]
+            col = z[base - delay * e + i + 1 : base - delay * e + n]  # x[j, e], j > i
+            for j in range(row.shape[0]):
+                d = a - col[j]
+                row[j] += d * d
+        cond[c : c + row.shape[0]] = row
+        c += row.shape[0]
     w = _median_distance(cond) if width <= 0.0 else width
     if w == 0.0:  # all delay vectors coincide: nothing to map from
-        return OK
+        return nothing
     scale = -0.5 / (w * w)
     # sources: the varying rows' delay vectors side by side, Y = [H_1 | H_2 | …] (n × P'E)
-    rows = np.empty(p_all, dtype=np.int64)
     zs = np.empty((p_all, t))
     p = 0
     for r in range(p_all):
@@ -177,7 +206,7 @@ def cms_rows_rippa(S, u, embedding, delay, standardize, width, ridge, sigma, rto
             rows[p] = r
             p += 1
     if p == 0:
-        return OK
+        return nothing
     cols = p * embedding
     y = np.empty((n, cols))
     h = np.empty((n, embedding))
@@ -186,32 +215,17 @@ def cms_rows_rippa(S, u, embedding, delay, standardize, width, ridge, sigma, rto
         for m in range(n):
             for e in range(embedding):
                 y[m, q * embedding + e] = h[m, e]
-    # Rippa: G = Φ + λI = LLᵀ, G⁻¹ = L⁻ᵀL⁻¹, c = G⁻¹Y, e_m = c_m / (G⁻¹)_mm
-    g = np.empty((n, n))
-    for i in range(n):
-        for j in range(i):
-            g[i, j] = np.exp(scale * d2[i, j])
+    for i in range(n):  # G = Φ + λI
         g[i, i] = 1.0 + ridge
-    inv = np.zeros((n, n))
-    if not _cholesky_inverse(g, inv):
-        return NOT_POSITIVE_DEFINITE
-    wy = np.zeros((n, cols))  # L⁻¹Y
-    for i in range(n):
-        for k in range(i + 1):
-            a = inv[i, k]
-            for col in range(cols):
-                wy[i, col] += a * y[k, col]
-    resid = np.zeros((n, cols))  # L⁻ᵀ(L⁻¹Y), then divided by (G⁻¹)_mm
-    for m in range(n):
-        diag = 0.0
-        for i in range(m, n):
-            a = inv[i, m]
-            diag += a * a
-            for col in range(cols):
-                resid[m, col] += a * wy[i, col]
-        for col in range(cols):
-            resid[m, col] /= diag
-    # R = exp(−Δ/σ), Δ = rms‖ε_m‖ / rms‖h_m − h̄‖
+        for j in range(i + 1, n):
+            g[i, j] = np.exp(scale * g[i, j])
+    return g, y, rows, p
+
+
+@kernel
+def _indices(resid, y, rows, p, embedding, sigma, out):
+    """out[rows[q]] ← R = exp(−Δ/σ), Δ = rms‖ε_m‖ / rms‖h_m − h̄‖, of each varying row q."""
+    n = y.shape[0]
     for q in range(p):
         num = 0.0
         den = 0.0
@@ -226,4 +240,21 @@ def cms_rows_rippa(S, u, embedding, delay, standardize, width, ridge, sigma, rto
                 d = y[m, col] - mean
                 den += d * d
         out[rows[q]] = np.exp(-np.sqrt(num / den) / sigma)
+
+
+@kernel
+def cms_rows_rippa(S, u, embedding, delay, standardize, width, ridge, sigma, rtol, out):
+    """out[p] ← CMS index of row p of S driving u (centres at every point); a status.
+
+    S: (P, T) sources, u: (T,) target, both finite; width ≤ 0 means the median
+    pairwise distance.  Constant rows (and every row, if u or its embedding is
+    constant) keep out's value (0).  Returns OK or NOT_POSITIVE_DEFINITE.
+    """
+    g, y, rows, p = gram(S, u, embedding, delay, standardize, width, ridge, rtol)
+    if p == 0:
+        return OK
+    resid = np.empty(y.shape)
+    if not rippa_residuals(g, y, resid):
+        return NOT_POSITIVE_DEFINITE
+    _indices(resid, y, rows, p, embedding, sigma, out)
     return OK

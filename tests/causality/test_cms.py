@@ -62,6 +62,20 @@ def test_closed_form_equals_bruteforce_random(seed: int, n: int, centres: int | 
     assert closed == pytest.approx(brute, rel=1e-8)
 
 
+@pytest.mark.parametrize(("n", "seed"), [(100, 0), (250, 1)])
+def test_closed_form_equals_bruteforce_long_windows(n: int, seed: int) -> None:
+    """Windows far longer than the monitor's: the kernel's blocked factor and inverse
+    (:mod:`bullet_cbf.causality.rippa`) and its sampled median (above 141 points)."""
+    rng = np.random.default_rng(seed)
+    t = n + 2  # n delay vectors with E = 3
+    sources = np.vstack([rng.normal(size=t).cumsum(), rng.normal(size=t)])
+    sources = sources[: 2 if n < 200 else 1]  # retraining: n solves of size n − 1 per row
+    target = rng.normal(size=t) if seed % 2 == 0 else rng.normal(size=t).cumsum()
+    closed = cms_index_batch(sources, target)
+    brute = [cms_index_bruteforce(s, target) for s in sources]
+    np.testing.assert_allclose(closed, brute, rtol=1e-8, atol=0.0)
+
+
 @pytest.mark.parametrize(
     "options",
     [
@@ -239,12 +253,40 @@ def test_kernel_special_windows_match_numpy(target: np.ndarray) -> None:
     )
 
 
-def test_singular_gram_matrix_raises_linalg_error_on_both_paths() -> None:
+def _sample_misses(m: int) -> np.ndarray:
+    """Squared distances whose evenly spaced sample (the kernel's bracket) is one value."""
+    d2 = np.random.default_rng(m).exponential(size=m)
+    d2[:: m // 1024] = 9.0
+    return d2
+
+
+@pytest.mark.parametrize("m", [10001, 19900, 31125, 79800])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda m: np.random.default_rng(m).exponential(size=m),
+        lambda m: np.round(np.random.default_rng(m).exponential(size=m), 1),  # ties
+        lambda m: np.where(np.arange(m) % 4 == 0, 1.5, 0.0),  # mostly zeros
+        lambda m: np.sort(np.random.default_rng(m).exponential(size=m)),
+        _sample_misses,
+    ],
+)
+def test_kernel_median_equals_numpy_on_long_windows(m: int, make) -> None:
+    """The kernel brackets the median of many distances by a sample; it must stay exact."""
+    from bullet_cbf.causality import kernels
+    from bullet_cbf.causality.cms import _median_distance
+
+    d2 = make(m)
+    assert kernels._median_distance(d2.copy()) == _median_distance(d2.copy())
+
+
+@pytest.mark.parametrize("repeats", [8, 40])  # 30 and 158 delay vectors
+def test_singular_gram_matrix_raises_linalg_error_on_both_paths(repeats: int) -> None:
     from bullet_cbf.causality.cms import _cms_rows_numpy, cms_rows, make_options
 
     opts = make_options(ridge=1e-20)
-    target = np.tile([0.0, 1.0, 2.0, 5.0], 8)  # delay vectors repeat: Φ is singular
-    sources = np.random.default_rng(0).normal(size=(2, 32))
+    target = np.tile([0.0, 1.0, 2.0, 5.0], repeats)  # delay vectors repeat: Φ is singular
+    sources = np.random.default_rng(0).normal(size=(2, 4 * repeats))
     for path in (cms_rows, _cms_rows_numpy):
         with pytest.raises(np.linalg.LinAlgError, match="not positive definite; raise 'ridge'"):
             path(sources, target, opts)
