@@ -26,6 +26,8 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import numba
+from llvmlite import ir
+from numba.extending import intrinsic
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -34,6 +36,25 @@ def kernel(fn: F) -> F:
     """``numba.njit`` as every kernel of the project uses it: cached on disk, numpy's
     error model (x/0 is inf or nan, as in numpy, not an exception), no fast-math."""
     return numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")(fn)
+
+
+@intrinsic
+def fma(typingctx, a, b, c):
+    """a·b + c rounded once (LLVM's ``llvm.fma``, IEEE fusedMultiplyAdd), in a kernel.
+
+    Exact by definition, so the same bits on every machine: one instruction where the
+    CPU has FMA (AVX2 and AVX-512 alike), libm's ``fma`` where it has not.  Only where
+    asked for: ``fastmath`` stays off, so ``a * b + c`` is still two roundings."""
+    f64 = numba.types.float64
+    if not (a == f64 and b == f64 and c == f64):
+        return None
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+        return builder.call(fn, args)
+
+    return f64(f64, f64, f64), codegen
 
 
 @kernel

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bullet_cbf.causality.rippa import rippa_residuals
+from bullet_cbf.causality.rippa import FUSED_ABOVE, rippa_residuals
 from bullet_cbf.jit import kernel
 
 OK = 0
@@ -254,7 +254,7 @@ def cms_rows_rippa(S, u, embedding, delay, standardize, width, ridge, sigma, rto
     if p == 0:
         return OK
     resid = np.empty(y.shape)
-    if not rippa_residuals(g, y, resid):
+    if not rippa_residuals(g, y, resid, g.shape[0] > FUSED_ABOVE):
         return NOT_POSITIVE_DEFINITE
     _indices(resid, y, rows, p, embedding, sigma, out)
     return OK

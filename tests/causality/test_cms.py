@@ -64,8 +64,11 @@ def test_closed_form_equals_bruteforce_random(seed: int, n: int, centres: int | 
 
 @pytest.mark.parametrize(("n", "seed"), [(100, 0), (250, 1)])
 def test_closed_form_equals_bruteforce_long_windows(n: int, seed: int) -> None:
-    """Windows far longer than the monitor's: the kernel's blocked factor and inverse
-    (:mod:`bullet_cbf.causality.rippa`) and its sampled median (above 141 points)."""
+    """Windows far longer than the monitor's: the kernel's fused factor and inverse (above
+    ``FUSED_ABOVE`` points) and its sampled median (above 141 points)."""
+    from bullet_cbf.causality.rippa import FUSED_ABOVE
+
+    assert n > FUSED_ABOVE
     rng = np.random.default_rng(seed)
     t = n + 2  # n delay vectors with E = 3
     sources = np.vstack([rng.normal(size=t).cumsum(), rng.normal(size=t)])
@@ -280,7 +283,7 @@ def test_kernel_median_equals_numpy_on_long_windows(m: int, make) -> None:
     assert kernels._median_distance(d2.copy()) == _median_distance(d2.copy())
 
 
-@pytest.mark.parametrize("repeats", [8, 40])  # 30 and 158 delay vectors
+@pytest.mark.parametrize("repeats", [8, 40])  # 30 and 158 delay vectors: unfused, fused
 def test_singular_gram_matrix_raises_linalg_error_on_both_paths(repeats: int) -> None:
     from bullet_cbf.causality.cms import _cms_rows_numpy, cms_rows, make_options
 
