@@ -30,15 +30,17 @@ TICKS = 2000
 """Online ticks timed for the median and p99."""
 
 
-def _seconds(fn: Callable[[], object], reps: int, budget: float) -> float:
-    """Median wall time [s] of fn over up to `reps` runs, stopping once `budget` s is spent."""
+def _seconds(fn: Callable[[], object], reps: int, budget: float) -> tuple[float, float]:
+    """(best, median) wall time [s] of fn over up to `reps` runs, stopping once `budget` s
+    is spent.  The best is the one to compare across runs of a shared machine: load only
+    ever adds time."""
     times: list[float] = []
     start = time.perf_counter()
     while len(times) < reps and (not times or time.perf_counter() - start < budget):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return min(times), float(np.median(times))
 
 
 def _stream(ticks: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -52,14 +54,16 @@ def _stream(ticks: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _loo_speedup(n: int, seed: int) -> dict[str, float]:
+    """Closed form against retraining on n delay vectors: best-of-N times and their ratio."""
     rng = np.random.default_rng(seed)
     source, target = rng.normal(size=(2, n + 2))  # n delay vectors with E = 3
-    closed = _seconds(lambda: cms_index(source, target), reps=50, budget=2.0)
-    brute = _seconds(lambda: cms_index_bruteforce(source, target), reps=3, budget=10.0)
+    closed, closed_median = _seconds(lambda: cms_index(source, target), reps=50, budget=2.0)
+    brute, _ = _seconds(lambda: cms_index_bruteforce(source, target), reps=3, budget=10.0)
     r_closed = cms_index(source, target)
     r_brute = cms_index_bruteforce(source, target)
     return {
         f"closed_form_n{n}_s": closed,
+        f"closed_form_n{n}_median_s": closed_median,
         f"bruteforce_n{n}_s": brute,
         f"speedup_n{n}": brute / closed,
         f"rel_diff_n{n}": abs(r_closed - r_brute) / r_brute,
@@ -76,14 +80,18 @@ def _per_tick_us(step: Callable[[int], object], ticks: int) -> tuple[float, floa
 
 
 def bench() -> dict:
-    """One run of all CMS timings; keys end in _s [s], _us [µs] or are ratios [-]."""
+    """One run of all CMS timings; keys end in _s [s], _us [µs] or are ratios [-].
+
+    ``closed_form_n*_s``, ``bruteforce_n*_s`` and ``speedup_n*`` are best-of-N (50 closed-form
+    calls within 2 s, up to 3 retrainings within 10 s); ``*_median_*`` are medians."""
     out: dict = {
         "blas_threads_env": os.environ.get("OPENBLAS_NUM_THREADS")
         or os.environ.get("OMP_NUM_THREADS"),
         "cpu_count": os.cpu_count(),
     }
-    out.update(_loo_speedup(100, seed=0))
-    out.update(_loo_speedup(400, seed=1))
+    cms_index(*np.random.default_rng(3).normal(size=(2, 30)))  # warm-up: loads the kernels
+    for n, seed in ((100, 0), (200, 3), (400, 1)):
+        out.update(_loo_speedup(n, seed))
 
     u, h = _stream(TICKS + WINDOW, seed=2)
     cms_index_batch(h[:, :WINDOW], u[:WINDOW])  # warm-up (imports, LAPACK workspaces)
