@@ -13,8 +13,9 @@ does not load numba, ~1 s), and are compiled once per machine: ``cache=True``
 writes the machine code next to the source (``__pycache__``) or, when that is not
 writable, under numba's user cache (``NUMBA_CACHE_DIR`` chooses another place).
 numba checks a cached kernel against its own source file only: after editing a
-function that a kernel of another file calls (:func:`cholesky` here, the path search
-of :mod:`bullet_cbf.world.geometry`), delete the ``__pycache__/*.nbi``/``*.nbc`` files
+function that a kernel of another file calls (:func:`cholesky` here, the CMS
+factorisation of :mod:`bullet_cbf.causality.rippa`, the path search of
+:mod:`bullet_cbf.world.geometry`), delete the ``__pycache__/*.nbi``/``*.nbc`` files
 (a fresh install has none; the kernels' equality tests catch a stale one).
 """
 
@@ -25,6 +26,8 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import numba
+from llvmlite import ir
+from numba.extending import intrinsic
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -35,13 +38,33 @@ def kernel(fn: F) -> F:
     return numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")(fn)
 
 
+@intrinsic
+def fma(typingctx, a, b, c):
+    """a·b + c rounded once (LLVM's ``llvm.fma``, IEEE fusedMultiplyAdd), in a kernel.
+
+    Exact by definition, so the same bits on every machine: one instruction where the
+    CPU has FMA (AVX2 and AVX-512 alike), libm's ``fma`` where it has not.  Only where
+    asked for: ``fastmath`` stays off, so ``a * b + c`` is still two roundings."""
+    f64 = numba.types.float64
+    if not (a == f64 and b == f64 and c == f64):
+        return None
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+        return builder.call(fn, args)
+
+    return f64(f64, f64, f64), codegen
+
+
 @kernel
 def cholesky(m, low):
     """low ← L, the lower Cholesky factor of m (LLᵀ = m; lower triangles; ``low`` may be
     ``m`` itself).  Returns (positive definite, det(m)/Π mⱼⱼ): False as soon as a pivot is
     ≤ 0 or NaN (LAPACK potrf's test); the scaled determinant is that of m with a unit
     diagonal (the trackers' margin, :func:`bullet_cbf.perception.kernels.cholesky_verdicts`).
-    Shared by the CMS closed form and the trackers."""
+    The CMS closed form has its own blocked factor with the same arithmetic
+    (:func:`bullet_cbf.causality.rippa.cholesky_upper`)."""
     det = 1.0
     for j in range(m.shape[0]):
         d = m[j, j]
