@@ -262,7 +262,7 @@ class Estimates(Mapping[str, Mapping[str, Estimate]]):
         self._bank = bank
         self._oi, self._tj = bank._oi[idx], bank._tj[idx]  # observer, target of each row
         self._pos, self._vel, self._cov, self._acc = pos, vel, cov, acc
-        self._dicts: dict[str, dict[str, Estimate]] = {}
+        self._dicts: dict[str, Mapping[str, Estimate]] = {}
         self._dense: tuple[NDArray, NDArray, NDArray, NDArray] | None = None
 
     def __getitem__(self, observer: str) -> Mapping[str, Estimate]:
@@ -277,8 +277,8 @@ class Estimates(Mapping[str, Mapping[str, Estimate]]):
                 out[target] = Estimate(
                     target, self._pos[k], self._vel[k], self._cov[k], self._acc[k]
                 )
-            self._dicts[observer] = out
-        return MappingProxyType(out)
+            out = self._dicts[observer] = MappingProxyType(out)
+        return out
 
     def __iter__(self):
         return iter(self._bank.observers)
