@@ -12,7 +12,9 @@ torques and steering.  A spec is one of
 * a name registered by a third party in the entry-point group ``bullet_cbf.controllers``.
 
 Each ``act`` call has a wall-time budget (:func:`time_budget`): a controller that sleeps
-or loops is interrupted and its car brakes, as for any controller error.
+or loops is interrupted and its car brakes, as for any controller error; what counts as
+a controller's error (SystemExit and its own KeyboardInterrupt too) is
+:func:`contained` (both in :mod:`bullet_cbf.containment`).
 """
 
 from __future__ import annotations

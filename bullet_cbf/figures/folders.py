@@ -1,7 +1,9 @@
 """Where the scenario of a ``bullet-cbf run`` folder is, found from the folder's files
 alone (nothing here loads or validates a scenario, which would import its controllers):
 the one search behind the plots' safety radius (read as TOML data) and the video's
-re-run (loaded, checked against ``scenario_sha256``)."""
+re-run (loaded, checked against ``scenario_sha256``); and what a folder of figures holds
+(:data:`PLOT_LAYOUT`, the guard of ``plot --out`` and of the ``figures/`` subfolders of
+the ``reproduce`` folders)."""
 
 from __future__ import annotations
 

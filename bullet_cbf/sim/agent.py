@@ -38,6 +38,11 @@ def read_only(array: np.ndarray) -> np.ndarray:
     return view
 
 
+def _read_only_mapping(mapping: Any) -> MappingProxyType:
+    """``mapping`` as a read-only view (itself when it is one: the trackers' estimates)."""
+    return mapping if isinstance(mapping, MappingProxyType) else MappingProxyType(mapping)
+
+
 ONSETS_KEPT = 200
 """Infeasibility onsets listed in ``summary()`` (all are counted) [-]."""
 
@@ -128,14 +133,14 @@ class Agent:
             dt=sim.dt,
             vehicle=a.id,
             me=me,
-            others=MappingProxyType(sim.estimates[a.id]),
+            others=_read_only_mapping(sim.estimates[a.id]),
             nominal_speed=a.cruise,
             alpha=read_only(a.alpha),
             safety_radius=a.radius,
             speed_range=sim.speed_range,
             barrier=a.barrier,
-            learned=MappingProxyType(sim.learned) if ego else _EMPTY,
-            causality=MappingProxyType(sim.causality) if ego else _EMPTY,
+            learned=_read_only_mapping(sim.learned) if ego else _EMPTY,
+            causality=_read_only_mapping(sim.causality) if ego else _EMPTY,
             prior_alpha=sim.prior_alpha,
         )
 
