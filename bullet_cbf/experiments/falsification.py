@@ -90,6 +90,7 @@ def summarise(found: list[dict[str, Any]], sampler: str, budget: int) -> dict[st
         "best_min": min(best, default=None),
         "best_max": max(best, default=None),
         "violations": [f["violations"] for f in mine],
+        "collided": [f["collided"] for f in mine],
         "found_violation": len(firsts),
         "first_violation_median": statistics.median(firsts) if firsts else None,
         "first_violation": [f["first_violation"] for f in mine],
@@ -128,16 +129,17 @@ def write_report(
         f"{budget} evaluations per search, search seeds {_list(seeds)}.",
         "",
         "| sampler | searches | best objective, median [min, max] | violations found per "
-        "search | searches with a violation | evaluations to the first violation, median "
-        "(per search) | failed evaluations |",
-        "|---|---|---|---|---|---|---|",
+        "search | of them with a collision | searches with a violation | evaluations to the "
+        "first violation, median (per search) | failed evaluations |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         first = "–" if r["first_violation_median"] is None else f"{r['first_violation_median']:g}"
         lines.append(
             f"| {r['sampler']} | {r['searches']} | "
             f"{_spread(r['best_median'], r['best_min'], r['best_max'])} | "
-            f"{_list(r['violations'])} | {r['found_violation']}/{r['searches']} | "
+            f"{_list(r['violations'])} | {_list(r['collided'])} | "
+            f"{r['found_violation']}/{r['searches']} | "
             f"{first} ({_list(r['first_violation'])}) | {r['failed']} |"
         )
     lines += [
@@ -152,7 +154,7 @@ def write_report(
     paths = {"md": out / "falsification.md", "csv": out / "falsification.csv"}
     write_atomic(paths["md"], "\n".join(lines))
     buf = io.StringIO()
-    keys = ["sampler", "seed", "evaluations", "best", "best_number", "violations"]
+    keys = ["sampler", "seed", "evaluations", "best", "best_number", "violations", "collided"]
     keys += ["first_violation", "failed"]
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(keys)

@@ -99,8 +99,9 @@ def evaluations_csv(rows: list[dict[str, Any]], names: list[str]) -> str:
 
 
 def stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """What a search found: evaluations, failed, best objective and where, violations,
-    evaluations up to the first violation (1-based count; None: no violation)."""
+    """What a search found: evaluations, failed, best objective and where, violations
+    (of which ``collided``: trials with a collision), evaluations up to the first
+    violation (1-based count; None: no violation)."""
     ok = [r for r in rows if r["objective"] is not None]
     best = min(ok, key=lambda r: (r["objective"], r["number"]), default=None)
     violating = [r["number"] for r in rows if r["violation"]]
@@ -110,6 +111,7 @@ def stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "best": None if best is None else best["objective"],
         "best_number": None if best is None else best["number"],
         "violations": len(violating),
+        "collided": sum((r["collisions"] or 0) > 0 for r in rows),
         "first_violation": min(violating) + 1 if violating else None,
     }
 
@@ -213,13 +215,14 @@ def table_row(s: dict[str, Any]) -> str:
     best = "–" if s["best"] is None else f"{s['best']:.4g} (#{s['best_number']})"
     return (
         f"| {s['sampler']} | {s['seed']} | {s['evaluations']} | {best} | {s['violations']} "
-        f"| {first} | {s['failed']} |"
+        f"| {s['collided']} | {first} | {s['failed']} |"
     )
 
 
 TABLE_HEAD = (
     "| sampler | seed | evaluations | best objective (evaluation) | violations found "
-    "| evaluations to the first violation | failed |\n|---|---|---|---|---|---|---|"
+    "| of them with a collision | evaluations to the first violation | failed |\n"
+    "|---|---|---|---|---|---|---|---|"
 )
 
 

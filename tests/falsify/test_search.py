@@ -79,6 +79,15 @@ def finished(out: Path) -> int:
         return 0
 
 
+def running(out: Path) -> bool:
+    """A claimed evaluation is running in ``out``'s study (its number is set)."""
+    try:
+        trials = open_study(out).get_trials()
+    except Exception:
+        return False
+    return any(t.state.name == "RUNNING" and "number" in t.user_attrs for t in trials)
+
+
 def test_a_counterexample_file_reproduces_its_evaluation_exactly(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -145,19 +154,23 @@ def test_a_search_killed_with_sigkill_resumes_to_exactly_n_and_the_same_evaluati
         stderr=subprocess.DEVNULL,
     )
     deadline = time.monotonic() + 300
-    while finished(killed) < 2 and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)
+    while not (finished(killed) >= 2 and running(killed)) and time.monotonic() < deadline:
+        if proc.poll() is not None:
+            break
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)  # an evaluation is underway (a trial is running)
     proc.wait()
     study = open_study(killed)
     assert 2 <= finished(killed) < n
     orphans = [t for t in study.get_trials() if t.state.name == "RUNNING"]
+    assert any("number" in t.user_attrs for t in orphans)
     done = subprocess.run(falsify_cmd(space, killed, n, "--sampler", "random"), env=env())
     assert done.returncode == 0
     table = rows(killed)
     assert [int(r["number"]) for r in table] == list(range(n))
     assert all(r["state"] == "COMPLETE" for r in table)
-    for orphan in orphans:  # re-run with its parameters, once
+    # re-run once with the same parameters (one whose row was saved is told with it)
+    for orphan in (t for t in orphans if "number" in t.user_attrs and "row" not in t.user_attrs):
         again = [
             t
             for t in open_study(killed).get_trials()
