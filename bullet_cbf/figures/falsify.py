@@ -95,7 +95,7 @@ def counterexample_figure(cx: Path, base: Path, title: str) -> plt.Figure:
         h_ax = fig.add_subplot(grid[1, :])
         xy_axes = [fig.add_subplot(grid[0, k]) for k in range(2)]
         for k, (ax, (label, traj, summary)) in enumerate(zip(xy_axes, data, strict=True)):
-            _paths(ax, traj, summary, pair)
+            _paths(ax, traj, summary, summary.get("min_h_pair") or pair)  # its own closest pair
             ax.set(
                 xlim=limits[0],
                 ylim=limits[1],
@@ -117,10 +117,15 @@ def counterexample_figure(cx: Path, base: Path, title: str) -> plt.Figure:
         h_ax.set(
             xlabel="time t [s]",
             ylabel=f"h of {pair[0]}–{pair[1]} [-]",
-            title="the closest pair's barrier h = (d² − R²)/R² (footprints above: at its minimum)",
+            title="counterexample 01's closest pair: h = (d² − R²)/R² in both runs (above: "
+            "each run's closest pair at its closest moment)",
         )
-        hs = np.concatenate([_pair_h(traj, s, pair)[1] for _, traj, s in data])
-        h_ax.set_ylim(min(-0.1, float(np.nanmin(hs)) - 0.1), min(float(np.nanmax(hs)), 4.0))
+        hs = [_pair_h(traj, s, pair)[1] for _, traj, s in data]
+        # up to 4, or far enough to show the unperturbed run's closest value of that pair
+        top = min(float(np.nanmax(np.concatenate(hs))), max(4.0, 1.3 * float(np.nanmin(hs[0]))))
+        h_ax.set_ylim(min(-0.1, float(np.nanmin(np.concatenate(hs))) - 0.1), top)
+        if top > 6.0:  # far apart in one run: linear near the boundary, logarithmic above
+            h_ax.set_yscale("symlog", linthresh=1.0, linscale=2.0)
         h_ax.legend(loc="upper right", framealpha=0.9)
         xy_axes[1].legend(loc="best", framealpha=0.9, fontsize=7)
         fig.suptitle(title)
