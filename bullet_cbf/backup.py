@@ -151,28 +151,6 @@ def certificate_bounds(
     return np.array([b for b, _ in out]), np.array([h for _, h in out])
 
 
-def observation_bound(obs, responsible: bool = True) -> tuple[float, int]:
-    """(U [m/s], certificates violated) of the observing car: its hard set is [lo, U].
-    Rows against every car in ``obs.others`` not behind it (:func:`bullet_cbf.qp.ahead`)."""
-    from bullet_cbf import backup_kernels, kernels
-    from bullet_cbf.qp import ahead
-
-    lo, hi = (float(x) for x in obs.speed_range)
-    ids = sorted(obs.others)
-    if not ids:
-        return hi, 0
-    p = np.array([obs.others[k].position for k in ids], dtype=float)
-    v = np.array([obs.others[k].velocity for k in ids], dtype=float)
-    if responsible:
-        keep = ahead(obs, p)
-        p, v = p[keep], v[keep]
-    me = obs.me
-    return backup_kernels.car_bound(
-        kernels.c_array(me.position), kernels.c_array(me.tangent), float(me.speed), p, v,
-        float(obs.safety_radius), float(obs.dt), lo, hi, *constants(),
-    )  # fmt: skip
-
-
 def constants() -> tuple[float, float, float, float]:
     """(a_b, τ, a_acc, D − R): the certificate's constants, in the kernels' order."""
     return BRAKE_DECEL, BRAKE_LAG, BRAKE_ACCEL, CERT_BUFFER

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bullet_cbf import backup
+from bullet_cbf import backup, kernels
 from bullet_cbf.jit import kernel
 from bullet_cbf.kernels import _behind, _kappa, interval, one_speed_box, target_rows
 
@@ -161,6 +161,27 @@ def lookahead(
         if flagged[j] and lo_r <= hi_r:
             deficit[j] = max(c[j, 0] - a[j, 0] * best, 0.0)
     return m, flagged, deficit
+
+
+def observation_bound(obs, responsible: bool = True) -> tuple[float, int]:
+    """(U [m/s], certificates violated) of the observing car: its hard set is [lo, U].
+    Rows against every car in ``obs.others`` not behind it (:func:`bullet_cbf.qp.ahead`)."""
+    from bullet_cbf.qp import ahead
+
+    lo, hi = (float(x) for x in obs.speed_range)
+    ids = sorted(obs.others)
+    if not ids:
+        return hi, 0
+    p = np.array([obs.others[k].position for k in ids], dtype=float)
+    v = np.array([obs.others[k].velocity for k in ids], dtype=float)
+    if responsible:
+        keep = ahead(obs, p)
+        p, v = p[keep], v[keep]
+    me = obs.me
+    return car_bound(
+        kernels.c_array(me.position), kernels.c_array(me.tangent), float(me.speed), p, v,
+        float(obs.safety_radius), float(obs.dt), lo, hi, *backup.constants(),
+    )  # fmt: skip
 
 
 def _warm() -> None:

@@ -134,7 +134,9 @@ class CbfQp(Controller):
         lbx, ubx = command_bounds(obs)  # the behaviour's box (hocbf's)
         nominal = float(obs.nominal_speed)
         ids, a, c = observation_rows(obs, padded_alpha(obs.alpha, self.params.q))
-        bound, bad = backup.observation_bound(obs)
+        from bullet_cbf import backup_kernels  # numba: loaded with the Simulation
+
+        bound, bad = backup_kernels.observation_bound(obs)
         x, override, label, status = backup.decide(
             self.qp, 2.0, -2.0 * nominal, a, c, lbx, ubx, float(obs.speed_range[0]), bound,
             self.params.active_tol,

@@ -313,7 +313,9 @@ class ImpactAware(Controller):
         """The ``brake`` form's decision (:func:`bullet_cbf.backup.decide`): the QP over the
         behaviour rows inside the certificate's set [lo, U], or the override."""
         par = self.params
-        bound, bad = backup.observation_bound(obs)
+        from bullet_cbf import backup_kernels  # numba: loaded with the Simulation
+
+        bound, bad = backup_kernels.observation_bound(obs)
         x, override, label, status = backup.decide(
             self.qp, 2.0 * par.c1, g, a, c, lbx, ubx, float(obs.speed_range[0]), bound,
             par.active_tol,
