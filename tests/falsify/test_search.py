@@ -306,3 +306,25 @@ def test_a_two_node_ray_cluster_runs_evaluations_on_both_nodes(tmp_path: Path) -
         spec["scenario_text"] = evaluation_text(space, values, number, seed)
         local = evaluate(spec | {"scenario_source": "local"})["row"]
         assert local["objective"] == t.value and local["min_h"] == t.user_attrs["row"]["min_h"]
+
+
+def test_an_stl_objective_is_measured_in_the_trial_and_reproduced_from_its_run_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip(
+        "rtamt", reason="rtamt is not installed (pip install 'bullet-cbf[falsify]')"
+    )
+    formula = "always (d_ego_s1 >= 6.0) and eventually (v_ego >= 19.0)"
+    text = f'objective = "stl"\nstl = "{formula}"\n' + SPACE
+    space = loads_space(text, "space.toml")
+    values = {p: 0.5 * (q.low + q.high) for p, q in zip(space.names, space.spec.param, strict=True)}
+    scenario_text = evaluation_text(space, values, 0, 99)
+    spec = {"index": 0, "trial_seed": 99, "scenario_text": scenario_text, "objective": "stl"}
+    row = evaluate(spec | {"scenario_source": "e0", "stl": formula})["row"]
+    assert row["status"] == "ok", row.get("error")
+    # the first conjunct bounds the robustness: it is at most min d − 6 (d of the row)
+    assert row["objective"] <= row["min_distance"] - 6.0 + 1e-3
+    (tmp_path / "e0.toml").write_text(scenario_text)
+    rc, _, _ = run_cli(capsys, "run", tmp_path / "e0.toml", "--out", tmp_path / "run")
+    assert rc == 0
+    assert run_folder_objective(tmp_path / "run", "stl", formula) == row["objective"]
