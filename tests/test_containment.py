@@ -125,9 +125,10 @@ def test_the_alarm_never_raises_outside_the_call_at_any_budget(budget: float) ->
     timeouts = 0
     for _ in range(300):
         try:
+            length = rng.uniform(0.0, 3.0 * max(budget, 1e-4))  # drawn once per call
             with control.time_budget(budget):
                 t = time.perf_counter()
-                while time.perf_counter() - t < rng.uniform(0.0, 3.0 * max(budget, 1e-4)):
+                while time.perf_counter() - t < length:
                     pass
         except control.ControllerTimeout:
             timeouts += 1
