@@ -489,7 +489,11 @@ def test_the_manifest_says_which_code_ran_also_when_not_a_checkout(monkeypatch) 
     from bullet_cbf.batch import store
 
     here = batch.git_commit()
-    assert here["checkout"] is True and len(here["commit"]) == 40
+    package = Path(batch.__file__).resolve().parent.parent  # the imported bullet_cbf
+    if (package.parent / ".git").exists():  # an editable install or a checkout on sys.path
+        assert here["checkout"] is True and len(here["commit"]) == 40
+    else:  # `pip install .` (as .ci/run does): an installed copy, said to be one
+        assert here["checkout"] is False and here["commit"] is None, here
 
     def no_git(*args, **kwargs):
         raise FileNotFoundError("git")
