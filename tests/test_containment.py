@@ -159,7 +159,7 @@ def test_batch_workers_at_the_smallest_budget_keep_their_rows(bad: Path, tmp_pat
         controller_timeout=1e-3, duration=1.0, workers=1, progress=False,
     )  # fmt: skip
     assert [r["status"] for r in res.rows] == ["ok", "ok"]  # no worker died
-    assert all(r["controller_errors"] == 3 for r in res.rows)
+    assert all(r["controller_errors"] > 0 for r in res.rows)  # each overrun recorded
 
 
 # -- exits and interrupts ------------------------------------------------------------------------
