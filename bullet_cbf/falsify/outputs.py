@@ -86,16 +86,10 @@ def _cell(v: Any) -> str:
 
 
 def evaluations_csv(rows: list[dict[str, Any]], names: list[str]) -> str:
-    import csv
-    import io
+    from bullet_cbf.sim.output import rows_csv
 
     columns = ["number", *names, *METRICS, "trial_seed", "state", "error"]
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(columns)
-    for r in rows:
-        w.writerow([_cell(r.get(c)) for c in columns])
-    return buf.getvalue()
+    return rows_csv(rows, columns, _cell)
 
 
 def stats(rows: list[dict[str, Any]]) -> dict[str, Any]:

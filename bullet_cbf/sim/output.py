@@ -64,13 +64,16 @@ def written_number(v: float) -> float:
     return float(text) if text else math.nan
 
 
-def rows_csv(rows: Iterable[dict[str, Any]], columns: list[str]) -> str:
-    """CSV text of ``rows`` (dicts) in ``columns`` order, with byte-stable number formats."""
+def rows_csv(
+    rows: Iterable[dict[str, Any]], columns: list[str], cell: Callable[[Any], str] = _fmt
+) -> str:
+    """CSV text of ``rows`` (dicts) in ``columns`` order, each value written by ``cell``
+    (default: the runs' byte-stable six-decimal format)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(columns)
     for row in rows:
-        w.writerow([_fmt(row.get(c)) for c in columns])
+        w.writerow([cell(row.get(c)) for c in columns])
     return buf.getvalue()
 
 
