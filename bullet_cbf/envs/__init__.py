@@ -6,6 +6,9 @@ the simulator is imported when an environment is made):
 =============================  =============================================
 ``bullet_cbf/RampMerge-v0``    the shipped ``ramp_merge`` scenario
 ``bullet_cbf/Roundabout-v0``   the shipped ``roundabout`` scenario
+``bullet_cbf/RampMergeCautious-v0``
+                               the shipped ``ramp_merge_cautious`` scenario
+                               (a cautious main-lane car: the efficiency env)
 ``bullet_cbf/Scenario-v0``     any scenario: ``scenario=`` a path, a shipped
                                name, or a :class:`~bullet_cbf.scenario.Scenario`
 =============================  =============================================
@@ -39,6 +42,7 @@ ENTRY_POINT = "bullet_cbf.envs.driving:ScenarioEnv"
 ENV_IDS: dict[str, dict[str, Any]] = {
     "bullet_cbf/RampMerge-v0": {"scenario": "ramp_merge"},
     "bullet_cbf/Roundabout-v0": {"scenario": "roundabout"},
+    "bullet_cbf/RampMergeCautious-v0": {"scenario": "ramp_merge_cautious"},
     "bullet_cbf/Scenario-v0": {},
 }
 """Registered ids → their default constructor kwargs."""

@@ -9,6 +9,7 @@ one car with it, :class:`~bullet_cbf.envs.multi.ParallelScenarioEnv` any subset.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -23,7 +24,14 @@ from numpy.typing import NDArray
 from bullet_cbf import control
 from bullet_cbf.envs.config import apply_config
 from bullet_cbf.envs.encoding import ObservationEncoder, encoder_for
-from bullet_cbf.envs.seats import DRIVER_SPEC, RewardWeights, Seat, fallback_controller
+from bullet_cbf.envs.seats import (
+    DEFAULT_REWARD,
+    DRIVER_SPEC,
+    REWARDS,
+    RewardWeights,
+    Seat,
+    fallback_controller,
+)
 from bullet_cbf.scenario import MAX_VEHICLES, Scenario, ScenarioError, load, shipped_names
 from bullet_cbf.sim import Simulation, Tick
 from bullet_cbf.world import render
@@ -79,6 +87,18 @@ def _keep_seats(config: Mapping[str, Any] | None, driven: Sequence[str], source:
                 )
 
 
+WEIGHT_KWARGS = (
+    "progress_weight",
+    "time_weight",
+    "comfort_weight",
+    "deviation_weight",
+    "collision_penalty",
+    "off_road_penalty",
+    "goal_reward",
+)
+"""The reward weights' keyword names, in :class:`~bullet_cbf.envs.seats.RewardWeights`' order."""
+
+
 @dataclass(frozen=True)
 class EnvOptions:
     """The keyword arguments both environments take (validated here, once)."""
@@ -99,13 +119,17 @@ class EnvOptions:
     """Episode length [s] (default: the scenario's)."""
     merge_clip: float = 100.0
     """Distance to the merge point is clipped to ±merge_clip (and divided by it) [m]."""
-    # the reward's keyword names; their defaults are RewardWeights' (one place)
-    progress_weight: float = RewardWeights.progress
-    comfort_weight: float = RewardWeights.comfort
-    deviation_weight: float = RewardWeights.deviation
-    collision_penalty: float = RewardWeights.collision
-    off_road_penalty: float = RewardWeights.off_road
-    goal_reward: float = RewardWeights.goal
+    reward: str = DEFAULT_REWARD
+    """The reward preset (:data:`~bullet_cbf.envs.seats.REWARDS`: ``"time"``, or
+    ``"progress"``, the reward before issue 28); the weights below override its terms."""
+    # the reward's keyword names; None: the preset's weight (RewardWeights, one place)
+    progress_weight: float | None = None
+    time_weight: float | None = None
+    comfort_weight: float | None = None
+    deviation_weight: float | None = None
+    collision_penalty: float | None = None
+    off_road_penalty: float | None = None
+    goal_reward: float | None = None
     render_size: int = 400
     """Width and height of an ``rgb_array`` frame [px]."""
     render_half_width: float = 40.0
@@ -128,14 +152,25 @@ class EnvOptions:
         self.weights()  # the reward weights are checked here too
 
     def weights(self) -> RewardWeights:
-        return RewardWeights(
-            self.progress_weight,
-            self.comfort_weight,
-            self.deviation_weight,
-            self.collision_penalty,
-            self.off_road_penalty,
-            self.goal_reward,
-        )
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward: {self.reward!r} is not one of {', '.join(REWARDS)}")
+        given = {
+            "progress": self.progress_weight,
+            "time": self.time_weight,
+            "comfort": self.comfort_weight,
+            "deviation": self.deviation_weight,
+            "collision": self.collision_penalty,
+            "off_road": self.off_road_penalty,
+            "goal": self.goal_reward,
+        }
+        changes = {}
+        for (name, value), key in zip(given.items(), WEIGHT_KWARGS, strict=True):
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"{key}: must be a finite number >= 0 (got {value!r})")
+            changes[name] = float(value)
+        return dataclasses.replace(REWARDS[self.reward], **changes)
 
     def kwargs(self) -> dict[str, Any]:
         """As keyword arguments (what ``env.spec`` records)."""

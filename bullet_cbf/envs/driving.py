@@ -156,6 +156,7 @@ class ScenarioEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             self.render()
         info = self.seat.info()
         info["reward_terms"] = terms
+        info.update(self.seat.cost_info())
         # False when a scripted event drives the ego (set_speed / brake / set_controller)
         info["agent_in_control"] = self.seat.in_control
         return self.driven.observe(self.ego), reward, bool(terminated), bool(truncated), info

@@ -164,6 +164,7 @@ class ParallelScenarioEnv(ParallelEnv):
             truncations[a] = bool(not terminated and tick.done)
             info = seat.info()
             info["reward_terms"] = terms
+            info.update(seat.cost_info())
             info["agent_in_control"] = seat.in_control
             if self.certifiers:
                 info["safety_filter"] = dict(seat.filter_report or IDLE_REPORT)

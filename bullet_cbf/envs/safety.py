@@ -35,6 +35,17 @@ when a CBF row demands it:
 * ``"infeasible_least_violation"`` — no command satisfies every row and braking
   would make it worse (the unmet rows bound s from below): the least-violating
   command (:func:`bullet_cbf.qp.fallback`).
+* ``"override"`` — ``barrier="brake"`` only (:mod:`bullet_cbf.backup`): the behaviour
+  rows (hocbf's) cannot be met inside the braking-distance certificate's set, and the
+  certificate overrides them: the behaviour's least-violating command clipped onto
+  [0, certificate bound].  (A brake-form tick on which the behaviour rows fit but the
+  certificate's bound binds is ``"clipped"``.)  The brake form is never infeasible, so
+  it never reports the two ``infeasible_*`` reasons nor an emergency brake.
+
+With ``barrier="brake"`` the command box is the behaviour's (hocbf's): a request
+beyond its top is passed as it is where the certificate does not bind (its bound is
+then the top of the speed range: the certificate saturates at v + 0.15 m/s, below the
+box's top), and a request below the box brakes harder than the certificate needs.
 
 ``modified`` is True exactly when the applied command differs from the request
 (|s − a| > ``tol``); ``reason`` is None then.  An infeasible tick on which the agent
@@ -50,7 +61,10 @@ neighbour estimates are a tick older than the decision.)
 ``info["safety_filter"]`` on every step: ``modified``, ``reason``, ``delta`` = s − a
 [m/s], ``infeasible``, ``emergency_brake``, ``requested`` = a and ``speed`` = s
 [m/s], ``n_constraints`` and ``active`` (the ';'-joined ids of the binding
-neighbours).  On a tick where a scripted event's ``set_controller`` has taken the
+neighbours); ``override`` (the brake form overrode the behaviour rows this tick, whether
+or not that changed the request), ``certificate_bound`` [m/s] (the brake form's upper
+bound on the command; None in the other forms) and ``certificate_violations`` (rows
+whose certificate even the brake fails: the car brakes).  On a tick where a scripted event's ``set_controller`` has taken the
 ego's seat the filter does not run (``requested`` and ``speed`` are None).
 """
 
@@ -68,7 +82,7 @@ from bullet_cbf.cbf import BARRIERS, DEFAULT_Q
 from bullet_cbf.observation import Observation
 from bullet_cbf.qp import command_bounds
 
-REASONS = ("clipped", "infeasible_brake", "infeasible_least_violation")
+REASONS = ("clipped", "infeasible_brake", "infeasible_least_violation", "override")
 """Why the filter changed an action (``info["safety_filter"]["reason"]``)."""
 
 IDLE_REPORT: dict[str, Any] = {
@@ -81,6 +95,9 @@ IDLE_REPORT: dict[str, Any] = {
     "speed": None,
     "n_constraints": 0,
     "active": "",
+    "override": False,
+    "certificate_bound": None,
+    "certificate_violations": 0,
 }
 """The report of a tick on which the filter did not run (a scripted driver had the seat)."""
 
@@ -131,6 +148,7 @@ class CbfCertifier:
         decision = self.qp.act(posed)
         infeasible = bool(decision.infeasible)
         brake = infeasible and decision.emergency_brake is not False
+        override = bool(decision.info.get("override", False))
         if infeasible:
             applied = 0.0 if brake else float(decision.speed)
             reason = "infeasible_brake" if brake else "infeasible_least_violation"
@@ -139,7 +157,7 @@ class CbfCertifier:
             boxed = min(max(speed, lo), hi)
             passes = abs(float(decision.speed) - boxed) <= self.tol
             applied = speed if passes else float(decision.speed)
-            reason = None if passes else "clipped"
+            reason = None if passes else ("override" if override else "clipped")
         delta = applied - speed
         modified = abs(delta) > self.tol
         if not modified:  # the QP's round-off must not leak into an untouched action
@@ -154,12 +172,20 @@ class CbfCertifier:
             "speed": applied,
             "n_constraints": int(decision.info.get("n_constraints", 0)),
             "active": str(decision.info.get("active", "")),
+            "override": override,
+            "certificate_bound": decision.info.get("certificate_bound"),
+            "certificate_violations": int(decision.info.get("certificate_violations", 0)),
         }
 
 
 def report_decision(report: dict[str, Any]) -> control.Decision:
     """The :class:`~bullet_cbf.control.Decision` a certifier's report stands for."""
     info = {"nominal_speed": report["requested"], "active": report["active"]}
+    # the brake form's counters reach the simulation (summary's override_steps,
+    # certificate_violations) as the cbf_qp driver's would
+    if report.get("certificate_bound") is not None:
+        info["override"] = report["override"]
+        info["certificate_violations"] = report["certificate_violations"]
     return control.Decision(
         report["speed"],
         infeasible=report["infeasible"],

@@ -23,6 +23,7 @@ command as it does every driver's.
 to the reward)::
 
     progress_weight · Δs                    route progress of the car this tick [m]
+  − time_weight · Δt                        the tick's duration [s]: time spent
   − comfort_weight · |u_t − u_{t−1}|        change of the action, in its physical unit
                                             (m/s, or m/s² for "accel")
   − deviation_weight · mean_k |cmd_k − s̄_k|  every other car's deviation from its
@@ -31,6 +32,36 @@ to the reward)::
   − collision_penalty · [a collision involving the car began this tick]
   − off_road_penalty · [the car left the road this tick]
   + goal_reward · [the car reached its goal this tick]
+
+The weights come from a named preset (``reward=``, :data:`REWARDS`), and each can be
+overridden by its keyword:
+
+* ``"time"`` (default since issue 28) — time is valued: ``time_weight`` = 10 [1/s], the
+  others as below.  Progress sums to the route length whatever the speed, so without a
+  time term every policy that reaches the goal without a collision scores the same
+  progress and the return does not prefer a faster merge; with it, the return of a
+  collision-free episode that reaches the goal is L − 10·T − (comfort and deviation),
+  and one second sooner at the same deviation is worth +10 (half a second of progress
+  at the 20 m/s cruise speed).  A collision (−100) still costs more than the whole
+  12 s episode's time (−120 spread over the episode, of which a collision saves only
+  the rest): chosen on development trials 100–139 of ``ramp_merge_cautious``
+  (``bullet_cbf.experiments.rl``).
+* ``"progress"`` — the reward before issue 28 (``time_weight`` 0): progress 1 [1/m],
+  comfort 0.1, deviation 0.1, collision and off road 100, goal 0; the earlier numbers
+  (README, ``examples/train_ppo.py``) were measured with it.
+
+**Cost** per step, the safe-RL convention (Safety-Gymnasium, OmniSafe): ``info["cost"]``
+is the sum of three indicators, ``info["cost_terms"]`` holds them::
+
+    collision    a collision involving the car began this tick
+    safety_disc  the car is inside another car's safety disc at the end of the tick
+                 (true centre distance < that car's safety_radius R_k)
+    off_road     the car is off the road
+
+measured on true states (a metric, not an observation).  ``info["episode_cost"]`` is the
+sum of ``cost`` over the episode so far: in the final info, the episode's cost.
+The reward does not include the cost (beyond the collision and off-road penalties it
+always had): a constrained learner reads it from ``info``.
 
 **Termination**: a collision involving the car (another car or the island), the
 car off the road, or the car at its goal (``goal_after_merge`` past its merge point,
@@ -50,7 +81,8 @@ vehicle, ``completion_time`` [s] (None until the goal), ``off_road``,
 ``info["collision"]``: ``step`` (a collision involving the car began this step),
 ``other`` (what it hit then: a car id or a static body, else None), ``impulse``
 [N·s] (None), ``count`` (collisions involving the car so far) and ``total``
-(collisions among all cars so far).
+(collisions among all cars so far).  ``cost``, ``cost_terms`` and ``episode_cost``
+(above) are in the step info only.
 """
 
 from __future__ import annotations
@@ -87,6 +119,8 @@ class RewardWeights:
 
     progress: float = 1.0
     """Per metre of route progress [1/m]."""
+    time: float = 0.0
+    """Per second of the episode [1/s] (0: the ``"progress"`` reward)."""
     comfort: float = 0.1
     """Per unit of action change [per m/s, or per m/s² for "accel"]."""
     deviation: float = 0.1
@@ -101,6 +135,18 @@ class RewardWeights:
             if not (math.isfinite(value) and value >= 0):
                 key = kwarg.get(name, f"{name}_weight" if name != "goal" else "goal_reward")
                 raise ValueError(f"{key}: must be a finite number >= 0 (got {value})")
+
+
+REWARDS: dict[str, RewardWeights] = {
+    "time": RewardWeights(time=10.0),
+    "progress": RewardWeights(),
+}
+"""Named reward presets (``reward=``; module docstring): ``"time"`` is the default,
+``"progress"`` the reward before issue 28 (no time term)."""
+DEFAULT_REWARD = "time"
+
+COST_TERMS = ("collision", "safety_disc", "off_road")
+"""The indicators whose sum is ``info["cost"]`` (module docstring)."""
 
 
 class AgentDriver(Controller):
@@ -210,6 +256,10 @@ class Seat:
         self._hit: dict[str, Any] | None = None
         self.filter_report = None
         self.in_control = True
+        self.cost_terms = dict.fromkeys(COST_TERMS, 0.0)
+        """The cost indicators of the last tick (module docstring)."""
+        self.episode_cost = 0.0
+        """Sum of the cost over the episode so far."""
 
     def release(self, controller: Controller) -> None:
         """Hand the car to ``controller`` (already reset) for the rest of the trial."""
@@ -253,9 +303,16 @@ class Seat:
         self.collisions += len(hits)
         self._hit = hits[0] if hits else None
         self.min_distance = min(self.min_distance, self._nearest())
+        self.cost_terms = {
+            "collision": float(bool(hits)),
+            "safety_disc": float(self._inside_a_disc()),
+            "off_road": float(agent.off_road),
+        }
+        self.episode_cost += sum(self.cost_terms.values())
         w = self.weights
         terms = {
             "progress": w.progress * (agent.s - s_before),
+            "time": -w.time * sim.dt,
             "comfort": -w.comfort * abs(u - self._prev_action),
             "deviation": -w.deviation * deviation,
             "collision": -w.collision if hits else 0.0,
@@ -300,6 +357,23 @@ class Seat:
             and not agent.off_road,
             "stop_reason": sim.stop_reason,
         }
+
+    def cost_info(self) -> dict[str, Any]:
+        """The step info's cost fields: ``cost``, ``cost_terms``, ``episode_cost``."""
+        return {
+            "cost": float(sum(self.cost_terms.values())),
+            "cost_terms": dict(self.cost_terms),
+            "episode_cost": self.episode_cost,
+        }
+
+    def _inside_a_disc(self) -> bool:
+        """True if the car's true centre is inside another car's safety disc (d < R_k)."""
+        me = self.sim.agents[self.vehicle].state
+        return any(
+            math.hypot(a.state.x - me.x, a.state.y - me.y) < a.radius
+            for k, a in self.sim.agents.items()
+            if k != self.vehicle
+        )
 
     def _nearest(self) -> float:
         """True centre distance from the car to the nearest other car [m] (a metric)."""

@@ -43,6 +43,7 @@ ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]
 CASES = {
     "bullet_cbf/RampMerge-v0": {},
     "bullet_cbf/Roundabout-v0": {},
+    "bullet_cbf/RampMergeCautious-v0": {},
     "bullet_cbf/Scenario-v0": {"scenario": str(SCENARIOS_DIR / "ramp_merge.toml")},
 }
 """Every registered id with the kwargs it is made with here."""
