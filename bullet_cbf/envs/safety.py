@@ -64,8 +64,9 @@ neighbour estimates are a tick older than the decision.)
 neighbours); ``override`` (the brake form overrode the behaviour rows this tick, whether
 or not that changed the request), ``certificate_bound`` [m/s] (the brake form's upper
 bound on the command; None in the other forms) and ``certificate_violations`` (rows
-whose certificate even the brake fails: the car brakes).  On a tick where a scripted event's ``set_controller`` has taken the
-ego's seat the filter does not run (``requested`` and ``speed`` are None).
+whose certificate even the brake fails: the car brakes).  On a tick where a scripted
+event's ``set_controller`` has taken the ego's seat the filter does not run
+(``requested`` and ``speed`` are None).
 """
 
 from __future__ import annotations
