@@ -220,26 +220,27 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
 
     rep = sub.add_parser(
         "reproduce",
-        help="reproduce an experiment: efficiency, alpha-table, causality, falsification",
+        help="reproduce an experiment: efficiency, alpha-table, causality, falsification, safety",
         description="Reproduce a paper experiment and write its report beside the paper's "
         "numbers (Markdown, CSV, JSON): efficiency (Sec. IV-B, efficiency.*), alpha-table "
         "(Table I, alpha_table.* and Fig. 2a/2b), causality (the ego's CMS labels scored "
         "against the target's active constraints, ROC AUC per pair type: causality.*; "
         "its trials are not stored, so a rerun runs them all again), falsification (random, tpe "
         "and cmaes searches of a space, --trials evaluations each, --searches seeds from "
-        "--seed: falsification.*, one falsify folder per search).",
+        "--seed: falsification.*, one falsify folder per search), safety (every shipped "
+        "scenario noise-free, with its own and a cbf_qp ego, in every barrier form: safety.*).",
     )
     rep.add_argument(
         "experiment",
-        choices=["efficiency", "alpha-table", "causality", "falsification"],
+        choices=["efficiency", "alpha-table", "causality", "falsification", "safety"],
         help="which experiment",
     )
     rep.add_argument(
         "--barrier",
         action="append",
         choices=["hocbf", "paper", "brake"],
-        help="efficiency, alpha-table: the drivers' barrier form (repeatable; default both: "
-        "hocbf, then paper)",
+        help="efficiency, alpha-table, safety: the drivers' barrier form (repeatable; default: "
+        "efficiency and alpha-table hocbf, then paper; safety brake, hocbf, paper)",
     )
     rep.add_argument(
         "--scenario",
@@ -257,7 +258,7 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
         rep,
         100,
         "trials (>= 1; default as in the paper: efficiency 100, alpha-table 200; causality "
-        "20; falsification: evaluations per search, 200)",
+        "20; falsification: evaluations per search, 200; safety 50)",
     )
     rep.set_defaults(func=_cmd_reproduce, trials=None)  # None: the experiment's own default
 

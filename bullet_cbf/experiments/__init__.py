@@ -1,6 +1,8 @@
 """The paper's experiments over the batch machinery: the efficiency experiment
 (:mod:`.efficiency`), the α table (Table I, :mod:`.alpha_table`) and the evaluation of
-the ego's causality labels (:mod:`.causality_eval`, reported by :mod:`.causality_report`);
+the ego's causality labels (:mod:`.causality_eval`, reported by :mod:`.causality_report`),
+the falsification samplers (:mod:`.falsification`) and the noise-free safety table
+(:mod:`.safety`);
 their reports (:mod:`.report`).
 
 ``bullet-cbf reproduce NAME`` runs :func:`reproduce`; each experiment is imported when it
@@ -20,10 +22,12 @@ EXPERIMENTS = {
     "alpha-table": "bullet_cbf.experiments.alpha_table.table:reproduce_alpha_table",
     "causality": "bullet_cbf.experiments.causality_report:reproduce_causality",
     "falsification": "bullet_cbf.experiments.falsification:reproduce_falsification",
+    "safety": "bullet_cbf.experiments.safety:reproduce_safety",
 }
 """``bullet-cbf reproduce NAME`` → ``module:function`` that runs it and writes its report
 (paper Sec. IV-B; paper Table I, α-estimation accuracy; the CMS labels of Fig. 1 scored
-against the target's active constraints; the falsification samplers compared, issue 25)."""
+against the target's active constraints; the falsification samplers compared, issue 25; every shipped scenario noise-free in
+every barrier form, issue 26)."""
 
 
 def reproduce(

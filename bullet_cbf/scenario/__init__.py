@@ -24,6 +24,7 @@ from bullet_cbf.scenario.load import (
     read_regular,
     shipped_names,
     with_barrier,
+    without_noise,
 )
 from bullet_cbf.scenario.spec import (
     MAX_DURATION,
@@ -73,4 +74,5 @@ __all__ = [
     "shipped_names",
     "validate_strict",
     "with_barrier",
+    "without_noise",
 ]

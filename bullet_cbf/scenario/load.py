@@ -123,7 +123,7 @@ class Scenario:
 
 
 def with_barrier(sc: Scenario, form: str) -> Scenario:
-    """The scenario with every car in barrier form ``form`` (``hocbf`` or ``paper``).
+    """The scenario with every car in barrier form ``form`` (``hocbf``, ``paper`` or ``brake``).
 
     Built with :func:`from_dict`, so its text is the JSON of the edited spec (what a
     batch folder stores and its workers re-read).
@@ -133,6 +133,19 @@ def with_barrier(sc: Scenario, form: str) -> Scenario:
     for v in data["vehicles"]:
         v["barrier"] = None
     return from_dict(data, f"{sc.source} (barrier {form})")
+
+
+NOISE_FREE = {"position_std": 0.0, "speed_std": 0.0, "heading_std": 0.0, "motion_std": 0.0}
+"""The ``[noise]`` entries :func:`without_noise` sets: exact sensors and no motion noise
+(sensing rate, range, dropout and the trackers' tuning stay the scenario's)."""
+
+
+def without_noise(sc: Scenario) -> Scenario:
+    """The scenario with zero sensor and motion noise (:data:`NOISE_FREE`), built like
+    :func:`with_barrier`."""
+    data = sc.spec.model_dump(mode="json")
+    data["noise"] = dict(data.get("noise") or {}) | NOISE_FREE
+    return from_dict(data, f"{sc.source} (noise-free)")
 
 
 def shipped_names() -> list[str]:
