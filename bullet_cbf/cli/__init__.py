@@ -228,11 +228,13 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
         "its trials are not stored, so a rerun runs them all again), falsification (random, tpe "
         "and cmaes searches of a space, --trials evaluations each, --searches seeds from "
         "--seed: falsification.*, one falsify folder per search), safety (every shipped "
-        "scenario noise-free, with its own and a cbf_qp ego, in every barrier form: safety.*).",
+        "scenario noise-free, with its own and a cbf_qp ego, in every barrier form: safety.*), "
+        "rl (PPO beside constant and CBF drivers on RampMergeCautious-v0, --trials held-out "
+        "trials, default 20: rl.*).",
     )
     rep.add_argument(
         "experiment",
-        choices=["efficiency", "alpha-table", "causality", "falsification", "safety"],
+        choices=["efficiency", "alpha-table", "causality", "falsification", "safety", "rl"],
         help="which experiment",
     )
     rep.add_argument(

@@ -451,6 +451,8 @@ def reproduce_rl(out: Path, options: Any = None, **kwargs: Any) -> dict[str, Pat
                 return entry.name
         return None
 
+    if kwargs.pop("forms", None) is not None:
+        raise BatchError("--barrier: not an option of 'reproduce rl' (the filter's is brake)")
     trials = getattr(options, "trials", None)
     if trials is not None:
         kwargs["held_out"] = range(HELD_OUT.start, HELD_OUT.start + trials)
