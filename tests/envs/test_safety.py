@@ -2,7 +2,8 @@
 
 * ``certify_action`` is the ``cbf_qp`` driver's QP on the observation alone; it
   reports ``modified`` exactly when the applied command differs from the request,
-  with the reason (``clipped``, ``infeasible_brake``, ``infeasible_least_violation``);
+  with the reason (``clipped``, ``infeasible_brake``, ``infeasible_least_violation``;
+  ``override`` in the ``brake`` form, which is never infeasible);
 * a request beyond the hocbf command box is passed unchanged, because to the low
   level it *is* the box's end (same wheel commands, checked on random states);
 * the filter reads only the ego's observation (its trackers' estimates);
@@ -204,28 +205,26 @@ def test_safety_filter_makes_a_full_speed_ego_yield_when_it_starts_behind():
             assert rep["delta"] == pytest.approx(rep["speed"] - rep["requested"], abs=1e-12)
 
 
-@pytest.mark.xfail(
-    reason="issue 26: since the emergency brake obeys friction (8 m/s², anti-lock, not "
-    "locked wheels at up to 1.46 μg) the hocbf filter lets seed 3 collide; the filter "
-    "does not build the brake form's certificate yet",
-    strict=False,
-)
 def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
-    """RampMerge-v0 itself, seeds 0–9: a filtered full-speed ego never collides, while the
+    """RampMerge-v0 itself, seeds 0–9: a full-speed ego filtered in the ``brake`` form never
+    collides (nor leaves the road: the form never uses the emergency brake), while the
     unfiltered one does, and the scenario's own ``cbf_qp`` ego never does either.
 
-    Measured: unfiltered seed 2 collides; filtered 0/10, but seeds 0, 3, 4, 5, 6, 9 end
-    off the road: the filter's emergency brake (full brake torque on all four wheels,
-    the paper's fallback) yaws the ego on the ramp descent (a scripted ≥ μg brake there
-    does the same with no other car: a low-level matter, see the README)."""
+    Measured: unfiltered seed 2 collides; brake-form filtered 0/10, all 10 at the goal in
+    4.6–5.4 s, 8–29 override ticks each.  The ``hocbf`` filter lets seed 3 collide since
+    the emergency brake obeys friction (issue 26; it used to lock the wheels at up to
+    1.46 μg), which is why the filter's default form is not asserted here."""
     sc = scenario_mod.load("ramp_merge")
-    filtered, unfiltered, reference = set(), set(), set()
+    filtered, unfiltered, reference, off_road = set(), set(), set(), set()
     for seed in range(10):
         for wrap, hits in ((True, filtered), (False, unfiltered)):
             env = gym.make(RAMP)
-            env = CbfSafetyFilter(env) if wrap else env
-            if run_episode(env, seed, lambda k: FULL_SPEED)[-1][4]["collision"]["count"]:
+            env = CbfSafetyFilter(env, barrier="brake") if wrap else env
+            info = run_episode(env, seed, lambda k: FULL_SPEED)[-1][4]
+            if info["collision"]["count"]:
                 hits.add(seed)
+            if wrap and (info["off_road"] or not info["is_success"]):
+                off_road.add(seed)
             env.close()
         with Simulation(sc, seed=seed, controllers={"ego": "cbf_qp"}) as sim:
             ego = sim.agents["ego"]
@@ -235,8 +234,38 @@ def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
             if any("ego" in (c["a"], c["b"]) for c in sim.collisions):
                 reference.add(seed)
     print("filtered", sorted(filtered), "unfiltered", sorted(unfiltered), "ref", sorted(reference))
-    assert not filtered and not reference
+    assert not filtered and not reference and not off_road
     assert unfiltered  # the policy alone collides where the CBF-QP does not
+
+
+def test_the_brake_form_filter_is_never_infeasible_and_reports_its_overrides():
+    """Seed 2 of the ramp at full speed (the unfiltered ego collides): in the ``brake`` form
+    every tick is feasible; a tick on which the certificate overrode the behaviour rows
+    and changed the request says ``"override"``, one on which a row or the certificate's
+    bound cut it says ``"clipped"``; the ego's override count reaches the simulation."""
+    env = CbfSafetyFilter(gym.make(RAMP), barrier="brake")
+    steps = run_episode(env, 2, lambda k: FULL_SPEED)
+    reports = [s[4]["safety_filter"] for s in steps[1:]]
+    assert steps[-1][4]["is_success"] and steps[-1][4]["episode_cost"] == 0.0
+    for rep in reports:
+        assert not rep["infeasible"] and not rep["emergency_brake"]
+        assert rep["reason"] in (None, "clipped", "override")
+        assert (rep["reason"] is not None) == rep["modified"]
+        assert rep["reason"] != "override" or rep["override"]
+        assert rep["certificate_bound"] is not None
+        if rep["modified"]:  # full speed requested: only ever slowed, to at most the bound
+            assert rep["delta"] < 0 and rep["speed"] <= rep["certificate_bound"] + 1e-9
+    reasons = {rep["reason"] for rep in reports}
+    assert {"clipped", "override"} <= reasons
+    ego = env.unwrapped.sim.agents["ego"]
+    assert ego.override_steps == sum(rep["override"] for rep in reports) > 0
+    env.close()
+    # the default (hocbf) filter reports no override, nor a certificate bound
+    env = CbfSafetyFilter(gym.make(RAMP))
+    reports = [s[4]["safety_filter"] for s in run_episode(env, 2, lambda k: FULL_SPEED)[1:]]
+    assert not any(rep["override"] for rep in reports)
+    assert all(rep["certificate_bound"] is None for rep in reports)
+    env.close()
 
 
 # -- hand-coded actions that collide unfiltered ------------------------------------------------
