@@ -1,20 +1,37 @@
 """Environment throughput for ``bullet-cbf bench``: env steps per second with random actions.
 
-For ``RampMerge-v0`` and ``Roundabout-v0``: one env stepped in this process (reset
-time reported apart, episodes restarted as they end), and gymnasium's
-``AsyncVectorEnv`` with 2 worker processes (steps of both workers counted; worker
-start-up and the first reset excluded).  One env step = one control tick (0.05 s
-simulated), so ``simulated_s_per_wall_s`` = steps/s × 0.05.
+For ``RampMerge-v0`` and ``Roundabout-v0``, all in steady state and counted the same way
+(wall time over every step, the resets of the episodes that end inside the window
+included, after a warm-up of :data:`WARMUP_STEPS` steps per env that is not timed):
+
+* ``one_env`` — one env stepped in this process (``step_only_per_s`` leaves the resets
+  out, as this bench did before issue 28; ``reset_s`` is the mean reset);
+* ``async_1`` / ``async_2`` — :func:`bullet_cbf.envs.vector.async_vector_env` with 1 and
+  2 single-threaded worker processes (steps of all workers counted);
+* ``async_2_default_threads`` — gymnasium's ``AsyncVectorEnv`` with 2 workers as a user
+  builds it, the BLAS / OpenMP pools at their defaults (what the bench measured before);
+* ``startup_s`` — spawning the workers, importing the simulator in them and the first
+  reset (numba kernels from the disk cache, pybullet bodies), apart.
+
+Ratios: ``async_2_over_one_env`` (target ≥ 1.7 on 2 idle cores) and
+``async_2_over_async_1``.  Another job on the machine takes cores from the workers, so
+``load_average`` (1 min, before and after) is reported beside them; one env step = one
+control tick (0.05 s simulated), so ``simulated_s_per_wall_s`` = steps/s × 0.05.
 """
 
 from __future__ import annotations
 
+import os
+import statistics
 import time
 from typing import Any
 
 import numpy as np
 
 ENV_IDS = ("bullet_cbf/RampMerge-v0", "bullet_cbf/Roundabout-v0")
+WARMUP_STEPS = 100
+"""Untimed steps per env before a measurement (the first CMS window loads scipy's kernels
+in each process, once)."""
 
 
 def _one_env(env_id: str, steps: int) -> dict[str, Any]:
@@ -24,11 +41,13 @@ def _one_env(env_id: str, steps: int) -> dict[str, Any]:
 
     env = gym.make(env_id)
     env.action_space.seed(0)
-    resets = []
-    t0 = time.perf_counter()
     env.reset(seed=0)
-    resets.append(time.perf_counter() - t0)
-    stepping = 0.0
+    for _ in range(WARMUP_STEPS):
+        *_, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    resets, stepping = [], 0.0
+    t0 = time.perf_counter()
     for _ in range(steps):
         action = env.action_space.sample()
         t1 = time.perf_counter()
@@ -38,13 +57,15 @@ def _one_env(env_id: str, steps: int) -> dict[str, Any]:
             t2 = time.perf_counter()
             env.reset()
             resets.append(time.perf_counter() - t2)
+    wall = time.perf_counter() - t0
     dt = env.unwrapped.sim.dt
     env.close()
     return {
         "steps": steps,
-        "steps_per_s": steps / stepping,
-        "simulated_s_per_wall_s": steps * dt / stepping,
-        "reset_s": float(np.mean(resets)),
+        "steps_per_s": steps / wall,
+        "step_only_per_s": steps / stepping,
+        "simulated_s_per_wall_s": steps * dt / wall,
+        "reset_s": float(np.mean(resets)) if resets else None,
         "resets": len(resets),
     }
 
@@ -57,32 +78,57 @@ def _make(env_id: str):
     return gym.make(env_id)
 
 
-def _async(env_id: str, steps: int, workers: int = 2) -> dict[str, Any]:
+def _async(env_id: str, steps: int, workers: int, single_threaded: bool = True) -> dict:
     import functools
 
     import gymnasium as gym
 
-    vec = gym.vector.AsyncVectorEnv(
-        [functools.partial(_make, env_id) for _ in range(workers)], context="spawn"
-    )
+    from bullet_cbf.envs.vector import async_vector_env
+
+    t0 = time.perf_counter()
+    if single_threaded:
+        vec = async_vector_env(env_id, workers)
+    else:
+        vec = gym.vector.AsyncVectorEnv(
+            [functools.partial(_make, env_id) for _ in range(workers)], context="spawn"
+        )
     vec.action_space.seed(0)
     vec.reset(seed=0)
-    n = max(1, steps // workers)
-    t0 = time.perf_counter()
-    for _ in range(n):
+    startup = time.perf_counter() - t0
+    for _ in range(WARMUP_STEPS):
         vec.step(vec.action_space.sample())  # episodes restart on their own (autoreset)
-    wall = time.perf_counter() - t0
+    n = max(1, steps // workers)
+    t1 = time.perf_counter()
+    for _ in range(n):
+        vec.step(vec.action_space.sample())
+    wall = time.perf_counter() - t1
     vec.close()
-    return {"workers": workers, "steps": n * workers, "steps_per_s": n * workers / wall}
+    return {"workers": workers, "steps": n * workers, "steps_per_s": n * workers / wall,
+            "startup_s": startup}  # fmt: skip
 
 
 def bench(quick: bool = False) -> dict[str, Any]:
-    """Steps/s of each id, one env and an async vector env of 2 workers."""
-    steps = 200 if quick else 1000
-    out: dict[str, Any] = {}
+    """Steps/s of each id: one env, and async vector envs of 1 and 2 workers."""
+    steps = 300 if quick else 1500
+    out: dict[str, Any] = {"cpus": os.cpu_count(), "load_average_before": os.getloadavg()[0]}
     for env_id in ENV_IDS:
-        one = _one_env(env_id, steps)
-        two = _async(env_id, steps)
-        two["speedup_over_one_env"] = two["steps_per_s"] / one["steps_per_s"]
-        out[env_id.split("/")[1]] = {"one_env": one, "async_vector_env": two}
+        # one env measured before and after the vector envs: a change of load hits both
+        one = [_one_env(env_id, steps)]
+        a1 = _async(env_id, steps, 1)
+        a2 = _async(env_id, steps, 2)
+        a2_default = _async(env_id, steps, 2, single_threaded=False)
+        one.append(_one_env(env_id, steps))
+        ref = statistics.mean(o["steps_per_s"] for o in one)
+        out[env_id.split("/")[1]] = {
+            "one_env": one[0] | {"steps_per_s_repeat": one[1]["steps_per_s"]},
+            "async_1": a1,
+            "async_2": a2,
+            "async_2_default_threads": a2_default,
+            "startup_s": {"async_1": a1["startup_s"], "async_2": a2["startup_s"]},
+            "async_2_over_one_env": a2["steps_per_s"] / ref,
+            "async_2_default_threads_over_one_env": a2_default["steps_per_s"] / ref,
+            "async_2_over_async_1": a2["steps_per_s"] / a1["steps_per_s"],
+            "async_1_over_one_env": a1["steps_per_s"] / ref,
+        }
+    out["load_average_after"] = os.getloadavg()[0]
     return out
