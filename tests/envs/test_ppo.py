@@ -36,3 +36,26 @@ def test_ppo_with_default_hyperparameters_reaches_the_goal_with_the_filter():
     assert result["episodes"] == 10
     assert result["success_rate"] >= 0.5
     assert result["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_trained_ppo_beats_the_best_constant_and_an_untrained_policy_does_not():
+    """The RL benchmark's bar (``bullet_cbf.experiments.rl``, issue 28) on
+    RampMergeCautious-v0 with the ``"time"`` reward: on the held-out trials, PPO trained
+    with SB3's defaults for the benchmark's budget (seed 0) has a higher mean return than
+    the best constant speed (chosen on the development trials) with no more collisions;
+    the same network untrained (its mean action, 12.5 m/s) does not pass that bar."""
+    pytest.importorskip("stable_baselines3")
+    from bullet_cbf.experiments import rl
+
+    best_speed = rl.sweep_constants()["best"]
+    best = rl.summarise(rl.evaluate_policy(rl.constant_policy(best_speed), False))
+    untrained, _, _ = rl.train_ppo(False, steps=0, seed=0)
+    before = rl.summarise(rl.evaluate_policy(rl.ppo_policy(untrained), False))
+    print("best constant", best_speed, best["return"], best["collisions"])
+    print("untrained", before["return"], before["collisions"])
+    assert not rl.beats_constant(before, best)
+    model, curve, _ = rl.train_ppo(False, rl.STEPS, seed=0)
+    after = rl.summarise(rl.evaluate_policy(rl.ppo_policy(model), False))
+    print("trained", after["return"], after["collisions"], after["completion_time"])
+    assert rl.beats_constant(after, best)
