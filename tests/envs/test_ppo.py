@@ -3,7 +3,10 @@
 Stable-Baselines3's PPO with its default hyperparameters and the env's default action
 type (``speed``), 20k steps through :class:`~bullet_cbf.envs.CbfSafetyFilter`: the
 deterministic policy reaches the goal in at least half of 10 held-out trials.  It is
-``examples/train_ppo.py``'s training and evaluation, run as a test.
+``examples/train_ppo.py``'s training and evaluation, run as a test (its reward is the
+``"progress"`` one it was measured with).  The RL benchmark's bar (issue 28): trained
+PPO beats the best constant speed on held-out trials of the cautious ramp, untrained
+PPO does not.
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ def test_trained_ppo_beats_the_best_constant_and_an_untrained_policy_does_not():
     print("best constant", best_speed, best["return"], best["collisions"])
     print("untrained", before["return"], before["collisions"])
     assert not rl.beats_constant(before, best)
-    model, curve, _ = rl.train_ppo(False, rl.STEPS, seed=0)
+    model, _, _ = rl.train_ppo(False, rl.STEPS, seed=0)
     after = rl.summarise(rl.evaluate_policy(rl.ppo_policy(model), False))
     print("trained", after["return"], after["collisions"], after["completion_time"])
     assert rl.beats_constant(after, best)
