@@ -42,10 +42,11 @@ overridden by its keyword:
   progress and the return does not prefer a faster merge; with it, the return of a
   collision-free episode that reaches the goal is L − 10·T − (comfort and deviation),
   and one second sooner at the same deviation is worth +10 (half a second of progress
-  at the 20 m/s cruise speed).  A collision (−100) still costs more than the whole
-  12 s episode's time (−120 spread over the episode, of which a collision saves only
-  the rest): chosen on development trials 100–139 of ``ramp_merge_cautious``
-  (``bullet_cbf.experiments.rl``).
+  at the 20 m/s cruise speed).  A collision (−100) costs more than the time it could
+  save in a 12 s episode.  Chosen on development trials of ``ramp_merge_cautious``
+  (seeds 100–119, :mod:`bullet_cbf.experiments.rl`): with 10 the sweep over constant
+  speeds peaks inside the range, at 20 m/s (return 1.9, no collision); 22.5 and 25 m/s
+  collide in 6 and 5 of 20 trials, the slower constants pay the time.
 * ``"progress"`` — the reward before issue 28 (``time_weight`` 0): progress 1 [1/m],
   comfort 0.1, deviation 0.1, collision and off road 100, goal 0; the earlier numbers
   (README, ``examples/train_ppo.py``) were measured with it.
