@@ -110,8 +110,10 @@ TARGETS = {
     "two_workers_over_one": (">=", 1.8),
     "import_bullet_cbf_sim_s": ("<=", 0.6),
     "whole_process_over_loop": ("<=", 1.45),
+    "async_env_2_workers_over_one_env": (">=", 1.7),
 }
-"""Targets of the one-tick-as-arrays work (issue 15), on the 2-core reference machine."""
+"""Targets of the one-tick-as-arrays work (issue 15) and of the vector env (issue 28: the
+smaller of the two ids' steady-state ratios), on the 2-core reference machine."""
 
 
 def bench(quick: bool = False) -> dict[str, Any]:
@@ -155,6 +157,9 @@ def bench(quick: bool = False) -> dict[str, Any]:
         "two_workers_over_one": out["batch"]["speedup_2_over_1"],
         "import_bullet_cbf_sim_s": out["import_bullet_cbf_sim_s"],
         "whole_process_over_loop": out["run_process"]["whole_process_over_loop"],
+        "async_env_2_workers_over_one_env": min(
+            v["async_2_over_one_env"] for v in out["envs"].values() if isinstance(v, dict)
+        ),
     }
     out["ratios"] = {}
     for k, v in ratios.items():
