@@ -6,7 +6,10 @@ env's default reward (``"time"``, :mod:`bullet_cbf.envs.seats`) and its cost sig
 
 1. **Best constant** — every speed of :data:`CONSTANTS` held for the whole episode, on the
    development trials :data:`DEV_SEEDS`; the one with the highest mean return is the
-   baseline (chosen there, reported on the held-out trials).
+   baseline (chosen there, reported on the held-out trials).  The same sweep on the
+   held-out trials gives the best constant in hindsight (an oracle): the bar of
+   :func:`beats_constant` in the slow test, which an untrained policy (≈ the constant
+   12.5 m/s) cannot pass by luck of the held-out draw.
 2. **cbf_qp**, **impact_aware** — the scenario's drivers in the ego's seat (its own
    ``hocbf`` form), measured by the env's reward and cost.  The comfort term of a
    driver's episode is its command change one tick late (the env's action is the
@@ -104,12 +107,13 @@ def episode(env, seed: int, policy: Policy | None = None, driver: str | None = N
     if driver is not None:
         _driver(env, driver)
     ego = env.unwrapped.sim.agents[env.unwrapped.ego]
-    ret, steps, interventions, overrides = 0.0, 0, 0, 0
+    ret, steps, interventions, overrides, saturated = 0.0, 0, 0, 0, 0
     while True:
         if driver is not None:  # the command the driver applied last tick (comfort term)
             action = env.unwrapped.speed_to_action(ego.cmd)
         else:
             action = policy(obs, env)
+            saturated += abs(getattr(policy, "mean", 0.0)) >= 1.0
         obs, reward, terminated, truncated, info = env.step(action)
         ret += float(reward)
         steps += 1
@@ -130,6 +134,7 @@ def episode(env, seed: int, policy: Policy | None = None, driver: str | None = N
         "steps": steps,
         "interventions": interventions,
         "overrides": overrides,
+        "saturated_share": saturated / steps,
     }
 
 
@@ -154,6 +159,7 @@ def summarise(episodes: list[dict]) -> dict[str, Any]:
         "completion_time": _stat(e["completion_time"] for e in episodes),
         "interventions": _stat(e["interventions"] for e in episodes),
         "overrides": _stat(e["overrides"] for e in episodes),
+        "saturated_share": _stat(e.get("saturated_share") for e in episodes),
     }
 
 
@@ -187,11 +193,29 @@ def evaluate_driver(spec: str, seeds: Iterable[int] = HELD_OUT) -> list:
     return eps
 
 
-def ppo_policy(model) -> Policy:
-    return lambda obs, env: model.predict(obs, deterministic=True)[0]
+class PpoPolicy:
+    """A PPO model as a :data:`Policy`; ``mean`` is the Gaussian's mean action of the last
+    call before SB3 clips it to [−1, 1] (|mean| ≥ 1: the action is saturated)."""
+
+    def __init__(self, model, deterministic: bool = True) -> None:
+        self.model, self.deterministic, self.mean = model, deterministic, 0.0
+
+    def __call__(self, obs, env):
+        import torch
+
+        with torch.no_grad():
+            t = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
+            self.mean = float(self.model.policy.get_distribution(t).distribution.mean[0, 0])
+        return self.model.predict(obs, deterministic=self.deterministic)[0]
 
 
-def train_ppo(filtered: bool, steps: int = STEPS, seed: int = 0) -> tuple[Any, list, list]:
+def ppo_policy(model, deterministic: bool = True) -> Policy:
+    return PpoPolicy(model, deterministic)
+
+
+def train_ppo(
+    filtered: bool, steps: int = STEPS, seed: int = 0, save: Path | None = None
+) -> tuple[Any, list, list]:
     """(model, learning curve per rollout, training trial seeds) of one PPO run."""
     import torch
     from stable_baselines3 import PPO
@@ -237,6 +261,9 @@ def train_ppo(filtered: bool, steps: int = STEPS, seed: int = 0) -> tuple[Any, l
     if steps > 0:
         model.learn(total_timesteps=steps, callback=curve)
     env.close()
+    if save is not None:
+        save.parent.mkdir(parents=True, exist_ok=True)
+        model.save(save)
     return model, curve.rows, curve.trials
 
 
@@ -249,7 +276,16 @@ def beats_constant(ppo: dict, constant: dict) -> bool:
 
 # -- the report ----------------------------------------------------------------------------
 
-METHODS = ("best constant", "cbf_qp", "impact_aware", "PPO", "PPO + CbfSafetyFilter (brake)")
+METHODS = (
+    "best constant",
+    "best constant, chosen on the held-out trials",
+    "cbf_qp",
+    "impact_aware",
+    "PPO",
+    "PPO + CbfSafetyFilter (brake)",
+    "PPO, stochastic policy",
+    "PPO + CbfSafetyFilter (brake), stochastic policy",
+)
 
 
 def _pm(s: Mapping[str, Any], digits: int = 1) -> str:
@@ -262,8 +298,8 @@ def table(results: Mapping[str, Any]) -> str:
     """The Markdown table of the held-out evaluation."""
     rows = [
         "| method | episodes | return | success | collisions | cost | completion time [s] "
-        "| interventions / episode (overrides) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| interventions / episode (overrides) | saturated actions |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name in METHODS:
         s = results["held_out"].get(name)
@@ -271,13 +307,20 @@ def table(results: Mapping[str, Any]) -> str:
             continue
         label = name
         if name == "best constant":
-            label = f"best constant ({results['constants']['best']:g} m/s)"
-        filt = "–"
+            label = f"best constant ({results['constants']['best']:g} m/s, development)"
+        elif name.startswith("best constant"):
+            label = (
+                f"best constant ({results['constants_held_out']['best']:g} m/s, held-out oracle)"
+            )
+        filt = sat = "–"
         if name.startswith("PPO +"):
             filt = f"{s['interventions']['mean']:.1f} ({s['overrides']['mean']:.1f})"
+        if name.startswith("PPO") and s["saturated_share"]["mean"] is not None:
+            sat = f"{s['saturated_share']['mean']:.0%}"
         rows.append(
             f"| {label} | {s['episodes']} | {_pm(s['return'])} | {s['success_rate']:.0%} | "
-            f"{s['collisions']} | {_pm(s['cost'], 2)} | {_pm(s['completion_time'], 2)} | {filt} |"
+            f"{s['collisions']} | {_pm(s['cost'], 2)} | {_pm(s['completion_time'], 2)} | {filt} "
+            f"| {sat} |"
         )
     return "\n".join(rows) + "\n"
 
@@ -372,6 +415,13 @@ def run_benchmark(
     sweep = _stage(out, "constants", lambda: sweep_constants(dev_seeds))
     results["constants"] = sweep
     best = sweep["best"]
+    # the same sweep on the held-out trials: the best constant in hindsight (an oracle,
+    # the bar PPO is held to; the development choice is the honest baseline beside it)
+    oracle = _stage(out, "constants_held_out", lambda: sweep_constants(held_out))
+    results["constants_held_out"] = {"best": oracle["best"]}
+    results["held_out"]["best constant, chosen on the held-out trials"] = oracle["by_speed"][
+        str(oracle["best"])
+    ]
     evals = {
         "best constant": lambda: evaluate_policy(constant_policy(best), False, held_out),
         **{d: (lambda d=d: evaluate_driver(d, held_out)) for d in DRIVERS},
@@ -383,29 +433,41 @@ def run_benchmark(
         for seed in train_seeds:
             key = f"{'ppo_filter' if filtered else 'ppo'}_seed{seed}"
 
-            def run(filtered=filtered, seed=seed) -> dict:
+            def run(filtered=filtered, seed=seed, key=key) -> dict:
                 t0 = time.perf_counter()
-                model, curve, trials = train_ppo(filtered, steps, seed)
+                model, curve, trials = train_ppo(
+                    filtered, steps, seed, save=out / "stages" / f"{key}.zip"
+                )
                 wall = time.perf_counter() - t0
                 leaked = sorted(set(trials) & (set(held_out) | set(dev_seeds)))
                 if leaked:
                     raise RuntimeError(f"training drew held-out or development trials {leaked}")
+                deterministic = evaluate_policy(ppo_policy(model), filtered, held_out)
+                model.set_random_seed(seed)  # the stochastic evaluation's draws
+                sampled = evaluate_policy(ppo_policy(model, False), filtered, held_out)
                 return {"seed": seed, "wall_s": wall, "curve": curve, "training_episodes":
-                        len(trials), "held_out": evaluate_policy(ppo_policy(model), filtered,
-                                                                  held_out)}  # fmt: skip
+                        len(trials), "held_out": deterministic,
+                        "held_out_stochastic": sampled}  # fmt: skip
 
             r = _stage(out, key, run)
             runs.append(r)
             eps += r["held_out"]
-        results["training"][name] = [{k: v for k, v in r.items() if k != "held_out"} for r in runs]
+        results["training"][name] = [
+            {k: v for k, v in r.items() if not k.startswith("held_out")} for r in runs
+        ]
         results["episodes"][name] = eps
+        sampled = [e for r in runs for e in r.get("held_out_stochastic", [])]
+        if sampled:
+            results["episodes"][f"{name}, stochastic policy"] = sampled
         results["per_seed"] = results.get("per_seed", {})
         results["per_seed"][name] = [summarise(r["held_out"]) for r in runs]
     for name, eps in results["episodes"].items():
         results["held_out"][name] = summarise(eps)
+    bars = ("best constant", "best constant, chosen on the held-out trials")
     results["ppo_beats_best_constant"] = {
-        name: beats_constant(results["held_out"][name], results["held_out"]["best constant"])
+        f"{name} vs {bar}": beats_constant(results["held_out"][name], results["held_out"][bar])
         for name in ("PPO", "PPO + CbfSafetyFilter (brake)")
+        for bar in bars
     }
     return results
 
