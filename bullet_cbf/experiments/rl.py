@@ -349,13 +349,19 @@ def plot_curves(results: Mapping[str, Any], path: Path) -> Path:
             ax.plot(x, np.nanmean(y, axis=0), color=colour, label=f"{name} ({len(runs)} seeds)")
             ax.fill_between(x, np.nanmin(y, axis=0), np.nanmax(y, axis=0), color=colour,
                             alpha=0.2)  # fmt: skip
+        # the deterministic policy of each seed on the held-out trials, at the end
+        for k, seed_summary in enumerate(results.get("per_seed", {}).get(name, [])):
+            for key, ax in (("return", ax_r), ("cost", ax_c)):
+                label = f"{name}: deterministic, held out" if k == 0 else None
+                ax.scatter([x[-1]], [seed_summary[key]["mean"]], color=colour, marker="x",
+                           label=label)  # fmt: skip
     styles = {"best constant": ":", "cbf_qp": "--", "impact_aware": "-."}
     for name, ls in styles.items():
         s = results["held_out"].get(name)
         if s is not None:
             ax_r.axhline(s["return"]["mean"], color="grey", ls=ls, label=f"{name} (held out)")
             ax_c.axhline(s["cost"]["mean"], color="grey", ls=ls)
-    ax_r.set(xlabel="env steps", ylabel="mean episode return (training episodes)",
+    ax_r.set(xlabel="env steps", ylabel="mean episode return",
              title=f"{ENV_ID.split('/')[1]}: return")  # fmt: skip
     ax_c.set(
         xlabel="env steps", ylabel="mean episode cost", title="cost (collision, disc, off road)"
@@ -366,7 +372,8 @@ def plot_curves(results: Mapping[str, Any], path: Path) -> Path:
         ax.grid(alpha=0.3)
     fig.suptitle(
         f"SB3 PPO, default hyperparameters, {results['budget']['steps']} steps per seed; "
-        "band: min–max over seeds",
+        "lines: training episodes (stochastic policy), band: min–max over seeds; "
+        "×: each seed's deterministic policy on the held-out trials",
         fontsize=9,
     )
     fig.tight_layout()
