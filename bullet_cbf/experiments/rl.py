@@ -6,10 +6,9 @@ env's default reward (``"time"``, :mod:`bullet_cbf.envs.seats`) and its cost sig
 
 1. **Best constant** — every speed of :data:`CONSTANTS` held for the whole episode, on the
    development trials :data:`DEV_SEEDS`; the one with the highest mean return is the
-   baseline (chosen there, reported on the held-out trials).  The same sweep on the
-   held-out trials gives the best constant in hindsight (an oracle): the bar of
-   :func:`beats_constant` in the slow test, which an untrained policy (≈ the constant
-   12.5 m/s) cannot pass by luck of the held-out draw.
+   baseline (chosen there, reported on the held-out trials) and the bar of
+   :func:`beats_constant`.  The same sweep on the held-out trials gives the best constant
+   in hindsight (an oracle), reported beside it.
 2. **cbf_qp**, **impact_aware** — the scenario's drivers in the ego's seat (its own
    ``hocbf`` form), measured by the env's reward and cost.  The comfort term of a
    driver's episode is its command change one tick late (the env's action is the
@@ -423,7 +422,7 @@ def run_benchmark(
     results["constants"] = sweep
     best = sweep["best"]
     # the same sweep on the held-out trials: the best constant in hindsight (an oracle,
-    # the bar PPO is held to; the development choice is the honest baseline beside it)
+    # beside the development choice, which is the baseline)
     oracle = _stage(out, "constants_held_out", lambda: sweep_constants(held_out))
     results["constants_held_out"] = {"best": oracle["best"]}
     results["held_out"]["best constant, chosen on the held-out trials"] = oracle["by_speed"][

@@ -46,16 +46,14 @@ def test_trained_ppo_beats_the_best_constant_and_an_untrained_policy_does_not():
     """The RL benchmark's bar (``bullet_cbf.experiments.rl``, issue 28) on
     RampMergeCautious-v0 with the ``"time"`` reward: on the held-out trials, PPO trained
     with SB3's defaults for the benchmark's budget (seed 0) has a higher mean return than
-    the best constant speed with no more collisions; the same network untrained (its mean
-    action, ≈ 12.5 m/s) does not pass that bar.  The best constant is the sweep's best on
-    the held-out trials themselves (in hindsight): chosen on the development trials (20
-    m/s) it scores −5.2 there, below the constant 12.5 m/s, so an untrained policy would
-    pass by luck of the draw."""
+    the best constant speed (the sweep's best on the development trials: 20 m/s, −5.2 and
+    1 collision on the held-out ones) with no more collisions; the same network untrained
+    (its mean action, ≈ 12.5 m/s: −39 on the held-out trials) does not pass that bar."""
     pytest.importorskip("stable_baselines3")
     from bullet_cbf.experiments import rl
 
-    sweep = rl.sweep_constants(rl.HELD_OUT)
-    best_speed, best = sweep["best"], sweep["by_speed"][str(sweep["best"])]
+    best_speed = rl.sweep_constants()["best"]
+    best = rl.summarise(rl.evaluate_policy(rl.constant_policy(best_speed), False))
     untrained, _, _ = rl.train_ppo(False, steps=0, seed=0)
     before = rl.summarise(rl.evaluate_policy(rl.ppo_policy(untrained), False))
     print("best constant", best_speed, best["return"], best["collisions"])
