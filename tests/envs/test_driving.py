@@ -108,6 +108,11 @@ def test_gymnasium_and_sb3_checkers_pass_headless_with_default_arguments(env_id,
         warnings.filterwarnings("ignore", message=".*different from the unwrapped version")
         check_env(env)
         check_env(CbfSafetyFilter(gym.make(env_id, **kwargs)))
+        # barrier="brake" too, and the cost is in the step info the checkers saw
+        sb3.check_env(CbfSafetyFilter(gym.make(env_id, **kwargs), barrier="brake"))
+    env.reset(seed=0)
+    info = env.step(env.action_space.sample())[4]
+    assert {"cost", "cost_terms", "episode_cost"} <= set(info)
     env.close()
 
 

@@ -33,6 +33,9 @@ def test_parallel_api_test_on_the_roundabout(agents):
     # the api test resets with options={"options": 1}: ignored, with a warning
     with pytest.warns(UserWarning, match="'options' is not a scenario field"):
         parallel_api_test(env, num_cycles=1000)
+    env.reset(seed=0)
+    infos = env.step({a: env.action_space(a).sample() for a in env.agents})[4]
+    assert all({"cost", "cost_terms", "episode_cost"} <= set(i) for i in infos.values())
     env.close()
 
 
