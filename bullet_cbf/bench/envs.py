@@ -14,9 +14,13 @@ included, after a warm-up of :data:`WARMUP_STEPS` steps per env that is not time
   reset (numba kernels from the disk cache, pybullet bodies), apart.
 
 Ratios: ``async_2_over_one_env`` (target ≥ 1.7 on 2 idle cores) and
-``async_2_over_async_1``.  Another job on the machine takes cores from the workers, so
-``load_average`` (1 min, before and after) is reported beside them; one env step = one
-control tick (0.05 s simulated), so ``simulated_s_per_wall_s`` = steps/s × 0.05.
+``async_2_over_async_1``.  CPU time per step (``cpu_ms_per_step``, a worker's
+``worker_cpu_ms_per_step``) and the share of a core each process got (``cpu_share``,
+``worker_cpu_share``) say why a ratio falls short: a worker that costs the one env's CPU
+per step but gets half a core is waiting for a core, not doing extra work.  Another job
+on the machine takes cores from the workers, so ``load_average`` (1 min, before and
+after) is reported beside them.  One env step = one control tick (0.05 s simulated), so
+``simulated_s_per_wall_s`` = steps/s × 0.05.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import statistics
 import time
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 ENV_IDS = ("bullet_cbf/RampMerge-v0", "bullet_cbf/Roundabout-v0")
@@ -34,9 +39,18 @@ WARMUP_STEPS = 100
 in each process, once)."""
 
 
-def _one_env(env_id: str, steps: int) -> dict[str, Any]:
-    import gymnasium as gym
+class _Clocked(gym.Wrapper):
+    """An env whose process's CPU clock a vector env reads: ``vec.call("cpu_seconds")``."""
 
+    def cpu_seconds(self) -> float:
+        return time.process_time()
+
+
+def _clocked(make):
+    return _Clocked(make())
+
+
+def _one_env(env_id: str, steps: int) -> dict[str, Any]:
     import bullet_cbf  # noqa: F401  (registers the ids)
 
     env = gym.make(env_id)
@@ -47,7 +61,7 @@ def _one_env(env_id: str, steps: int) -> dict[str, Any]:
         if terminated or truncated:
             env.reset()
     resets, stepping = [], 0.0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         action = env.action_space.sample()
         t1 = time.perf_counter()
@@ -57,12 +71,14 @@ def _one_env(env_id: str, steps: int) -> dict[str, Any]:
             t2 = time.perf_counter()
             env.reset()
             resets.append(time.perf_counter() - t2)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     dt = env.unwrapped.sim.dt
     env.close()
     return {
         "steps": steps,
         "steps_per_s": steps / wall,
+        "cpu_ms_per_step": 1e3 * cpu / steps,
+        "cpu_share": cpu / wall,
         "step_only_per_s": steps / stepping,
         "simulated_s_per_wall_s": steps * dt / wall,
         "reset_s": float(np.mean(resets)) if resets else None,
@@ -71,8 +87,6 @@ def _one_env(env_id: str, steps: int) -> dict[str, Any]:
 
 
 def _make(env_id: str):
-    import gymnasium as gym
-
     import bullet_cbf  # noqa: F401
 
     return gym.make(env_id)
@@ -81,30 +95,39 @@ def _make(env_id: str):
 def _async(env_id: str, steps: int, workers: int, single_threaded: bool = True) -> dict:
     import functools
 
-    import gymnasium as gym
-
-    from bullet_cbf.envs.vector import async_vector_env
+    from bullet_cbf.envs.vector import single_threaded as factory
 
     t0 = time.perf_counter()
     if single_threaded:
-        vec = async_vector_env(env_id, workers)
+        fns = [functools.partial(_clocked, factory(env_id)) for _ in range(workers)]
     else:
-        vec = gym.vector.AsyncVectorEnv(
-            [functools.partial(_make, env_id) for _ in range(workers)], context="spawn"
-        )
+        fns = [functools.partial(_clocked, functools.partial(_make, env_id))] * workers
+    vec = gym.vector.AsyncVectorEnv(fns, context="spawn")
     vec.action_space.seed(0)
     vec.reset(seed=0)
     startup = time.perf_counter() - t0
     for _ in range(WARMUP_STEPS):
         vec.step(vec.action_space.sample())  # episodes restart on their own (autoreset)
     n = max(1, steps // workers)
-    t1 = time.perf_counter()
+    w0 = vec.call("cpu_seconds")
+    t1, c1 = time.perf_counter(), time.process_time()
     for _ in range(n):
         vec.step(vec.action_space.sample())
-    wall = time.perf_counter() - t1
+    wall, parent = time.perf_counter() - t1, time.process_time() - c1
+    w1 = vec.call("cpu_seconds")
     vec.close()
-    return {"workers": workers, "steps": n * workers, "steps_per_s": n * workers / wall,
-            "startup_s": startup}  # fmt: skip
+    cpu = [b - a for a, b in zip(w0, w1, strict=True)]
+    return {
+        "workers": workers,
+        "steps": n * workers,
+        "steps_per_s": n * workers / wall,
+        "startup_s": startup,
+        # CPU time per step in a worker, and the share of a core each worker got: a
+        # worker below 1 waited for a core (another job) or for the parent (IPC)
+        "worker_cpu_ms_per_step": 1e3 * float(np.mean(cpu)) / n,
+        "worker_cpu_share": [c / wall for c in cpu],
+        "parent_cpu_ms_per_step": 1e3 * parent / n,
+    }
 
 
 def bench(quick: bool = False) -> dict[str, Any]:
