@@ -35,8 +35,8 @@ import numpy as np
 
 ENV_IDS = ("bullet_cbf/RampMerge-v0", "bullet_cbf/Roundabout-v0")
 WARMUP_STEPS = 100
-"""Untimed steps per env before a measurement (the first CMS window loads scipy's kernels
-in each process, once)."""
+"""Steps per env before a measurement, not counted in it (the first CMS window loads
+scipy's kernels in each process, once); their rate is ``warmup_steps_per_s``."""
 
 
 class _Clocked(gym.Wrapper):
@@ -56,10 +56,12 @@ def _one_env(env_id: str, steps: int) -> dict[str, Any]:
     env = gym.make(env_id)
     env.action_space.seed(0)
     env.reset(seed=0)
+    t = time.perf_counter()
     for _ in range(WARMUP_STEPS):
         *_, terminated, truncated, _ = env.step(env.action_space.sample())
         if terminated or truncated:
             env.reset()
+    warm = WARMUP_STEPS / (time.perf_counter() - t)
     resets, stepping = [], 0.0
     t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
@@ -79,6 +81,7 @@ def _one_env(env_id: str, steps: int) -> dict[str, Any]:
         "steps_per_s": steps / wall,
         "cpu_ms_per_step": 1e3 * cpu / steps,
         "cpu_share": cpu / wall,
+        "warmup_steps_per_s": warm,
         "step_only_per_s": steps / stepping,
         "simulated_s_per_wall_s": steps * dt / wall,
         "reset_s": float(np.mean(resets)) if resets else None,
@@ -106,8 +109,10 @@ def _async(env_id: str, steps: int, workers: int, single_threaded: bool = True) 
     vec.action_space.seed(0)
     vec.reset(seed=0)
     startup = time.perf_counter() - t0
+    t = time.perf_counter()
     for _ in range(WARMUP_STEPS):
         vec.step(vec.action_space.sample())  # episodes restart on their own (autoreset)
+    warm = WARMUP_STEPS * workers / (time.perf_counter() - t)
     n = max(1, steps // workers)
     w0 = vec.call("cpu_seconds")
     t1, c1 = time.perf_counter(), time.process_time()
@@ -122,6 +127,7 @@ def _async(env_id: str, steps: int, workers: int, single_threaded: bool = True) 
         "steps": n * workers,
         "steps_per_s": n * workers / wall,
         "startup_s": startup,
+        "warmup_steps_per_s": warm,
         # CPU time per step in a worker, and the share of a core each worker got: a
         # worker below 1 waited for a core (another job) or for the parent (IPC)
         "worker_cpu_ms_per_step": 1e3 * float(np.mean(cpu)) / n,
