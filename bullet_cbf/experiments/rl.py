@@ -267,9 +267,11 @@ def train_ppo(
 
 
 def beats_constant(ppo: dict, constant: dict) -> bool:
-    """The issue's bar: a higher mean held-out return with no more collisions."""
+    """The issue's bar: a higher mean held-out return with no more collisions (per episode:
+    the PPO rows pool the training seeds, so they hold more episodes than a baseline's)."""
+    rate = ppo["collisions"] / ppo.get("episodes", 1)
     return ppo["return"]["mean"] > constant["return"]["mean"] and (
-        ppo["collisions"] <= constant["collisions"]
+        rate <= constant["collisions"] / constant.get("episodes", 1)
     )
 
 

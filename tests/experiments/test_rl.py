@@ -2,7 +2,7 @@
 
 * a driver measured in the ego's seat drives exactly as in a plain simulation with that
   driver (same trial, same completion time), and is scored by the env's reward and cost;
-* the bar: a higher mean return *and* no more collisions;
+* the bar: a higher mean return *and* no more collisions per episode;
 * ``reproduce rl`` refuses options it does not take and folders that are not its own
   (exit 2, one message naming the option or the folder), writing nothing.
 """
@@ -33,8 +33,8 @@ def test_a_driver_in_the_seat_drives_as_in_the_plain_simulation():
     env.close()
 
 
-def _summary(ret: float, collisions: int) -> dict:
-    return {"return": {"mean": ret}, "collisions": collisions}
+def _summary(ret: float, collisions: int, episodes: int = 20) -> dict:
+    return {"return": {"mean": ret}, "collisions": collisions, "episodes": episodes}
 
 
 def test_the_bar_is_a_higher_return_with_no_more_collisions():
@@ -43,6 +43,8 @@ def test_the_bar_is_a_higher_return_with_no_more_collisions():
     assert rl.beats_constant(_summary(2.0, 0), base)
     assert not rl.beats_constant(_summary(1.0, 0), base)  # equal return is not better
     assert not rl.beats_constant(_summary(9.0, 2), base)  # more collisions
+    assert rl.beats_constant(_summary(2.0, 3, episodes=60), base)  # the same rate, pooled
+    assert not rl.beats_constant(_summary(2.0, 4, episodes=60), base)
 
 
 def test_summaries_count_episodes_not_ticks():
