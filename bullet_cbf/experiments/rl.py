@@ -426,7 +426,7 @@ def run_benchmark(
     # the same sweep on the held-out trials: the best constant in hindsight (an oracle,
     # beside the development choice, which is the baseline)
     oracle = _stage(out, "constants_held_out", lambda: sweep_constants(held_out))
-    results["constants_held_out"] = {"best": oracle["best"]}
+    results["constants_held_out"] = oracle
     results["held_out"]["best constant, chosen on the held-out trials"] = oracle["by_speed"][
         str(oracle["best"])
     ]
@@ -492,12 +492,24 @@ def write_report(out: Path, results: Mapping[str, Any]) -> dict[str, Path]:
         f"{results['budget']['steps']} steps × seeds {results['budget']['train_seeds']}, "
         "deterministic policy; PPO rows pool the training seeds.\n",
         table(results),
-        "\nConstant sweep (development trials): "
-        + ", ".join(
-            f"{v} m/s: {s['return']['mean']:.1f} ({s['collisions']} coll.)"
-            for v, s in results["constants"]["by_speed"].items()
-        )
-        + "\n",
+        *(
+            f"\nConstant sweep ({where} trials): "
+            + ", ".join(
+                f"{v} m/s: {s['return']['mean']:.1f} ({s['collisions']} coll.)"
+                for v, s in results[key]["by_speed"].items()
+            )
+            + "\n"
+            for key, where in (("constants", "development"), ("constants_held_out", "held-out"))
+        ),
+        "\nPer training seed (deterministic policy, held-out trials):\n\n"
+        "| method | seed | return | success | collisions | cost | completion time [s] |\n"
+        "|---|---|---|---|---|---|---|\n"
+        + "".join(
+            f"| {name} | {seed} | {_pm(r['return'])} | {r['success_rate']:.0%} | "
+            f"{r['collisions']} | {_pm(r['cost'], 2)} | {_pm(r['completion_time'], 2)} |\n"
+            for name, rows in results.get("per_seed", {}).items()
+            for seed, r in zip(results["budget"]["train_seeds"], rows, strict=True)
+        ),
         f"\nPPO beats the best constant (higher return, no more collisions): "
         f"{results['ppo_beats_best_constant']}\n",
     ]
