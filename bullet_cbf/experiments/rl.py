@@ -30,9 +30,9 @@ completion time ± std (successful episodes), and the filter's interventions per
 The learning curves (mean training-episode return and cost per PPO rollout, mean and
 min–max over the training seeds) are ``learning_curves.png``.
 
-Outputs in ``DIR``: ``rl.json`` (everything, per episode), ``rl.md`` (the table),
-``learning_curves.png``, and ``stages/*.json`` (each finished stage, so that a rerun into
-the same folder resumes instead of training again).
+Outputs in ``DIR`` (:mod:`.rl_report` writes the first three): ``rl.json`` (everything,
+per episode), ``rl.md`` (the tables), ``learning_curves.png``, and ``stages/`` (each
+finished stage and the trained models: a rerun into the same folder resumes).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -275,114 +275,6 @@ def beats_constant(ppo: dict, constant: dict) -> bool:
     )
 
 
-# -- the report ----------------------------------------------------------------------------
-
-METHODS = (
-    "best constant",
-    "best constant, chosen on the held-out trials",
-    "cbf_qp",
-    "impact_aware",
-    "PPO",
-    "PPO + CbfSafetyFilter (brake)",
-    "PPO, stochastic policy",
-    "PPO + CbfSafetyFilter (brake), stochastic policy",
-)
-
-
-def _pm(s: Mapping[str, Any], digits: int = 1) -> str:
-    if s["mean"] is None:
-        return "–"
-    return f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f}"
-
-
-def table(results: Mapping[str, Any]) -> str:
-    """The Markdown table of the held-out evaluation."""
-    rows = [
-        "| method | episodes | return | success | collisions | cost | completion time [s] "
-        "| interventions / episode (overrides) | saturated actions |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for name in METHODS:
-        s = results["held_out"].get(name)
-        if s is None:
-            continue
-        label = name
-        if name == "best constant":
-            label = f"best constant ({results['constants']['best']:g} m/s, development)"
-        elif name.startswith("best constant"):
-            label = (
-                f"best constant ({results['constants_held_out']['best']:g} m/s, held-out oracle)"
-            )
-        filt = sat = "–"
-        if name.startswith("PPO +"):
-            filt = f"{s['interventions']['mean']:.1f} ({s['overrides']['mean']:.1f})"
-        if name.startswith("PPO") and s["saturated_share"]["mean"] is not None:
-            sat = f"{s['saturated_share']['mean']:.0%}"
-        rows.append(
-            f"| {label} | {s['episodes']} | {_pm(s['return'])} | {s['success_rate']:.0%} | "
-            f"{s['collisions']} | {_pm(s['cost'], 2)} | {_pm(s['completion_time'], 2)} | {filt} "
-            f"| {sat} |"
-        )
-    return "\n".join(rows) + "\n"
-
-
-def plot_curves(results: Mapping[str, Any], path: Path) -> Path:
-    """Learning curves: mean training-episode return and cost per rollout, mean and
-    min–max over the training seeds, beside the baselines' held-out returns."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 4.2))
-    colours = {"PPO": "tab:blue", "PPO + CbfSafetyFilter (brake)": "tab:green"}
-    for name, colour in colours.items():
-        runs = results["training"].get(name)
-        if not runs:
-            continue
-        n = min(len(r["curve"]) for r in runs)
-        if n == 0:
-            continue
-        x = np.array([row["timesteps"] for row in runs[0]["curve"][:n]])
-        for key, ax in (("return", ax_r), ("cost", ax_c)):
-            y = np.array([[np.nan if row[key] is None else row[key] for row in r["curve"][:n]]
-                          for r in runs])  # fmt: skip
-            ax.plot(x, np.nanmean(y, axis=0), color=colour, label=f"{name} ({len(runs)} seeds)")
-            ax.fill_between(x, np.nanmin(y, axis=0), np.nanmax(y, axis=0), color=colour,
-                            alpha=0.2)  # fmt: skip
-        # the deterministic policy of each seed on the held-out trials, at the end
-        for k, seed_summary in enumerate(results.get("per_seed", {}).get(name, [])):
-            for key, ax in (("return", ax_r), ("cost", ax_c)):
-                label = f"{name}: deterministic, held out" if k == 0 else None
-                ax.scatter([x[-1]], [seed_summary[key]["mean"]], color=colour, marker="x",
-                           label=label)  # fmt: skip
-    styles = {"best constant": ":", "cbf_qp": "--", "impact_aware": "-."}
-    for name, ls in styles.items():
-        s = results["held_out"].get(name)
-        if s is not None:
-            ax_r.axhline(s["return"]["mean"], color="grey", ls=ls, label=f"{name} (held out)")
-            ax_c.axhline(s["cost"]["mean"], color="grey", ls=ls)
-    ax_r.set(xlabel="env steps", ylabel="mean episode return",
-             title=f"{ENV_ID.split('/')[1]}: return")  # fmt: skip
-    ax_c.set(
-        xlabel="env steps", ylabel="mean episode cost", title="cost (collision, disc, off road)"
-    )
-    ax_r.legend(fontsize=7, loc="lower right")
-    ax_c.legend(*ax_r.get_legend_handles_labels(), fontsize=7, loc="upper right")
-    for ax in (ax_r, ax_c):
-        ax.grid(alpha=0.3)
-    fig.suptitle(
-        f"SB3 PPO, default hyperparameters, {results['budget']['steps']} steps per seed; "
-        "lines: training episodes (stochastic policy), band: min–max over seeds; "
-        "×: each seed's deterministic policy on the held-out trials",
-        fontsize=9,
-    )
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
 def _stage(out: Path, name: str, run: Callable[[], Any]) -> Any:
     """A stage's result, from ``out/stages/name.json`` if a run already wrote it."""
     path = out / "stages" / f"{name}.json"
@@ -480,46 +372,6 @@ def run_benchmark(
     return results
 
 
-def _span(seeds: list[int]) -> str:
-    return f"{len(seeds)} (seeds {min(seeds)}–{max(seeds)})"
-
-
-def write_report(out: Path, results: Mapping[str, Any]) -> dict[str, Path]:
-    md = [
-        f'# RL benchmark on {ENV_ID} (reward "time")\n',
-        f"Held-out trials: {_span(results['held_out_seeds'])}; the best constant chosen on "
-        f"the development trials {_span(results['dev_seeds'])}; PPO: SB3 defaults, "
-        f"{results['budget']['steps']} steps × seeds {results['budget']['train_seeds']}, "
-        "deterministic policy; PPO rows pool the training seeds.\n",
-        table(results),
-        *(
-            f"\nConstant sweep ({where} trials): "
-            + ", ".join(
-                f"{v} m/s: {s['return']['mean']:.1f} ({s['collisions']} coll.)"
-                for v, s in results[key]["by_speed"].items()
-            )
-            + "\n"
-            for key, where in (("constants", "development"), ("constants_held_out", "held-out"))
-        ),
-        "\nPer training seed (deterministic policy, held-out trials):\n\n"
-        "| method | seed | return | success | collisions | cost | completion time [s] |\n"
-        "|---|---|---|---|---|---|---|\n"
-        + "".join(
-            f"| {name} | {seed} | {_pm(r['return'])} | {r['success_rate']:.0%} | "
-            f"{r['collisions']} | {_pm(r['cost'], 2)} | {_pm(r['completion_time'], 2)} |\n"
-            for name, rows in results.get("per_seed", {}).items()
-            for seed, r in zip(results["budget"]["train_seeds"], rows, strict=True)
-        ),
-        f"\nPPO beats the best constant (higher return, no more collisions): "
-        f"{results['ppo_beats_best_constant']}\n",
-    ]
-    paths = {"md": out / "rl.md", "json": out / "rl.json", "png": out / "learning_curves.png"}
-    paths["md"].write_text("".join(md))
-    paths["json"].write_text(json.dumps({"meta": {"experiment": "rl"}, **results}, indent=1))
-    plot_curves(results, paths["png"])
-    return paths
-
-
 def reproduce_rl(out: Path, options: Any = None, **kwargs: Any) -> dict[str, Path]:
     """``bullet-cbf reproduce rl``: the benchmark into ``out`` (resumed if it holds an
     earlier run's stages).  ``options.trials`` (if given) is the number of held-out
@@ -535,6 +387,8 @@ def reproduce_rl(out: Path, options: Any = None, **kwargs: Any) -> dict[str, Pat
 
     if kwargs.pop("forms", None) is not None:
         raise BatchError("--barrier: not an option of 'reproduce rl' (the filter's is brake)")
+    from bullet_cbf.experiments.rl_report import write_report
+
     trials = getattr(options, "trials", None)
     if trials is not None:
         kwargs["held_out"] = range(HELD_OUT.start, HELD_OUT.start + trials)
