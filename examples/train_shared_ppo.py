@@ -74,7 +74,13 @@ def make_vec_env(scenario: str = SCENARIO, agents: list[str] = AGENTS):
     env = ss.pad_observations_v0(env)
     env = black_death(env)
     venv = ss.pettingzoo_env_to_vec_env_v1(env)
-    return ss.concat_vec_envs_v1(venv, 1, num_cpus=0, base_class="stable_baselines3")
+    vec = ss.concat_vec_envs_v1(venv, 1, num_cpus=0, base_class="stable_baselines3")
+    # SB3 seeds its env (PPO(seed=...)) through VecEnv.seed, which SuperSuit 3.11's
+    # ConcatVecEnv lacks: seeding it is a reset with that seed
+    inner = vec.venv
+    if not hasattr(inner, "seed"):
+        inner.seed = lambda seed=None: inner.reset(seed=seed)
+    return vec
 
 
 def train(steps: int, seed: int = 0, scenario: str = SCENARIO, agents: list[str] = AGENTS):

@@ -105,7 +105,7 @@ def plot_curves(results: Mapping[str, Any], path: Path) -> Path:
     for ax in (ax_r, ax_c):
         ax.grid(alpha=0.3)
     fig.suptitle(
-        f"SB3 PPO, default hyperparameters, {results['budget']['steps']} steps per seed; "
+        f"SB3 PPO, default hyperparameters, {results['budget']['steps']} steps per seed\n"
         "lines: training episodes (stochastic policy), band: min–max over seeds; "
         "×: each seed's deterministic policy on the held-out trials",
         fontsize=9,
