@@ -1,11 +1,14 @@
 """Vector environments whose workers do not fight over the cores.
 
 An env step is a few hundred small operations (4×4 Kalman updates, 8-car kernels, one
-pybullet step): nothing in it gains from a second BLAS or OpenMP thread, but a worker
-process that starts with the library defaults has one pool thread per core, and on a
-2-core machine two workers' pools (plus the parent's) oversubscribe the cores.
+pybullet step): nothing in it gains from a second BLAS or OpenMP thread, while a worker
+that starts with the library defaults sizes its pools to the machine's cores, so that
+several workers (and a learner beside them) could oversubscribe the cores.
 :func:`single_threaded` limits a worker's pools to one thread before it builds its env;
-:func:`async_vector_env` is gymnasium's ``AsyncVectorEnv`` over such workers::
+:func:`async_vector_env` is gymnasium's ``AsyncVectorEnv`` over such workers.  (Measured
+on the shipped envs, ``bullet-cbf bench``: no difference beyond the noise, as their
+4×4 algebra runs on one thread anyway; the limit guards a controller or a wrapper that
+does larger linear algebra in the workers.)  ::
 
     from bullet_cbf.envs.vector import async_vector_env
 
