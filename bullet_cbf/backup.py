@@ -2,9 +2,14 @@
 
 The certificate (backup-CBF / RSS style; :mod:`bullet_cbf.cbf` explains the forms).  The
 backup policy is the service brake: command the bottom of the speed range (0 m/s), which
-the low level's speed loop turns into a deceleration of a_b = ``LowLevelParams.decel_max``
-(:data:`BRAKE_DECEL`; the reference slews down at a_b and the wheel torque is limited to
-what produces a_b).  For car i and a neighbour k it is responsible for (k not behind i,
+the low level's speed loop turns into a deceleration of ``LowLevelParams.decel_max``
+(8 m/s²: the reference slews down at that rate and the wheel torque is limited to what
+produces it) where the tyres allow, and never less than a_b = :data:`BRAKE_DECEL`
+(``world.lowlevel.BRAKE_GUARANTEED``, 7.2 m/s², measured on every track, the descent
+included).  As in RSS a car counts on its own brake with the guaranteed a_b and credits
+a leader with the strongest brake, a_L = :data:`LEADER_DECEL` (``decel_max``).
+
+For car i and a neighbour k it is responsible for (k not behind i,
 :func:`bullet_cbf.qp.behind`), with d = |p_k − p_i|, e = (p_k − p_i)/d the line of centres,
 c_i = t_i·e and c_k = v_k·e/|v_k|:
 
@@ -13,15 +18,16 @@ c_i = t_i·e and c_k = v_k·e/|v_k|:
            = (Δt + τ)·w + w²/(2a_b),  w = min(u, v_i + a_acc·Δt)     (u ≥ v_i)
            = Δt·v_i + τ·w + w²/(2a_b), w = max(u, v_i − a_b·Δt)       (u < v_i)
            (never below T_b = τ·v_i + v_i²/(2a_b), the brake applied now)
-    s_k    = c_k |v_k|²/(2a_b) + min(c_k, 0)·(Δt + τ)·|v_k|
+    s_k    = c_k |v_k|²/(2a_L)                          (c_k ≥ 0: k moves away)
+           = c_k |v_k|²/(2a_b) + c_k·(Δt + τ)·|v_k|     (c_k < 0: k comes towards i)
 
 D = R + :data:`CERT_BUFFER`, Δt the control period, τ = :data:`BRAKE_LAG` the lag of the
 speed loop behind its reference (measured: the car stops from a brake command at v within
 v²/(2·8) + 0.05·v on the ramp and the ring, 5–20 m/s), a_acc = ``LowLevelParams.accel_max``.
 i's stopping travel projected on the line of centres bounds the final distance from below
-(|x| ≥ x·e); a k that moves away is assumed to brake at a_b at once (the worst case for a
-leader, no credit for its reaction time), one that comes towards i to brake after Δt + τ
-(i keeps the whole conflict alone, as if k were not filtered: when both cars are
+(|x| ≥ x·e); a k that moves away is assumed to brake at a_L at once (the worst case for a
+leader, no credit for its reaction time), one that comes towards i to brake at a_b after
+Δt + τ (i keeps the whole conflict alone, as if k were not filtered: when both cars are
 responsible, both count the closing in full).  At the ramp's merge this makes the merging
 car brake while the main-lane car closes on it from beside-behind (its straight stopping
 path runs into the main lane); sharing the budget instead (each may travel
@@ -65,13 +71,18 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from bullet_cbf.world.lowlevel import LowLevelParams
+from bullet_cbf.world.lowlevel import BRAKE_GUARANTEED, LowLevelParams
 
 BRAKE = "brake"
 """The name of this form in ``barrier = ...``."""
 
-BRAKE_DECEL = LowLevelParams().decel_max
-"""a_b [m/s²]: the deceleration the backup (the service brake, command 0) achieves."""
+BRAKE_DECEL = BRAKE_GUARANTEED
+"""a_b [m/s²]: the deceleration a car counts on from its own backup (the service brake,
+command 0) and from a car coming towards it: the least the brake achieves on any shipped
+track (``world.lowlevel.BRAKE_GUARANTEED``; tests/world/test_physics.py)."""
+LEADER_DECEL = LowLevelParams().decel_max
+"""a_L [m/s²]: the strongest a leader may brake (``LowLevelParams.decel_max``): the least
+stopping distance a follower may credit it with (RSS's a_max,brake)."""
 BRAKE_ACCEL = LowLevelParams().accel_max
 """a_acc [m/s²]: the fastest the speed can rise over one control period."""
 BRAKE_LAG = 0.1
@@ -84,11 +95,13 @@ CERT_BUFFER = 0.5
 
 
 def pair_bound(
-    pi0, pi1, t0, t1, u, pk0, pk1, vk0, vk1, radius, dt, lo, hi, decel, lag, accel, buffer
+    pi0, pi1, t0, t1, u, pk0, pk1, vk0, vk1, radius, dt, lo, hi, decel, leader, lag, accel,
+    buffer,
 ):  # fmt: skip
     """(U, h_c at the brake [m]) of car i at (pi0, pi1), tangent (t0, t1), speed u [m/s],
     against k at (pk0, pk1) with velocity (vk0, vk1) [m/s]: the largest command in [lo, hi]
-    whose certificate holds (lo if even the brake's fails).  Plain arithmetic (numba
+    whose certificate holds (lo if even the brake's fails); ``decel`` = a_b, ``leader`` = a_L
+(:func:`constants`).  Plain arithmetic (numba
     compiles this same function, :mod:`bullet_cbf.backup_kernels`)."""
     d0 = pk0 - pi0
     d1 = pk1 - pi1
@@ -103,9 +116,12 @@ def pair_bound(
     if ci <= 1e-9:  # braking does not shorten the projected gap: no bound, not i's to keep
         return hi, math.inf
     rho = dt + lag
-    # k's braking distance at a_b (c_k ≥ 0, credited) or its travel towards i if it brakes
-    # only after Δt + τ (c_k < 0, charged)
-    budget = dist - radius - buffer + along * (vk / (2.0 * decel) + (0.0 if along >= 0.0 else rho))
+    # k's braking distance at a_L (c_k ≥ 0, credited) or its travel towards i if it brakes
+    # at a_b only after Δt + τ (c_k < 0, charged)
+    if along >= 0.0:
+        budget = dist - radius - buffer + along * vk / (2.0 * leader)
+    else:
+        budget = dist - radius - buffer + along * (vk / (2.0 * decel) + rho)
     value = budget - ci * t_brake  # h_c at the brake: the projected gap left
     if value < 0.0:
         return lo, value
@@ -145,15 +161,15 @@ def certificate_bounds(
     p_k, v_k = np.atleast_2d(p_k), np.atleast_2d(v_k)
     out = [
         pair_bound(p_i[0], p_i[1], t_i[0], t_i[1], speed, pk[0], pk[1], vk[0], vk[1], radius,
-                   dt, lo, hi, BRAKE_DECEL, BRAKE_LAG, BRAKE_ACCEL, CERT_BUFFER)
+                   dt, lo, hi, *constants())
         for pk, vk in zip(p_k, v_k, strict=True)
     ]  # fmt: skip
     return np.array([b for b, _ in out]), np.array([h for _, h in out])
 
 
-def constants() -> tuple[float, float, float, float]:
-    """(a_b, τ, a_acc, D − R): the certificate's constants, in the kernels' order."""
-    return BRAKE_DECEL, BRAKE_LAG, BRAKE_ACCEL, CERT_BUFFER
+def constants() -> tuple[float, float, float, float, float]:
+    """(a_b, a_L, τ, a_acc, D − R): the certificate's constants, in the kernels' order."""
+    return BRAKE_DECEL, LEADER_DECEL, BRAKE_LAG, BRAKE_ACCEL, CERT_BUFFER
 
 
 def decide(qp, h: float, g: float, a: NDArray, c: NDArray, lbx: float, ubx: float, lo: float,

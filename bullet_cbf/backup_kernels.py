@@ -20,13 +20,13 @@ _pair = kernel(backup.pair_bound)
 
 
 @kernel
-def car_bound(p_i, t_i, u, p, v, radius, dt, lo, hi, decel, lag, accel, buffer):
+def car_bound(p_i, t_i, u, p, v, radius, dt, lo, hi, decel, leader, lag, accel, buffer):
     """(U, certificates violated) of one car against neighbours at p, v (n, 2)."""
     bound, bad = hi, 0
     for k in range(p.shape[0]):
         b, value = _pair(
             p_i[0], p_i[1], t_i[0], t_i[1], u, p[k, 0], p[k, 1], v[k, 0], v[k, 1], radius, dt,
-            lo, hi, decel, lag, accel, buffer,
+            lo, hi, decel, leader, lag, accel, buffer,
         )  # fmt: skip
         bound = min(bound, b)
         bad += value < 0.0
@@ -35,8 +35,8 @@ def car_bound(p_i, t_i, u, p, v, radius, dt, lo, hi, decel, lag, accel, buffer):
 
 @kernel
 def tick_bounds(
-    cars, live, pos, vel, position, tangent, speed, radius, dt, lo, hi, cos_limit, decel, lag,
-    accel, buffer,
+    cars, live, pos, vel, position, tangent, speed, radius, dt, lo, hi, cos_limit, decel, leader,
+    lag, accel, buffer,
 ):  # fmt: skip
     """:func:`car_bound` of cars ``cars`` (G,) against the tracked cars not behind them
     (the arrays of :func:`bullet_cbf.qp.tick_rows`): (U, violated), (G,) each."""
@@ -54,7 +54,7 @@ def tick_bounds(
                 continue
             b, value = _pair(
                 pi0, pi1, t0, t1, speed[i], pk0, pk1, vel[i, k, 0], vel[i, k, 1], radius[i],
-                dt, lo, hi, decel, lag, accel, buffer,
+                dt, lo, hi, decel, leader, lag, accel, buffer,
             )  # fmt: skip
             bound[g] = min(bound[g], b)
             bad[g] += value < 0.0
@@ -108,7 +108,7 @@ def closed_forms(keep, a, c, speed, lo, hi, nominal, tol, down, up, bound):
 @kernel
 def lookahead(
     pos, vel, acc, col, alphas, rr, radius, min_speed, s_max, cos_limit, beta, gamma, gain,
-    down, up, dt, decel, lag, accel, buffer,
+    down, up, dt, decel, leader, lag, accel, buffer,
 ):  # fmt: skip
     """:func:`bullet_cbf.kernels.lookahead` for targets of the ``brake`` form: m_j [1/s];
     the target's problem predicted to need an override (its behaviour rows, hocbf, against
@@ -148,7 +148,7 @@ def lookahead(
                 continue
             b, _ = _pair(
                 p_j[j, 0], p_j[j, 1], t_j[j, 0], t_j[j, 1], speed[j], pos[k, 0], pos[k, 1],
-                vel[k, 0], vel[k, 1], radius, dt, 0.0, s_max, decel, lag, accel, buffer,
+                vel[k, 0], vel[k, 1], radius, dt, 0.0, s_max, decel, leader, lag, accel, buffer,
             )  # fmt: skip
             bound = min(bound, b)
             if k > 0:

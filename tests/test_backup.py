@@ -76,7 +76,8 @@ def test_the_bound_inverts_the_travel(v, u, cos, px, py, vk, yaw):
         return
     a_b, rho, along = backup.BRAKE_DECEL, DT + backup.BRAKE_LAG, float(v_k @ e)
     free = d - R - backup.CERT_BUFFER
-    q = (free + along * (vk / (2 * a_b) + (rho if along < 0 else 0.0))) / ci
+    credit = vk / (2 * backup.LEADER_DECEL) if along >= 0 else vk / (2 * a_b) + rho
+    q = (free + along * credit) / ci
     assert backup.travel(u_max, v, DT) <= q + 1e-6
     if u_max < HI and u_max > v - a_b * DT + 1e-6:
         assert backup.travel(u_max + 0.01, v, DT) > q - 1e-6
@@ -91,10 +92,10 @@ def test_the_bound_inverts_the_travel(v, u, cos, px, py, vk, yaw):
 def test_the_certificate_is_forward_invariant_in_one_dimension(v_f, v_l, gap, pushes):
     """A follower behind a leader on a line, the follower commanding min(25, U) every
     tick and its speed reaching clip(command, v − a_b Δt, v + a_acc Δt) one tick later
-    (the model), the leader doing anything between braking at a_b and accelerating:
+    (the model), the leader doing anything between braking at a_L and accelerating:
     once the certificate holds it holds on every later tick (the brake command always
     passes it) and the gap never drops below min(its value then, R).  Closed form."""
-    a_b, a_acc = backup.BRAKE_DECEL, backup.BRAKE_ACCEL
+    a_b, a_l, a_acc = backup.BRAKE_DECEL, backup.LEADER_DECEL, backup.BRAKE_ACCEL
     x_f, x_l = 0.0, gap
     t_i = np.array([1.0, 0.0])
     held = None  # the gap when the certificate first held
@@ -113,7 +114,7 @@ def test_the_certificate_is_forward_invariant_in_one_dimension(v_f, v_l, gap, pu
         w = max(w, 0.0)
         x_f += DT * 0.5 * (v_f + w)
         v_f = w
-        acc = push * (a_b if push < 0 else a_acc)
+        acc = push * (a_l if push < 0 else a_acc)
         w_l = max(v_l + acc * DT, 0.0)
         x_l += DT * 0.5 * (v_l + w_l)
         v_l = w_l
