@@ -26,8 +26,8 @@ EXPERIMENTS = {
 }
 """``bullet-cbf reproduce NAME`` → ``module:function`` that runs it and writes its report
 (paper Sec. IV-B; paper Table I, α-estimation accuracy; the CMS labels of Fig. 1 scored
-against the target's active constraints; the falsification samplers compared, issue 25; every shipped scenario noise-free in
-every barrier form, issue 26)."""
+against the target's active constraints; the falsification samplers compared, issue 25;
+every shipped scenario noise-free in every barrier form, issue 26)."""
 
 
 def reproduce(
