@@ -47,7 +47,7 @@ brakes then.
 
 Who is responsible.  As in RSS a car closing from behind is the follower's: the leader
 keeps no row against it, and the follower's certificate assumes the leader may brake at
-a_b at any time.  At a merge both cars see each other beside or ahead (the behind mask
+a_L at any time.  At a merge both cars see each other beside or ahead (the behind mask
 drops only bearings beyond 110°); the certificate bounds whichever car's own travel closes
 the gap (c_i > 0), so both are constrained while they converge, and once one is ahead the
 other (now following, c > 0 only for it) yields.

@@ -66,7 +66,8 @@ DEFAULT_Q = 2
 
 BARRIERS = ("hocbf", "paper", "brake")
 """The enforcement forms of the row ψ = ḣ + α·H ≥ 0 (see the module docstring)."""
-DEFAULT_BARRIER = "hocbf"
+DEFAULT_BARRIER = "brake"
+"""The form of a car that does not name one (``[defaults] barrier``)."""
 
 SPEED_LOOP_GAIN = 2.0
 """k_v [1/s] of the speed-loop model u̇ = k_v (s − u).  The low level

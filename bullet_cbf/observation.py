@@ -102,7 +102,7 @@ class Observation:
     """R_safe [m]."""
     speed_range: tuple[float, float]
     """Admissible speeds (min, max) along the route [m/s]."""
-    barrier: str = "hocbf"
+    barrier: str = "brake"
     """How this car enforces its CBF rows: ``"hocbf"``, ``"paper"`` or ``"brake"``
     (:mod:`bullet_cbf.cbf`)."""
     learned: Mapping[str, LearnedAlpha] = field(default_factory=dict)

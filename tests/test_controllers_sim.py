@@ -62,10 +62,12 @@ class Trial:
 
 
 @functools.cache
-def run_trial(name: str, zero_noise: bool, seed: int, ego: str) -> Trial:
+def run_trial(name: str, zero_noise: bool, seed: int, ego: str, form: str | None = None) -> Trial:
     """Run ``name`` for ``seed`` with the ego's controller replaced by ``ego`` (cached;
-    ``"scenario"``: the scenario's own)."""
+    ``"scenario"``: the scenario's own), every car in barrier ``form`` if given."""
     sc = load_scenario(name, zero_noise)
+    if form is not None:
+        sc = scenario.with_barrier(sc, form)
     controllers = None if ego == "scenario" else {"ego": ego}
     with Simulation(sc, seed, controllers=controllers) as sim:
         ticks = sim.run()
@@ -109,12 +111,14 @@ Before the fast tick the same two configurations dipped: −0.0036 (1 seed) and 
 to −0.0108 (7 seeds)."""
 
 
-def check_safety(name: str, seeds: tuple[int, ...], ego: str, floor: float = 0.0) -> list[str]:
+def check_safety(
+    name: str, seeds: tuple[int, ...], ego: str, floor: float = 0.0, form: str | None = None
+) -> list[str]:
     """Per seed: collisions and min h (summary, true states); returns the seeds with a
-    collision or min h below ``floor``."""
+    collision or min h below ``floor`` (every car in ``form`` if given)."""
     lines, failures = [], []
     for seed in seeds:
-        s = run_trial(name, True, seed, ego).summary
+        s = run_trial(name, True, seed, ego, form).summary
         pair = "-".join(s["min_h_pair"] or [])
         line = (
             f"{name} seed {seed} ego {ego}: collisions {len(s['collisions'])}, min h "
@@ -132,8 +136,20 @@ def check_safety(name: str, seeds: tuple[int, ...], ego: str, floor: float = 0.0
 @pytest.mark.parametrize("name", SHIPPED)
 def test_hocbf_noise_free_is_safe(name, ego):
     """Claim 1 (2 seeds): no collision and h ≥ 0 on every pair and tick (hocbf, no noise)."""
-    failures = check_safety(name, FAST_SEEDS[:2], ego)
+    failures = check_safety(name, FAST_SEEDS[:2], ego, form="hocbf")
     assert not failures, "\n".join(failures)
+
+
+@pytest.mark.parametrize("ego", ["scenario", "cbf_qp"])
+@pytest.mark.parametrize("name", SHIPPED)
+def test_brake_form_noise_free_is_safe_and_never_infeasible(name, ego):
+    """The default form (2 seeds, no noise): no collision, h ≥ 0 and no infeasible tick
+    (``reproduce safety`` measures 50 seeds: README)."""
+    failures = check_safety(name, FAST_SEEDS[:2], ego, form="brake")
+    assert not failures, "\n".join(failures)
+    for seed in FAST_SEEDS[:2]:
+        summary = run_trial(name, True, seed, ego, "brake").summary
+        assert sum(summary["infeasible_steps"].values()) == 0, (name, ego, seed)
 
 
 @pytest.mark.slow
@@ -142,7 +158,8 @@ def test_hocbf_noise_free_is_safe(name, ego):
 def test_hocbf_noise_free_is_safe_20_seeds(name, ego):
     """Claim 1 (20 seeds): 0 collisions everywhere; min h ≥ 0 except where
     :data:`HOCBF_NOISE_FREE_FINDING` pins the measured violation."""
-    failures = check_safety(name, SLOW_SEEDS, ego, HOCBF_NOISE_FREE_FINDING.get((name, ego), 0.0))
+    floor = HOCBF_NOISE_FREE_FINDING.get((name, ego), 0.0)
+    failures = check_safety(name, SLOW_SEEDS, ego, floor, form="hocbf")
     assert not failures, "\n".join(failures)
 
 
@@ -179,7 +196,7 @@ def test_paper_form_leaves_the_safe_set_at_the_paper_spawn():
         assert s["min_h"] < -0.008, (seed, s["min_h"])
         assert sum(s["unreachable_commands"].values()) > 0, seed
         assert s["collisions"] == []
-        hocbf = run_trial("ramp_merge_paper", True, seed, "cbf_qp").summary
+        hocbf = run_trial("ramp_merge_paper", True, seed, "cbf_qp", "hocbf").summary
         assert sum(hocbf["unreachable_commands"].values()) == 0, seed
         assert hocbf["collisions"] == [], seed
         sc = scenario.with_barrier(load_scenario("ramp_merge_paper", True), "brake")
@@ -271,7 +288,7 @@ def head_on_scenario(speed: float = 8.0, gap: float = 20.0) -> scenario.Scenario
         "duration": 3.0,
         "track": {"type": "ramp_merge"},
         "noise": {"position_std": 0.0, "speed_std": 0.0, "heading_std": 0.0, "motion_std": 0.0},
-        "defaults": {"controller": "cbf_qp", "alpha": [0.01]},
+        "defaults": {"controller": "cbf_qp", "alpha": [0.01], "barrier": "hocbf"},
         "vehicles": [
             {"id": "ego", "route": "main", "start": {"s": s_ego}, "speed": speed},
             {"id": "s1", "route": "ramp_reverse", "start": {"s": s_other}, "speed": speed},
@@ -281,7 +298,8 @@ def head_on_scenario(speed: float = 8.0, gap: float = 20.0) -> scenario.Scenario
 
 
 def test_infeasible_qp_brakes_and_is_flagged():
-    """Claim 3: infeasible ticks have infeasible = 1, cmd_speed = 0, and are counted."""
+    """Claim 3 (the hocbf form; the brake form is never infeasible): infeasible ticks have
+    infeasible = 1, cmd_speed = 0, and are counted."""
     sc = head_on_scenario()
     with Simulation(sc, 0) as sim:
         rows = [r for tick in sim.run() for r in tick.rows]

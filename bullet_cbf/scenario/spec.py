@@ -175,9 +175,10 @@ class Defaults(Model):
     alpha: tuple[Annotated[float, Field(ge=0)], ...] = (1.0, 0.05)
     safety_radius: PosFloat = 6.0
     barrier: Barrier = DEFAULT_BARRIER
-    """``"hocbf"`` (acceleration level, default), ``"paper"`` (the paper's speed-level
-    form) or ``"brake"`` (hocbf's rows as behaviour under a braking-distance certificate,
-    never infeasible): how CBF controllers enforce ḣ + α·H ≥ 0 (see bullet_cbf.cbf)."""
+    """``"brake"`` (default: hocbf's rows as behaviour under a braking-distance
+    certificate, never infeasible), ``"hocbf"`` (acceleration level) or ``"paper"`` (the
+    paper's speed-level form): how CBF controllers enforce ḣ + α·H ≥ 0 (see
+    bullet_cbf.cbf)."""
     speed_max: Annotated[float, Field(gt=0, le=40)] = 25.0
     """Upper end of every car's admissible speed range [m/s]."""
     controller_timeout: Annotated[float, Field(ge=MIN_CONTROLLER_TIMEOUT, le=MAX_DURATION)] = 1.0

@@ -204,28 +204,25 @@ def test_safety_filter_makes_a_full_speed_ego_yield_when_it_starts_behind():
             assert rep["delta"] == pytest.approx(rep["speed"] - rep["requested"], abs=1e-12)
 
 
-@pytest.mark.xfail(
-    reason="issue 26: since the emergency brake obeys friction (8 m/s², anti-lock, not "
-    "locked wheels at up to 1.46 μg) the hocbf filter lets seed 3 collide; the filter "
-    "does not build the brake form's certificate yet",
-    strict=False,
-)
 def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
-    """RampMerge-v0 itself, seeds 0–9: a filtered full-speed ego never collides, while the
-    unfiltered one does, and the scenario's own ``cbf_qp`` ego never does either.
+    """RampMerge-v0 itself, seeds 0–9: a filtered full-speed ego (the default brake form)
+    never collides and never leaves the road, while the unfiltered one collides, and the
+    scenario's own ``cbf_qp`` ego never does either.
 
-    Measured: unfiltered seed 2 collides; filtered 0/10, but seeds 0, 3, 4, 5, 6, 9 end
-    off the road: the filter's emergency brake (full brake torque on all four wheels,
-    the paper's fallback) yaws the ego on the ramp descent (a scripted ≥ μg brake there
-    does the same with no other car: a low-level matter, see the README)."""
+    Before the brake form, with the hocbf filter: filtered 0/10 collisions but seeds 0,
+    3, 4, 5, 6, 9 off the road (the emergency brake on locked wheels yawed the ego on the
+    descent); with the friction-obeying brake the hocbf filter let seed 3 collide."""
     sc = scenario_mod.load("ramp_merge")
-    filtered, unfiltered, reference = set(), set(), set()
+    filtered, unfiltered, reference, off_road = set(), set(), set(), set()
     for seed in range(10):
         for wrap, hits in ((True, filtered), (False, unfiltered)):
             env = gym.make(RAMP)
             env = CbfSafetyFilter(env) if wrap else env
-            if run_episode(env, seed, lambda k: FULL_SPEED)[-1][4]["collision"]["count"]:
+            last = run_episode(env, seed, lambda k: FULL_SPEED)[-1][4]
+            if last["collision"]["count"]:
                 hits.add(seed)
+            if wrap and last["off_road"]:
+                off_road.add(seed)
             env.close()
         with Simulation(sc, seed=seed, controllers={"ego": "cbf_qp"}) as sim:
             ego = sim.agents["ego"]
@@ -234,8 +231,9 @@ def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
                 done = sim.step().done
             if any("ego" in (c["a"], c["b"]) for c in sim.collisions):
                 reference.add(seed)
-    print("filtered", sorted(filtered), "unfiltered", sorted(unfiltered), "ref", sorted(reference))
-    assert not filtered and not reference
+    print("filtered", sorted(filtered), "unfiltered", sorted(unfiltered), "ref", sorted(reference),
+          "filtered off road", sorted(off_road))  # fmt: skip
+    assert not filtered and not reference and not off_road
     assert unfiltered  # the policy alone collides where the CBF-QP does not
 
 
@@ -320,13 +318,13 @@ def _full_throttle(seed: int, filtered: bool) -> list[tuple]:
 
 
 def test_accel_goes_on_from_the_command_the_filter_applied():
-    """Seed 5: the filter has no safe command for a few ticks and applies the
-    least-violating one (speeding up to clear s1).  The accel action is integrated from
-    that command, not from 0: holding 0 made the ego brake from 22 m/s in front of s1
-    once the QP was feasible again, and s1 ran into it."""
+    """Seed 5: the filter cuts the full-throttle command on several ticks.  The accel
+    action is integrated from the command the filter applied, not from the one the policy
+    asked for or from 0: holding 0 made the ego brake from 22 m/s in front of s1 once the
+    filter let it go again, and s1 ran into it (hocbf filter, before the brake form)."""
     steps = _full_throttle(5, filtered=True)
     reports = [s[4]["safety_filter"] for s in steps[1:]]
-    assert any(r["reason"] == "infeasible_least_violation" for r in reports)
+    assert any(r["modified"] for r in reports)
     step_up = 3.0 * 0.05  # accel_max · dt
     for before, now in itertools.pairwise(reports):
         assert now["requested"] == pytest.approx(min(before["speed"] + step_up, 25.0), abs=1e-9)
