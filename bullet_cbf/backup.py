@@ -101,8 +101,8 @@ def pair_bound(
     """(U, h_c at the brake [m]) of car i at (pi0, pi1), tangent (t0, t1), speed u [m/s],
     against k at (pk0, pk1) with velocity (vk0, vk1) [m/s]: the largest command in [lo, hi]
     whose certificate holds (lo if even the brake's fails); ``decel`` = a_b, ``leader`` = a_L
-(:func:`constants`).  Plain arithmetic (numba
-    compiles this same function, :mod:`bullet_cbf.backup_kernels`)."""
+    (:func:`constants`).  Plain arithmetic (numba compiles this same function,
+    :mod:`bullet_cbf.backup_kernels`)."""
     d0 = pk0 - pi0
     d1 = pk1 - pi1
     dist = math.sqrt(d0 * d0 + d1 * d1)
