@@ -20,14 +20,15 @@ With route-following cars the decision of car j is its speed s_j [m/s] along the
 unit tangent t_j of its route, v_j = s_j t_j, so ḣ_jk is affine in s_j:
 ḣ_jk = a_jk s_j + b_jk (see :func:`rate_affine_in_speed`).
 
-Two ways of enforcing the row ψ_jk = ḣ_jk + α·H(h_jk) ≥ 0 (``barrier``):
+Three ways of enforcing the row ψ_jk = ḣ_jk + α·H(h_jk) ≥ 0 (``barrier``; the default is
+``"brake"``, :data:`DEFAULT_BARRIER`):
 
 * ``"paper"`` — the paper's: the decision s_j is taken to be the car's velocity, so
   ψ_jk(s_j) ≥ 0 is the constraint (:func:`speed_constraint_rows`).  On a car with
   inertia the speed is a state: a "feasible" command can lie far below the speed
   the car actually has, and the row then holds for a velocity the car does not
   have (the measured failure of this form: h < 0 on the ramp).
-* ``"hocbf"`` (default) — acceleration level (a high-order CBF, the paper's "future
+* ``"hocbf"`` — acceleration level (a high-order CBF, the paper's "future
   work: high relative degree"): ψ_jk is a function of the state, and the
   constraint is ψ̇_jk + β ψ_jk + γ ψ_jk³ ≥ 0, with ψ̇ through a model of the car's
   speed loop, u̇_j = k_v (s_j − u_j) (u_j the speed, s_j the command), and the route
@@ -36,11 +37,12 @@ Two ways of enforcing the row ψ_jk = ḣ_jk + α·H(h_jk) ≥ 0 (``barrier``):
   k_v (s_j − u_j) ∈ [−:data:`MODEL_DECEL`, :data:`MODEL_ACCEL`] (:func:`speed_box`).
   ψ̇ is affine in s_j, so this is the same 1-D QP (:func:`hocbf_rows`).
 
-* ``"brake"`` — feasible by construction (:mod:`bullet_cbf.backup`): the emergency brake
+* ``"brake"`` (default) — feasible by construction (:mod:`bullet_cbf.backup`): the brake
   is the *certificate*.  Each car keeps, against every car ahead of or beside it, a
   braking-distance barrier (backup CBF / RSS: if it commands s now and brakes at
-  a_b = ``LowLevelParams.decel_max`` from the next tick on, and the other car brakes at
-  a_b too, the two stop at least R + 0.5 m apart along their line of centres).  Each
+  a_b = ``world.lowlevel.BRAKE_GUARANTEED`` from the next tick on, and a leader brakes at
+  up to ``LowLevelParams.decel_max``, the two stop at least R + 0.5 m apart along their
+  line of centres).  Each
   such row is an upper bound on s, clipped to be ≥ the brake command, so the hard set
   [brake, min bounds] is never empty; the behaviour rows (those of ``"hocbf"``) are met
   when they fit inside it and are overridden (least violation within the hard set,
