@@ -27,6 +27,7 @@ import numpy as np
 
 from bullet_cbf.batch import BatchError, BatchOptions, read_rows, run_batch
 from bullet_cbf.batch.backends import make_backend
+from bullet_cbf.cbf import BARRIERS
 from bullet_cbf.experiments.report import Column, Stat, report_folder, write_table
 from bullet_cbf.figures.folders import PLOT_LAYOUT
 from bullet_cbf.sim.output import FIGURES, FILE, FOLDER
@@ -62,10 +63,11 @@ beside each of our scenarios of that experiment (ramp or roundabout)."""
 EFFICIENCY_LAYOUT = (
     {f"efficiency.{ext}": FILE for ext in ("md", "csv", "json")}
     | {FIGURES: PLOT_LAYOUT}
-    | {form: {"*": dict.fromkeys(EFFICIENCY_METHODS, FOLDER)} for form in EFFICIENCY_FORMS}
+    | {form: {"*": dict.fromkeys(EFFICIENCY_METHODS, FOLDER)} for form in BARRIERS}
 )
 """What ``reproduce efficiency`` writes into its folder: the report, ``figures/``, and one
-batch folder per form, scenario and method (guarded by :func:`run_batch` itself)."""
+batch folder per form (any of them, not only the defaults), scenario and method (guarded
+by :func:`run_batch` itself)."""
 
 
 def paper_efficiency(key: str) -> dict[str, Any]:

@@ -28,7 +28,7 @@ from pathlib import Path
 import pytest
 
 from bullet_cbf import batch, cli, scenario
-from bullet_cbf.batch import BatchError, run_batch, trial, trial_seed
+from bullet_cbf.batch import BatchError, BatchOptions, run_batch, trial, trial_seed
 from bullet_cbf.experiments import efficiency as experiments
 from bullet_cbf.sim import Simulation
 
@@ -508,3 +508,19 @@ def test_the_manifest_says_which_code_ran_also_when_not_a_checkout(monkeypatch) 
         assert "not a git checkout" in got["note"]
         source = got.get("installed_from")  # pip's direct_url.json, when pip installed it
         assert source is None or source.startswith(("file://", "http", "git"))
+
+
+def test_reproduce_efficiency_in_the_brake_form_resumes_its_own_folder(tmp_path: Path) -> None:
+    """A folder of ``reproduce efficiency --barrier brake`` is the experiment's own: a
+    rerun resumes it (the folder guard knew only the default forms' folders)."""
+    out = tmp_path / "eff"
+    opts = BatchOptions(trials=1, duration=0.5, workers=1, progress=False)
+    for _ in range(2):
+        paths = experiments.reproduce_efficiency(
+            out, opts, scenarios=("ramp_merge",), forms=("brake",), figure=False
+        )
+    rows = json.loads(paths["json"].read_text())["rows"]
+    assert {(r["form"], r["method"]) for r in rows} == {
+        ("brake", "impact_aware"),
+        ("brake", "cbf_qp"),
+    }

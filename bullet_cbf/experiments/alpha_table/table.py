@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bullet_cbf.batch.options import BatchOptions
+from bullet_cbf.cbf import BARRIERS
 from bullet_cbf.experiments.alpha_table.figures import trial_figures
 from bullet_cbf.experiments.alpha_table.layout import (
     LAYOUT,
@@ -223,9 +224,10 @@ ALPHA_FORMS = ("hocbf", "paper")
 ALPHA_TABLE_LAYOUT = {"alpha_table.md": FILE, FIGURES: PLOT_LAYOUT} | {
     form: {f"alpha_table.{e}": FILE for e in ("md", "csv", "json")}
     | {"trials": FOLDER, FIGURES: PLOT_LAYOUT}
-    for form in ALPHA_FORMS
+    for form in BARRIERS
 }
-"""What ``reproduce alpha-table`` writes into its folder: both tables, and per form its
+"""What ``reproduce alpha-table`` writes into its folder: both tables, and per form (any of
+them, not only the defaults) its
 table, its trials' batch folder (guarded by :func:`run_batch` itself) and figures."""
 
 
