@@ -206,24 +206,27 @@ def test_safety_filter_makes_a_full_speed_ego_yield_when_it_starts_behind():
 
 
 def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
-    """RampMerge-v0 itself, seeds 0–9: a full-speed ego filtered in the ``brake`` form never
-    collides (nor leaves the road: the form never uses the emergency brake), while the
-    unfiltered one does, and the scenario's own ``cbf_qp`` ego never does either.
+    """RampMerge-v0 itself, seeds 0–9: a full-speed ego filtered in the ``brake`` form (the
+    default form since issue 26; named here) never collides, never leaves the road and
+    reaches the goal, while the unfiltered one collides, and the scenario's own ``cbf_qp``
+    ego never does either.
 
-    Measured: unfiltered seed 2 collides; brake-form filtered 0/10, all 10 at the goal in
-    4.6–5.4 s, 8–29 override ticks each.  The ``hocbf`` filter lets seed 3 collide since
-    the emergency brake obeys friction (issue 26; it used to lock the wheels at up to
-    1.46 μg), which is why the filter's default form is not asserted here."""
+    Measured (hocbf drivers, before brake became the default): brake-form filtered 0/10,
+    all 10 at the goal in 4.6–5.4 s, 8–29 override ticks each; unfiltered seeds 2, 4, 7
+    collide.  Before the brake form, with the hocbf filter: filtered 0/10 collisions but
+    seeds 0, 3, 4, 5, 6, 9 off the road (the emergency brake on locked wheels yawed the
+    ego on the descent); with the friction-obeying brake the hocbf filter let seed 3
+    collide."""
     sc = scenario_mod.load("ramp_merge")
     filtered, unfiltered, reference, off_road = set(), set(), set(), set()
     for seed in range(10):
         for wrap, hits in ((True, filtered), (False, unfiltered)):
             env = gym.make(RAMP)
             env = CbfSafetyFilter(env, barrier="brake") if wrap else env
-            info = run_episode(env, seed, lambda k: FULL_SPEED)[-1][4]
-            if info["collision"]["count"]:
+            last = run_episode(env, seed, lambda k: FULL_SPEED)[-1][4]
+            if last["collision"]["count"]:
                 hits.add(seed)
-            if wrap and (info["off_road"] or not info["is_success"]):
+            if wrap and (last["off_road"] or not last["is_success"]):
                 off_road.add(seed)
             env.close()
         with Simulation(sc, seed=seed, controllers={"ego": "cbf_qp"}) as sim:
@@ -233,7 +236,8 @@ def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
                 done = sim.step().done
             if any("ego" in (c["a"], c["b"]) for c in sim.collisions):
                 reference.add(seed)
-    print("filtered", sorted(filtered), "unfiltered", sorted(unfiltered), "ref", sorted(reference))
+    print("filtered", sorted(filtered), "unfiltered", sorted(unfiltered), "ref", sorted(reference),
+          "filtered off road or short of the goal", sorted(off_road))  # fmt: skip
     assert not filtered and not reference and not off_road
     assert unfiltered  # the policy alone collides where the CBF-QP does not
 
@@ -260,8 +264,8 @@ def test_the_brake_form_filter_is_never_infeasible_and_reports_its_overrides():
     ego = env.unwrapped.sim.agents["ego"]
     assert ego.override_steps == sum(rep["override"] for rep in reports) > 0
     env.close()
-    # the default (hocbf) filter reports no override, nor a certificate bound
-    env = CbfSafetyFilter(gym.make(RAMP))
+    # the hocbf filter reports no override, nor a certificate bound
+    env = CbfSafetyFilter(gym.make(RAMP), barrier="hocbf")
     reports = [s[4]["safety_filter"] for s in run_episode(env, 2, lambda k: FULL_SPEED)[1:]]
     assert not any(rep["override"] for rep in reports)
     assert all(rep["certificate_bound"] is None for rep in reports)
@@ -349,13 +353,13 @@ def _full_throttle(seed: int, filtered: bool) -> list[tuple]:
 
 
 def test_accel_goes_on_from_the_command_the_filter_applied():
-    """Seed 5: the filter has no safe command for a few ticks and applies the
-    least-violating one (speeding up to clear s1).  The accel action is integrated from
-    that command, not from 0: holding 0 made the ego brake from 22 m/s in front of s1
-    once the QP was feasible again, and s1 ran into it."""
+    """Seed 5: the filter cuts the full-throttle command on several ticks.  The accel
+    action is integrated from the command the filter applied, not from the one the policy
+    asked for or from 0: holding 0 made the ego brake from 22 m/s in front of s1 once the
+    filter let it go again, and s1 ran into it (hocbf filter, before the brake form)."""
     steps = _full_throttle(5, filtered=True)
     reports = [s[4]["safety_filter"] for s in steps[1:]]
-    assert any(r["reason"] == "infeasible_least_violation" for r in reports)
+    assert any(r["modified"] for r in reports)
     step_up = 3.0 * 0.05  # accel_max · dt
     for before, now in itertools.pairwise(reports):
         assert now["requested"] == pytest.approx(min(before["speed"] + step_up, 25.0), abs=1e-9)
