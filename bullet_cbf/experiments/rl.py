@@ -10,7 +10,7 @@ env's default reward (``"time"``, :mod:`bullet_cbf.envs.seats`) and its cost sig
    :func:`beats_constant`.  The same sweep on the held-out trials gives the best constant
    in hindsight (an oracle), reported beside it.
 2. **cbf_qp**, **impact_aware** — the scenario's drivers in the ego's seat (its own
-   ``hocbf`` form), measured by the env's reward and cost.  The comfort term of a
+   barrier form), measured by the env's reward and cost.  The comfort term of a
    driver's episode is its command change one tick late (the env's action is the
    command the driver applied the tick before); its sum differs from the command's own
    by at most the last tick.
