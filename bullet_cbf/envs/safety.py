@@ -10,10 +10,11 @@ For the agent's desired speed a [m/s] the filter solves
 of its nominal speed, solved by that very controller (built once, re-solved each
 tick; CasADi DAQP).  The rows are the ego's barrier form (``barrier``, default the
 ego's own from the scenario, ``brake`` on the shipped ones since issue 26, ``hocbf``
-before: ψ̇ + βψ + γψ³ ≥ 0 with ψ = ḣ + α·H(h), :mod:`bullet_cbf.cbf`); α [1/s] and R_safe [m] are the ego's own
-unless ``alpha`` / ``safety_radius`` are given.  For ``hocbf`` the command bounds
-include the box of commands the speed-loop model can follow, [u − 3.5, u + 1.5] m/s
-around the ego's speed u (:func:`bullet_cbf.qp.command_bounds`).
+before: ψ̇ + βψ + γψ³ ≥ 0 with ψ = ḣ + α·H(h), :mod:`bullet_cbf.cbf`); α [1/s] and
+R_safe [m] are the ego's own unless ``alpha`` / ``safety_radius`` are given.  For
+``hocbf`` the command bounds include the box of commands the speed-loop model can
+follow, [u − 3.5, u + 1.5] m/s around the ego's speed u
+(:func:`bullet_cbf.qp.command_bounds`).
 
 **What is applied, and what "modified" means.**  The filter changes an action only
 when a CBF row demands it:
