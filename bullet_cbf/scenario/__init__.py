@@ -13,6 +13,7 @@ from bullet_cbf.scenario.checks import (
 )
 from bullet_cbf.scenario.load import (
     MAX_FILE_BYTES,
+    NOISE_FREE,
     Scenario,
     decode,
     find,
@@ -47,6 +48,7 @@ __all__ = [
     "MAX_FILE_BYTES",
     "MAX_VEHICLES",
     "MIN_CONTROLLER_TIMEOUT",
+    "NOISE_FREE",
     "Defaults",
     "LearningSpec",
     "PhysicsSpec",
