@@ -3,7 +3,10 @@
 Stable-Baselines3's PPO with its default hyperparameters and the env's default action
 type (``speed``), 20k steps through :class:`~bullet_cbf.envs.CbfSafetyFilter`: the
 deterministic policy reaches the goal in at least half of 10 held-out trials.  It is
-``examples/train_ppo.py``'s training and evaluation, run as a test.
+``examples/train_ppo.py``'s training and evaluation, run as a test (its reward is the
+``"progress"`` one it was measured with).  The RL benchmark's bar (issue 28): trained
+PPO beats the best constant speed on held-out trials of the cautious ramp, untrained
+PPO does not.
 """
 
 from __future__ import annotations
@@ -36,3 +39,33 @@ def test_ppo_with_default_hyperparameters_reaches_the_goal_with_the_filter():
     assert result["episodes"] == 10
     assert result["success_rate"] >= 0.5
     assert result["collisions"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    reason="issue 28, measured (bullet-cbf reproduce rl, 30k steps): seed 0's deterministic "
+    "policy scores -36.4 with 8 collisions in 20 held-out trials against the constant 20 m/s "
+    "(-5.2, 1 collision); seeds 1 and 2: -0.9 (3 collisions) and -12.5 (0)",
+    strict=False,
+)
+def test_trained_ppo_beats_the_best_constant_and_an_untrained_policy_does_not():
+    """The RL benchmark's bar (``bullet_cbf.experiments.rl``, issue 28) on
+    RampMergeCautious-v0 with the ``"time"`` reward: on the held-out trials, PPO trained
+    with SB3's defaults for the benchmark's budget (seed 0) has a higher mean return than
+    the best constant speed (the sweep's best on the development trials: 20 m/s, −5.2 and
+    1 collision on the held-out ones) with no more collisions; the same network untrained
+    (its mean action, ≈ 12.5 m/s: −39 on the held-out trials) does not pass that bar."""
+    pytest.importorskip("stable_baselines3")
+    from bullet_cbf.experiments import rl
+
+    best_speed = rl.sweep_constants()["best"]
+    best = rl.summarise(rl.evaluate_policy(rl.constant_policy(best_speed), False))
+    untrained, _, _ = rl.train_ppo(False, steps=0, seed=0)
+    before = rl.summarise(rl.evaluate_policy(rl.ppo_policy(untrained), False))
+    print("best constant", best_speed, best["return"], best["collisions"])
+    print("untrained", before["return"], before["collisions"])
+    assert not rl.beats_constant(before, best)
+    model, _, _ = rl.train_ppo(False, rl.STEPS, seed=0)
+    after = rl.summarise(rl.evaluate_policy(rl.ppo_policy(model), False))
+    print("trained", after["return"], after["collisions"], after["completion_time"])
+    assert rl.beats_constant(after, best)

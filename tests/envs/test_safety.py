@@ -2,7 +2,8 @@
 
 * ``certify_action`` is the ``cbf_qp`` driver's QP on the observation alone; it
   reports ``modified`` exactly when the applied command differs from the request,
-  with the reason (``clipped``, ``infeasible_brake``, ``infeasible_least_violation``);
+  with the reason (``clipped``, ``infeasible_brake``, ``infeasible_least_violation``;
+  ``override`` in the ``brake`` form, which is never infeasible);
 * a request beyond the hocbf command box is passed unchanged, because to the low
   level it *is* the box's end (same wheel commands, checked on random states);
 * the filter reads only the ego's observation (its trackers' estimates);
@@ -205,23 +206,27 @@ def test_safety_filter_makes_a_full_speed_ego_yield_when_it_starts_behind():
 
 
 def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
-    """RampMerge-v0 itself, seeds 0–9: a filtered full-speed ego (the default brake form)
-    never collides and never leaves the road, while the unfiltered one collides, and the
-    scenario's own ``cbf_qp`` ego never does either.
+    """RampMerge-v0 itself, seeds 0–9: a full-speed ego filtered in the ``brake`` form (the
+    default form since issue 26; named here) never collides, never leaves the road and
+    reaches the goal, while the unfiltered one collides, and the scenario's own ``cbf_qp``
+    ego never does either.
 
-    Before the brake form, with the hocbf filter: filtered 0/10 collisions but seeds 0,
-    3, 4, 5, 6, 9 off the road (the emergency brake on locked wheels yawed the ego on the
-    descent); with the friction-obeying brake the hocbf filter let seed 3 collide."""
+    Measured (hocbf drivers, before brake became the default): brake-form filtered 0/10,
+    all 10 at the goal in 4.6–5.4 s, 8–29 override ticks each; unfiltered seeds 2, 4, 7
+    collide.  Before the brake form, with the hocbf filter: filtered 0/10 collisions but
+    seeds 0, 3, 4, 5, 6, 9 off the road (the emergency brake on locked wheels yawed the
+    ego on the descent); with the friction-obeying brake the hocbf filter let seed 3
+    collide."""
     sc = scenario_mod.load("ramp_merge")
     filtered, unfiltered, reference, off_road = set(), set(), set(), set()
     for seed in range(10):
         for wrap, hits in ((True, filtered), (False, unfiltered)):
             env = gym.make(RAMP)
-            env = CbfSafetyFilter(env) if wrap else env
+            env = CbfSafetyFilter(env, barrier="brake") if wrap else env
             last = run_episode(env, seed, lambda k: FULL_SPEED)[-1][4]
             if last["collision"]["count"]:
                 hits.add(seed)
-            if wrap and last["off_road"]:
+            if wrap and (last["off_road"] or not last["is_success"]):
                 off_road.add(seed)
             env.close()
         with Simulation(sc, seed=seed, controllers={"ego": "cbf_qp"}) as sim:
@@ -232,9 +237,39 @@ def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
             if any("ego" in (c["a"], c["b"]) for c in sim.collisions):
                 reference.add(seed)
     print("filtered", sorted(filtered), "unfiltered", sorted(unfiltered), "ref", sorted(reference),
-          "filtered off road", sorted(off_road))  # fmt: skip
+          "filtered off road or short of the goal", sorted(off_road))  # fmt: skip
     assert not filtered and not reference and not off_road
     assert unfiltered  # the policy alone collides where the CBF-QP does not
+
+
+def test_the_brake_form_filter_is_never_infeasible_and_reports_its_overrides():
+    """Seed 2 of the ramp at full speed (the unfiltered ego collides): in the ``brake`` form
+    every tick is feasible; a tick on which the certificate overrode the behaviour rows
+    and changed the request says ``"override"``, one on which a row or the certificate's
+    bound cut it says ``"clipped"``; the ego's override count reaches the simulation."""
+    env = CbfSafetyFilter(gym.make(RAMP), barrier="brake")
+    steps = run_episode(env, 2, lambda k: FULL_SPEED)
+    reports = [s[4]["safety_filter"] for s in steps[1:]]
+    assert steps[-1][4]["is_success"] and steps[-1][4]["episode_cost"] == 0.0
+    for rep in reports:
+        assert not rep["infeasible"] and not rep["emergency_brake"]
+        assert rep["reason"] in (None, "clipped", "override")
+        assert (rep["reason"] is not None) == rep["modified"]
+        assert rep["reason"] != "override" or rep["override"]
+        assert rep["certificate_bound"] is not None
+        if rep["modified"]:  # full speed requested: only ever slowed, to at most the bound
+            assert rep["delta"] < 0 and rep["speed"] <= rep["certificate_bound"] + 1e-9
+    reasons = {rep["reason"] for rep in reports}
+    assert {"clipped", "override"} <= reasons
+    ego = env.unwrapped.sim.agents["ego"]
+    assert ego.override_steps == sum(rep["override"] for rep in reports) > 0
+    env.close()
+    # the hocbf filter reports no override, nor a certificate bound
+    env = CbfSafetyFilter(gym.make(RAMP), barrier="hocbf")
+    reports = [s[4]["safety_filter"] for s in run_episode(env, 2, lambda k: FULL_SPEED)[1:]]
+    assert not any(rep["override"] for rep in reports)
+    assert all(rep["certificate_bound"] is None for rep in reports)
+    env.close()
 
 
 # -- hand-coded actions that collide unfiltered ------------------------------------------------
