@@ -14,7 +14,7 @@ import numpy as np
 
 from bullet_cbf import backup, kernels
 from bullet_cbf.jit import kernel
-from bullet_cbf.kernels import _behind, _kappa, interval, one_speed_box, target_rows
+from bullet_cbf.kernels import _behind, interval, one_speed_box, target_rows, target_states
 
 _pair = kernel(backup.pair_bound)
 
@@ -115,28 +115,9 @@ def lookahead(
     its certificate set [0, U_j] at t_f: empty); and the ego's deficit d_j [1/s] (its
     behaviour row's shortfall at the target's best speed without the ego's rows)."""
     n_j, n = col.shape[0], pos.shape[0]
-    m = np.empty(n_j)
     flagged = np.zeros(n_j, dtype=np.bool_)
     deficit = np.zeros(n_j)
-    p_j = np.empty((n_j, 2))
-    t_j = np.empty((n_j, 2))
-    speed = np.empty(n_j)
-    curv = np.empty(n_j)
-    known = np.empty(n_j, dtype=np.bool_)
-    for j in range(n_j):
-        k = col[j]
-        d0, d1 = pos[0, 0] - pos[k, 0], pos[0, 1] - pos[k, 1]
-        h = (d0 * d0 + d1 * d1 - rr) / rr
-        f = 2.0 * (d0 * (vel[0, 0] - vel[k, 0]) + d1 * (vel[0, 1] - vel[k, 1])) / rr
-        m[j] = min(f + _kappa(h, alphas[j])[0], 0.0)
-        p_j[j, 0], p_j[j, 1] = pos[k, 0], pos[k, 1]
-        speed[j] = np.hypot(vel[k, 0], vel[k, 1])
-        known[j] = speed[j] >= max(min_speed, 1e-9)
-        norm = speed[j] if known[j] else 1.0
-        t_j[j, 0], t_j[j, 1] = vel[k, 0] / norm, vel[k, 1] / norm
-        cube = max(speed[j], 1e-9)
-        cross = vel[k, 0] * acc[k, 1] - vel[k, 1] * acc[k, 0]
-        curv[j] = cross / (cube * cube * cube) if known[j] else 0.0
+    m, p_j, t_j, speed, curv, known = target_states(pos, vel, acc, col, alphas, rr, min_speed)
     a, c = target_rows(
         True, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, rr, cos_limit, beta, gamma, gain
     )

@@ -119,18 +119,14 @@ def one_speed_box(hocbf, u, lo, hi, down, up):  # cbf.speed_box of one car; down
 
 
 @kernel
-def lookahead(
-    hocbf, pos, vel, acc, col, alphas, rr, min_speed, s_max, cos_limit, beta, gamma, gain,
-    down, up,
-):  # fmt: skip
-    """The impact-aware lookahead (``ImpactAware.lookahead``) of targets at nodes col (J,):
-    nodes at t_f, pos, vel, acc (N, 2), the ego first; ᾱ_j (J, q).  Returns m_j [1/s], the
-    target's QP predicted infeasible, and the ego's deficit d_j [1/s], (J,) each."""
+def target_states(pos, vel, acc, col, alphas, rr, min_speed):
+    """What both lookaheads (this module's and :func:`bullet_cbf.backup_kernels.lookahead`)
+    know of targets at nodes col (J,) at t_f: m_j = min(ḣ + ᾱ_j·H, 0) of the ego's row
+    [1/s], and the target's position, heading, speed, curvature κ = (v × a)/|v|³ from its
+    estimated acceleration, and whether it is fast enough to have a heading."""
     n_j = col.shape[0]
     m = np.empty(n_j)
     known = np.empty(n_j, dtype=np.bool_)  # fast enough to have a heading
-    infeasible = np.zeros(n_j, dtype=np.bool_)
-    deficit = np.zeros(n_j)
     p_j = np.empty((n_j, 2))
     t_j = np.empty((n_j, 2))
     speed = np.empty(n_j)
@@ -152,6 +148,21 @@ def lookahead(
         cross = vel[k, 0] * acc[k, 1] - vel[k, 1] * acc[k, 0]
         cube = max(speed[j], 1e-9)
         curv[j] = cross / (cube * cube * cube) if known[j] else 0.0
+    return m, p_j, t_j, speed, curv, known
+
+
+@kernel
+def lookahead(
+    hocbf, pos, vel, acc, col, alphas, rr, min_speed, s_max, cos_limit, beta, gamma, gain,
+    down, up,
+):  # fmt: skip
+    """The impact-aware lookahead (``ImpactAware.lookahead``) of targets at nodes col (J,):
+    nodes at t_f, pos, vel, acc (N, 2), the ego first; ᾱ_j (J, q).  Returns m_j [1/s], the
+    target's QP predicted infeasible, and the ego's deficit d_j [1/s], (J,) each."""
+    n_j = col.shape[0]
+    infeasible = np.zeros(n_j, dtype=np.bool_)
+    deficit = np.zeros(n_j)
+    m, p_j, t_j, speed, curv, known = target_states(pos, vel, acc, col, alphas, rr, min_speed)
     a, c = target_rows(
         hocbf, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, rr, cos_limit, beta, gamma, gain
     )

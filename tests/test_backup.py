@@ -4,7 +4,6 @@ certificate forward-invariant under braking, and safe in short physics runs."""
 from __future__ import annotations
 
 import math
-import re
 
 import numpy as np
 import pytest
@@ -13,7 +12,6 @@ from hypothesis import strategies as st
 
 from bullet_cbf import backup, backup_kernels, kernels, scenario
 from bullet_cbf.cbf import BOX_ABOVE, BOX_BELOW
-from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.qp import BEHIND_COS
 from bullet_cbf.sim import Simulation
 
@@ -120,15 +118,9 @@ def test_the_certificate_is_forward_invariant_in_one_dimension(v_f, v_l, gap, pu
         v_l = w_l
 
 
-ZERO_NOISE = "[noise]\nposition_std = 0.0\nspeed_std = 0.0\nheading_std = 0.0\nmotion_std = 0.0\n\n"
-
-
 def brake_scenario(name: str) -> scenario.Scenario:
     """The shipped scenario, noise-free, every car in the ``brake`` form."""
-    text = (SCENARIOS_DIR / f"{name}.toml").read_text()
-    text, n = re.subn(r"^\[noise\]\n(?:(?!\[).*\n)*", ZERO_NOISE, text, flags=re.M)
-    assert n == 1
-    return scenario.with_barrier(scenario.loads(text, f"{name}.toml"), backup.BRAKE)
+    return scenario.with_barrier(scenario.without_noise(scenario.load(name)), backup.BRAKE)
 
 
 @pytest.mark.parametrize(("name", "duration"), [("ramp_merge", 8.0), ("roundabout", 12.0)])
