@@ -54,7 +54,7 @@ other (now following, c > 0 only for it) yields.
 
 Behaviour and certificate (lexicographic).  The paper's row ψ = ḣ + α·H ≥ 0 stays the
 driver's behaviour, enforced as in ``"hocbf"`` (rows and command box of
-:func:`bullet_cbf.cbf.hocbf_rows`, :func:`bullet_cbf.cbf.speed_box`).  The certificate and
+:func:`bullet_cbf.cbf.row`, :func:`bullet_cbf.cbf.command_box`).  The certificate and
 the range [lo, hi] are hard; the behaviour set is intersected with them when the
 intersection is non-empty, and the command is the nominal speed (or the QP's objective)
 clipped onto it.  Otherwise the tick is an *override*: the behaviour's own least-violation

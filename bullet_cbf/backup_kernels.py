@@ -14,7 +14,7 @@ import numpy as np
 
 from bullet_cbf import backup, kernels
 from bullet_cbf.jit import kernel
-from bullet_cbf.kernels import _behind, interval, one_speed_box, target_rows, target_states
+from bullet_cbf.kernels import _behind, command_box, interval, target_rows, target_states
 
 _pair = kernel(backup.pair_bound)
 
@@ -89,7 +89,7 @@ def closed_forms(keep, a, c, speed, lo, hi, nominal, tol, down, up, bound):
     override = np.zeros(g_n, dtype=np.bool_)
     label = np.zeros((g_n, n), dtype=np.bool_)
     for g in range(g_n):
-        lbx, ubx = one_speed_box(True, speed[g], lo, hi, down, up)
+        lbx, ubx = command_box(True, speed[g], lo, hi, down, up)
         low, high = interval(a[g], c[g], max(lbx, lo), min(ubx, bound[g]), 1e-12)
         if low <= high:
             x[g] = min(max(nominal[g], low), high)
@@ -134,7 +134,7 @@ def lookahead(
             bound = min(bound, b)
             if k > 0:
                 rest = min(rest, b)
-        lbx, ubx = one_speed_box(True, speed[j], 0.0, s_max, down, up)
+        lbx, ubx = command_box(True, speed[j], 0.0, s_max, down, up)
         lo_, hi_ = interval(a[j], c[j], lbx, min(ubx, bound), 1e-12)
         flagged[j] = known[j] and lo_ > hi_
         lo_r, hi_r = interval(a[j, 1:], c[j, 1:], lbx, min(ubx, rest), 1e-12)

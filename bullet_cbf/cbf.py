@@ -1,4 +1,10 @@
-"""Pairwise parametric control barrier functions: the one home of h, ḣ, H and κ.
+"""Pairwise parametric control barrier functions: the one home of h, ḣ, H, κ, the rows
+and the command box.
+
+Each formula is a plain function of scalars (:func:`pair_h`, :func:`pair_rate`,
+:func:`class_k`, :func:`row`, :func:`command_box`) that the tick's numba kernels compile
+(:mod:`bullet_cbf.kernels`) and that the numpy functions here (:func:`barrier`,
+:func:`basis`, :func:`kappa`) call on arrays: one source.
 
 Scaling (chosen once, here): the barrier is made dimensionless by the safety
 radius R [m],
@@ -18,13 +24,13 @@ The parametric CBF condition (paper, Definition 2) is ḣ + α·H(h) ≥ 0 with 
 
 With route-following cars the decision of car j is its speed s_j [m/s] along the
 unit tangent t_j of its route, v_j = s_j t_j, so ḣ_jk is affine in s_j:
-ḣ_jk = a_jk s_j + b_jk (see :func:`rate_affine_in_speed`).
+ḣ_jk = a_jk s_j + b_jk (see :func:`row`).
 
 Three ways of enforcing the row ψ_jk = ḣ_jk + α·H(h_jk) ≥ 0 (``barrier``; the default is
 ``"brake"``, :data:`DEFAULT_BARRIER`):
 
 * ``"paper"`` — the paper's: the decision s_j is taken to be the car's velocity, so
-  ψ_jk(s_j) ≥ 0 is the constraint (:func:`speed_constraint_rows`).  On a car with
+  ψ_jk(s_j) ≥ 0 is the constraint (:func:`row`, ``hocbf`` False).  On a car with
   inertia the speed is a state: a "feasible" command can lie far below the speed
   the car actually has, and the row then holds for a velocity the car does not
   have (the measured failure of this form: h < 0 on the ramp).
@@ -34,8 +40,8 @@ Three ways of enforcing the row ψ_jk = ḣ_jk + α·H(h_jk) ≥ 0 (``barrier``;
   speed loop, u̇_j = k_v (s_j − u_j) (u_j the speed, s_j the command), and the route
   curvature κ_j (centripetal acceleration u_j² κ_j along the left normal).  The
   command is bounded so that the model stays within what the car can do:
-  k_v (s_j − u_j) ∈ [−:data:`MODEL_DECEL`, :data:`MODEL_ACCEL`] (:func:`speed_box`).
-  ψ̇ is affine in s_j, so this is the same 1-D QP (:func:`hocbf_rows`).
+  k_v (s_j − u_j) ∈ [−:data:`MODEL_DECEL`, :data:`MODEL_ACCEL`] (:func:`command_box`).
+  ψ̇ is affine in s_j, so this is the same 1-D QP (:func:`row`, ``hocbf`` True).
 
 * ``"brake"`` (default) — feasible by construction (:mod:`bullet_cbf.backup`): the brake
   is the *certificate*.  Each car keeps, against every car ahead of or beside it, a
@@ -76,16 +82,16 @@ SPEED_LOOP_GAIN = 2.0
 (:mod:`bullet_cbf.world.lowlevel`) follows a speed step at its limits (≈ 3.1 m/s² drive,
 ≈ 7.7 m/s² brake) and settles a small step within ≈ 0.2 s: after one control
 period of latency it is at least as fast as this model everywhere inside
-:func:`speed_box`, so the car does at least the acceleration the constraint asks
+:func:`command_box`, so the car does at least the acceleration the constraint asks
 for (``tests/test_cbf.py``)."""
 MODEL_ACCEL = 3.0
 """Largest acceleration the model may ask for [m/s²] (the low level's drive limit)."""
 MODEL_DECEL = 7.0
 """Largest deceleration the model may ask for [m/s²] (service brake 8 m/s², below μg)."""
 BOX_BELOW = MODEL_DECEL / SPEED_LOOP_GAIN
-"""How far below the car's speed a ``hocbf`` command may lie [m/s] (:func:`speed_box`)."""
+"""How far below the car's speed a ``hocbf`` command may lie [m/s] (:func:`command_box`)."""
 BOX_ABOVE = MODEL_ACCEL / SPEED_LOOP_GAIN
-"""How far above the car's speed a ``hocbf`` command may lie [m/s] (:func:`speed_box`)."""
+"""How far above the car's speed a ``hocbf`` command may lie [m/s] (:func:`command_box`)."""
 HOCBF_BETA = 5.0
 """β [1/s]: linear class-K gain of the acceleration-level condition: ψ may decay no
 faster than e^(−βt), and ψ < 0 recovers with a time constant of about 1/β."""
@@ -99,153 +105,117 @@ over from βψ above ψ ≈ √(β/γ) ≈ 7 1/s, where the condition would othe
 most (on seeds 0–19, two CBF-QP-ego configurations dip to −0.004 and −0.011: README)."""
 
 
+# The formulas, once: plain functions of scalars (or of numpy arrays, element by element)
+# that numba also compiles (bullet_cbf.kernels); the numpy functions below call them.
+# Powers are products (h*h*h, not h**3: libm's pow differs between machines, bullet_cbf.jit).
+
+
+def pair_h(d0, d1, rr):
+    """h = (|d|² − R²)/R² [-] of a pair at offset d = p_j − p_k [m]; rr = R² [m²]."""
+    return (d0 * d0 + d1 * d1 - rr) / rr
+
+
+def pair_rate(d0, d1, dv0, dv1, rr):
+    """ḣ = 2 d·Δv/R² [1/s] of a pair at offset d [m] closing at Δv = v_j − v_k [m/s]."""
+    return 2.0 * (d0 * dv0 + d1 * dv1) / rr
+
+
+def class_k(h, w):
+    """(α·H(h), α·H'(h)) [1/s]: H = [h, h³, …, h^(2q−1)], H' = dH/dh = [1, 3h², …], with
+    α = w (q,) [1/s].  h may be an array (then w[j] a scalar or an array broadcasting
+    to it)."""
+    value, slope = h * w[0], w[0]  # numpy's sums start from the first term, not from 0
+    odd, even = h, 1.0  # h^(2j+1), h^(2j)
+    for j in range(1, w.shape[0]):
+        even = even * h * h
+        odd = odd * h * h
+        value = value + odd * w[j]
+        slope = slope + (2 * j + 1) * even * w[j]
+    return value, slope
+
+
+def row(hocbf, pi0, pi1, t0, t1, u, kap, pk0, pk1, vk0, vk1, ak0, ak1, w, rr, beta, gamma, gain):
+    """One row a·s ≥ c of car i's command s against neighbour k, and ψ = ḣ + α·H(h).
+
+    Car i at p_i [m] moves at speed u [m/s] along its route's unit tangent t_i, which
+    turns with curvature κ_i = ``kap`` [1/m] (positive to the left); k has position p_k,
+    velocity v_k [m/s] and acceleration a_k [m/s²] (estimated); α = w (q,) [1/s]; rr = R².
+
+    ``hocbf`` False (the ``paper`` form): with v_i = s t_i, ḣ = a s + b, and the row is
+    ψ(s) ≥ 0: a = 2 d·t_i/R² [1/m], c = −b − α·H(h) [1/s] (ψ is returned as 0).
+
+    ``hocbf`` True: ψ̇ + βψ + γψ³ ≥ 0 through the speed-loop model, with d = p_i − p_k,
+    v_i = u t_i and a_i = k_v (s − u) t_i + u² κ_i n_i (n_i the left normal, k_v = ``gain``):
+
+        ψ = ḣ + α·H(h),   ḣ = 2 d·(v_i − v_k)/R²
+        ψ̇ = ḧ + α·H'(h) ḣ,  ḧ = 2 (|v_i − v_k|² + d·(a_i − a_k))/R²
+
+    ψ̇ is affine in s: a = 2 k_v d·t_i/R² [1/(m s)], c = −(ψ̇ − a s) − βψ − γψ³ [1/s²].
+    """
+    d0 = pi0 - pk0
+    d1 = pi1 - pk1
+    h = pair_h(d0, d1, rr)
+    kappa, slope = class_k(h, w)
+    if not hocbf:
+        return pair_rate(d0, d1, t0, t1, rr), pair_rate(d0, d1, vk0, vk1, rr) - kappa, 0.0
+    dv0 = u * t0 - vk0
+    dv1 = u * t1 - vk1
+    h_dot = pair_rate(d0, d1, dv0, dv1, rr)
+    value = h_dot + kappa
+    uuk = u * u * kap
+    af0 = -gain * u * t0 + uuk * -t1 - ak0  # a_i without the command's share, minus a_k
+    af1 = -gain * u * t1 + uuk * t0 - ak1
+    h_ddot_free = 2.0 * ((dv0 * dv0 + dv1 * dv1) + (d0 * af0 + d1 * af1)) / rr
+    psi_dot_free = h_ddot_free + slope * h_dot
+    a = 2.0 * gain * (d0 * t0 + d1 * t1) / rr
+    c = -psi_dot_free - beta * value - gamma * (value * value * value)
+    return a, c, value
+
+
+def command_box(hocbf, u, lo, hi, down, up):
+    """Bounds of the command s [m/s] of a car at speed u [m/s] within [lo, hi].
+
+    ``hocbf`` False (the ``paper`` form): [lo, hi].  True (``hocbf`` and the behaviour
+    rows of ``brake``): also u − down ≤ s ≤ u + up (down = :data:`BOX_BELOW`, up =
+    :data:`BOX_ABOVE`), so that the modelled acceleration k_v (s − u) is one the car has;
+    a car slower than ``down`` may still command lo: it can always stop.
+    """
+    u = max(u, 0.0)
+    if not hocbf:
+        return lo, hi
+    low = min(max(u - down, lo), hi)
+    return low, min(max(u + up, low), hi)
+
+
 def barrier(p_j: ArrayLike, p_k: ArrayLike, radius: float) -> NDArray:
-    """Scaled barrier h_jk = (|p_j − p_k|² − R²)/R² [-]; positions in m, (..., 2)."""
+    """Scaled barrier h_jk = (|p_j − p_k|² − R²)/R² [-] (:func:`pair_h`); positions in m,
+    (..., 2)."""
     d = np.asarray(p_j, dtype=float) - np.asarray(p_k, dtype=float)
-    r2 = float(radius) ** 2
-    return (np.sum(d * d, axis=-1) - r2) / r2
+    return pair_h(d[..., 0], d[..., 1], float(radius) ** 2)
 
 
-def barrier_rate(
-    p_j: ArrayLike, p_k: ArrayLike, v_j: ArrayLike, v_k: ArrayLike, radius: float
-) -> NDArray:
-    """Scaled barrier rate ḣ_jk = 2 (p_j − p_k)·(v_j − v_k)/R² [1/s]."""
-    d = np.asarray(p_j, dtype=float) - np.asarray(p_k, dtype=float)
-    dv = np.asarray(v_j, dtype=float) - np.asarray(v_k, dtype=float)
-    return 2.0 * np.sum(d * dv, axis=-1) / float(radius) ** 2
+def _weights(alpha: ArrayLike) -> NDArray:
+    """α (…, q) with its q axis first: :func:`class_k`'s w[j] broadcasts over the rest."""
+    return np.moveaxis(np.asarray(alpha, dtype=float), -1, 0)
 
 
 def basis(h: ArrayLike, q: int = DEFAULT_Q) -> NDArray:
-    """Parametric basis H(h) = [h, h³, …, h^(2q−1)], shape (..., q)."""
+    """Parametric basis H(h) = [h, h³, …, h^(2q−1)], shape (..., q): the terms
+    :func:`class_k` sums (its value at the unit vectors)."""
     h = np.asarray(h, dtype=float)
-    powers = 2 * np.arange(q) + 1
-    return h[..., None] ** powers
-
-
-def basis_derivative(h: ArrayLike, q: int = DEFAULT_Q) -> NDArray:
-    """dH/dh = [1, 3h², …, (2q−1) h^(2q−2)], shape (..., q) (for ψ̇ of the hocbf form)."""
-    h = np.asarray(h, dtype=float)
-    powers = 2 * np.arange(q) + 1
-    return powers * h[..., None] ** (powers - 1)
+    unit = np.eye(q)
+    return np.stack([class_k(h, unit[j])[0] for j in range(q)], axis=-1)
 
 
 def kappa(h: ArrayLike, alpha: ArrayLike) -> NDArray:
-    """Class-K term κ(h) = α·H(h) [1/s]; α in 1/s, shape (q,) or broadcasting to (…, q)."""
-    alpha = np.asarray(alpha, dtype=float)
-    if alpha.ndim == 1:
-        return basis(h, alpha.shape[-1]) @ alpha
-    return np.sum(basis(h, alpha.shape[-1]) * alpha, axis=-1)  # one α per problem
+    """Class-K term κ(h) = α·H(h) [1/s] (:func:`class_k`); α in 1/s, shape (q,) or
+    broadcasting to (…, q) (one α per problem)."""
+    return np.asarray(class_k(np.asarray(h, dtype=float), _weights(alpha))[0], dtype=float)
 
 
 def constraint_value(h: ArrayLike, h_dot: ArrayLike, alpha: ArrayLike) -> NDArray:
     """f = ḣ + α·H(h) [1/s]; f ≥ 0 is the parametric CBF condition."""
     return np.asarray(h_dot, dtype=float) + kappa(h, alpha)
-
-
-def rate_affine_in_speed(
-    p_j: ArrayLike, t_j: ArrayLike, p_k: ArrayLike, v_k: ArrayLike, radius: float
-) -> tuple[NDArray, NDArray]:
-    """Coefficients (a, b) with ḣ_jk = a·s_j + b when v_j = s_j t_j.
-
-    a = 2 (p_j − p_k)·t_j / R² [1/m], b = −2 (p_j − p_k)·v_k / R² [1/s].
-    """
-    d = np.asarray(p_j, dtype=float) - np.asarray(p_k, dtype=float)
-    r2 = float(radius) ** 2
-    a = 2.0 * np.sum(d * np.asarray(t_j, dtype=float), axis=-1) / r2
-    b = -2.0 * np.sum(d * np.asarray(v_k, dtype=float), axis=-1) / r2
-    return a, b
-
-
-def speed_constraint_rows(
-    p_i: ArrayLike,
-    t_i: ArrayLike,
-    p_k: ArrayLike,
-    v_k: ArrayLike,
-    alpha: ArrayLike,
-    radius: float,
-) -> tuple[NDArray, NDArray]:
-    """Rows (a, c) of car i's CBF constraints against neighbours k, linear in its speed.
-
-    With v_i = s t_i, ḣ_ik(s) + α·H(h_ik) ≥ 0 (paper Def. 2) ⇔ a_k s ≥ c_k, where
-    ḣ_ik = a_k s + b_k (:func:`rate_affine_in_speed`) and c_k = −b_k − α·H(h_ik).
-    p_k, v_k: (n, 2) neighbour positions [m] and velocities [m/s]; α [1/s].
-    Returns a [1/m] and c [1/s], shape (n,).
-    """
-    a, b = rate_affine_in_speed(p_i, t_i, p_k, v_k, radius)
-    c = -b - kappa(barrier(p_i, p_k, radius), alpha)
-    return a, c
-
-
-def speed_box(barrier_form: str, speed: ArrayLike, lo: float, hi: float) -> tuple[NDArray, NDArray]:
-    """Bounds of the command s [m/s] of a car at speed u [m/s] within [lo, hi].
-
-    ``"paper"``: [lo, hi].  ``"hocbf"`` (and the behaviour rows of ``"brake"``): also
-    u − MODEL_DECEL/k_v ≤ s ≤ u + MODEL_ACCEL/k_v, so that the modelled acceleration
-    k_v (s − u) is one the car has (a car slower than MODEL_DECEL/k_v may still command
-    lo: it can always stop).  Vectorised over u.
-    """
-    u = np.maximum(np.asarray(speed, dtype=float), 0.0)
-    if barrier_form == "paper":
-        return np.full_like(u, lo), np.full_like(u, hi)
-    low = np.clip(u - BOX_BELOW, lo, hi)
-    return low, np.clip(u + BOX_ABOVE, low, hi)
-
-
-def hocbf_rows(
-    p_i: ArrayLike,
-    t_i: ArrayLike,
-    speed_i: ArrayLike,
-    curvature_i: ArrayLike,
-    p_k: ArrayLike,
-    v_k: ArrayLike,
-    a_k: ArrayLike,
-    alpha: ArrayLike,
-    radius: float,
-    beta: float | None = None,
-    gamma: float | None = None,
-    gain: float | None = None,
-) -> tuple[NDArray, NDArray, NDArray]:
-    """Rows (a, c) of ψ̇ + βψ + γψ³ ≥ 0 ⇔ a s ≥ c in car i's command s, and ψ.
-
-    Car i at p_i [m] moves at speed u_i [m/s] along its route's unit tangent t_i,
-    which turns with curvature κ_i [1/m] (positive to the left); neighbour k has
-    position p_k, velocity v_k [m/s] and acceleration a_k [m/s²] (estimated).  With
-    d = p_i − p_k, v_i = u_i t_i and the modelled acceleration
-    a_i = k_v (s − u_i) t_i + u_i² κ_i n_i (n_i the left normal):
-
-        ψ = ḣ + α·H(h),   ḣ = 2 d·(v_i − v_k)/R²
-        ψ̇ = ḧ + α·H'(h) ḣ,  ḧ = 2 (|v_i − v_k|² + d·(a_i − a_k))/R²
-
-    ψ̇ is affine in s: a = 2 k_v d·t_i / R² [1/(m s)], and c = −(ψ̇ − a s) − βψ − γψ³
-    [1/s²].  Neighbours run along the last-but-one axis of p_k, v_k, a_k (…, n, 2);
-    car i's arguments broadcast against them (speed and curvature with a trailing
-    axis added).  α [1/s] has shape (q,) or broadcasts to (…, n, q).
-    β, γ and k_v default to :data:`HOCBF_BETA`, :data:`HOCBF_GAMMA` and
-    :data:`SPEED_LOOP_GAIN`.  Returns a, c and ψ [1/s], shape (…, n).
-    """
-    beta = HOCBF_BETA if beta is None else beta
-    gamma = HOCBF_GAMMA if gamma is None else gamma
-    gain = SPEED_LOOP_GAIN if gain is None else gain
-    p_i, t_i = np.asarray(p_i, dtype=float), np.asarray(t_i, dtype=float)
-    d = p_i - np.asarray(p_k, dtype=float)
-    u = np.asarray(speed_i, dtype=float)[..., None]
-    kap = np.asarray(curvature_i, dtype=float)[..., None]
-    n_i = np.stack([-t_i[..., 1], t_i[..., 0]], axis=-1)
-    v_i = u * t_i
-    dv = v_i - np.asarray(v_k, dtype=float)
-    r2 = float(radius) ** 2
-    h = (np.sum(d * d, axis=-1) - r2) / r2
-    h_dot = 2.0 * np.sum(d * dv, axis=-1) / r2
-    weights = np.asarray(alpha, dtype=float)  # (q,) or broadcastable to (…, n, q)
-    q = weights.shape[-1]
-    value = h_dot + np.sum(basis(h, q) * weights, axis=-1)
-    # a_i without the command's share: −k_v u_i t_i + u_i² κ_i n_i
-    a_free = -gain * u * t_i + (u * u * kap) * n_i - np.asarray(a_k, dtype=float)
-    h_ddot_free = 2.0 * (np.sum(dv * dv, axis=-1) + np.sum(d * a_free, axis=-1)) / r2
-    psi_dot_free = h_ddot_free + np.sum(basis_derivative(h, q) * weights, axis=-1) * h_dot
-    a = 2.0 * gain * np.sum(d * t_i, axis=-1) / r2
-    c = -psi_dot_free - beta * value - gamma * value**3
-    return a, c, value
 
 
 def command_gain(barrier_form: str, dt: float) -> float:
@@ -261,7 +231,7 @@ def unreachable(barrier_form: str, speed: float, command: float, dt: float, dece
     In the form's own reading of the command s [m/s]: ``paper`` — s is the velocity
     the row assumes the car has now, so it is unreachable when u − s > decel·dt (one
     control period); ``hocbf`` — s is a speed-loop target asking k_v (s − u), which is
-    unreachable when k_v (u − s) > decel (never inside :func:`speed_box`); ``brake`` —
+    unreachable when k_v (u − s) > decel (never inside :func:`command_box`); ``brake`` —
     never: a command below the behaviour's box is the brake itself, the backup the
     certificate assumes (:mod:`bullet_cbf.backup`).
     """

@@ -27,7 +27,7 @@ from typing import Any, TypeVar
 
 import numba
 from llvmlite import ir
-from numba.extending import intrinsic
+from numba.extending import intrinsic, register_jitable
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -36,6 +36,15 @@ def kernel(fn: F) -> F:
     """``numba.njit`` as every kernel of the project uses it: cached on disk, numpy's
     error model (x/0 is inf or nan, as in numpy, not an exception), no fast-math."""
     return numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")(fn)
+
+
+def callable_from_kernels(*fns: F) -> None:
+    """Let kernels call these plain functions (numba compiles each into its callers,
+    with the options of :func:`kernel`); the functions themselves stay plain Python.
+    For a function that only kernels call, :func:`kernel` is the simpler choice; this
+    one is for the definitions that other plain functions compose (:mod:`bullet_cbf.cbf`)."""
+    for fn in fns:
+        register_jitable(cache=True, fastmath=False, error_model="numpy")(fn)
 
 
 @intrinsic

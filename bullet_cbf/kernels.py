@@ -3,12 +3,14 @@ cars at once, the "behind" mask, the feasible intervals of the 1-D QPs, the driv
 closed forms (``CbfQp.act_batch``), the check of a solver's answer (``SpeedQp.solve``),
 one car's command box (``command_bounds``), and the PET metric's sweep (``metrics``).
 
-Each kernel does, element by element, the arithmetic of its numpy reference in the
-same order (:func:`bullet_cbf.cbf.hocbf_rows`, :func:`~bullet_cbf.cbf.speed_constraint_rows`,
-:func:`bullet_cbf.qp.behind`, :func:`bullet_cbf.qp.feasible_intervals`); the one
-difference is that the odd powers of the basis H(h) are products, not ``pow`` (see
-:mod:`bullet_cbf.jit`), which changes the last digit of some rows.  Tests hold the two
-to 1e-12.
+The formulas are :mod:`bullet_cbf.cbf`'s plain functions, compiled (one source): a pair's
+row :func:`bullet_cbf.cbf.row`, h, ḣ and α·H (:func:`~bullet_cbf.cbf.pair_h`,
+:func:`~bullet_cbf.cbf.pair_rate`, :func:`~bullet_cbf.cbf.class_k`) and the command box
+:func:`~bullet_cbf.cbf.command_box`; this module adds the loops over cars and the QP's
+interval.  The loops do, element by element, the arithmetic of the numpy code they
+replaced, in the same order (:func:`bullet_cbf.qp.behind`,
+:func:`bullet_cbf.qp.feasible_intervals`; the vector-algebra rows of
+``tests/cbf_reference.py``); tests hold them to it.
 
 Importing this module compiles every kernel for the argument types the tick passes
 (or loads them from the disk cache, :mod:`bullet_cbf.jit`): a :class:`~bullet_cbf.sim.Simulation`
@@ -26,44 +28,12 @@ import math
 import numba
 import numpy as np
 
-from bullet_cbf.jit import kernel
+from bullet_cbf import cbf
+from bullet_cbf.jit import callable_from_kernels, kernel
 
-
-@kernel
-def _kappa(h, w):  # α·H(h), H = [h, h³, …]; and α·H'(h), H' = [1, 3h², …]
-    value, slope = h * w[0], w[0]  # numpy's sums start from the first term, not from 0
-    odd, even = h, 1.0  # h^(2j+1), h^(2j)
-    for j in range(1, w.shape[0]):
-        even = even * h * h
-        odd = odd * h * h
-        value += odd * w[j]
-        slope += (2 * j + 1) * even * w[j]
-    return value, slope
-
-
-@kernel
-def _row(hocbf, pi0, pi1, t0, t1, u, kap, pk0, pk1, vk0, vk1, ak0, ak1, w, rr, beta, gamma, gain):
-    """One row (a, c, ψ) of car i against k; ψ is ḣ + α·H(h) (also for the paper form)."""
-    d0 = pi0 - pk0
-    d1 = pi1 - pk1
-    h = (d0 * d0 + d1 * d1 - rr) / rr
-    kappa, slope = _kappa(h, w)
-    if not hocbf:  # speed_constraint_rows: a s ≥ c with ḣ = a s + b
-        a = 2.0 * (d0 * t0 + d1 * t1) / rr
-        b = -2.0 * (d0 * vk0 + d1 * vk1) / rr
-        return a, -b - kappa, 0.0
-    dv0 = u * t0 - vk0
-    dv1 = u * t1 - vk1
-    h_dot = 2.0 * (d0 * dv0 + d1 * dv1) / rr
-    value = h_dot + kappa
-    uuk = u * u * kap
-    af0 = -gain * u * t0 + uuk * -t1 - ak0  # a_i without the command's share, minus a_k
-    af1 = -gain * u * t1 + uuk * t0 - ak1
-    h_ddot_free = 2.0 * ((dv0 * dv0 + dv1 * dv1) + (d0 * af0 + d1 * af1)) / rr
-    psi_dot_free = h_ddot_free + slope * h_dot
-    a = 2.0 * gain * (d0 * t0 + d1 * t1) / rr
-    c = -psi_dot_free - beta * value - gamma * (value * value * value)
-    return a, c, value
+callable_from_kernels(cbf.pair_h, cbf.pair_rate, cbf.class_k)
+_row = kernel(cbf.row)
+command_box = kernel(cbf.command_box)
 
 
 @kernel
@@ -110,15 +80,6 @@ def target_rows(
 
 
 @kernel
-def one_speed_box(hocbf, u, lo, hi, down, up):  # cbf.speed_box of one car; down, up [m/s]
-    u = max(u, 0.0)
-    if not hocbf:
-        return lo, hi
-    low = min(max(u - down, lo), hi)
-    return low, min(max(u + up, low), hi)
-
-
-@kernel
 def target_states(pos, vel, acc, col, alphas, rr, min_speed):
     """What both lookaheads (this module's and :func:`bullet_cbf.backup_kernels.lookahead`)
     know of targets at nodes col (J,) at t_f: m_j = min(ḣ + ᾱ_j·H, 0) of the ego's row
@@ -134,9 +95,9 @@ def target_states(pos, vel, acc, col, alphas, rr, min_speed):
     for j in range(n_j):
         k = col[j]
         d0, d1 = pos[0, 0] - pos[k, 0], pos[0, 1] - pos[k, 1]
-        h = (d0 * d0 + d1 * d1 - rr) / rr
-        f = 2.0 * (d0 * (vel[0, 0] - vel[k, 0]) + d1 * (vel[0, 1] - vel[k, 1])) / rr
-        f = f + _kappa(h, alphas[j])[0]
+        h = cbf.pair_h(d0, d1, rr)
+        f = cbf.pair_rate(d0, d1, vel[0, 0] - vel[k, 0], vel[0, 1] - vel[k, 1], rr)
+        f = f + cbf.class_k(h, alphas[j])[0]
         m[j] = min(f, 0.0)
         # the target's own CBF-QP in its decision s_j along its heading, its turn from its
         # estimated acceleration, κ = (v × a)/|v|³
@@ -167,7 +128,7 @@ def lookahead(
         hocbf, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, rr, cos_limit, beta, gamma, gain
     )
     for j in range(n_j):
-        lbx, ubx = one_speed_box(hocbf, speed[j], 0.0, s_max, down, up)
+        lbx, ubx = command_box(hocbf, speed[j], 0.0, s_max, down, up)
         lo, hi = interval(a[j], c[j], lbx, ubx, 1e-12)
         infeasible[j] = known[j] and lo > hi
         # without the ego's row: if feasible, the ego alone can restore feasibility, and
@@ -213,7 +174,7 @@ def tick_rows(
 @kernel
 def closed_forms(hocbf, keep, a, c, speed, lo, hi, nominal, tol, down, up):
     """The drivers' QPs of one tick (``CbfQp.act_batch``): per car g its command box
-    (:func:`bullet_cbf.cbf.speed_box`), feasible interval, the nominal speed clipped
+    (:func:`bullet_cbf.cbf.command_box`), feasible interval, the nominal speed clipped
     onto it, whether it is non-empty, and its binding rows."""
     g_n, n = a.shape
     lbx, ubx, low, high, x = (
@@ -226,7 +187,7 @@ def closed_forms(hocbf, keep, a, c, speed, lo, hi, nominal, tol, down, up):
     ok = np.empty(g_n, dtype=np.bool_)
     active = np.zeros((g_n, n), dtype=np.bool_)
     for g in range(g_n):
-        lbx[g], ubx[g] = one_speed_box(hocbf, speed[g], lo, hi, down, up)
+        lbx[g], ubx[g] = command_box(hocbf, speed[g], lo, hi, down, up)
         low[g], high[g] = interval(a[g], c[g], lbx[g], ubx[g], 1e-12)
         x[g] = _np_min(_np_max(nominal[g], low[g]), high[g])
         ok[g] = low[g] <= high[g]
@@ -393,11 +354,12 @@ def _warm() -> None:
     car_rows(True, f2[0], f2[0], 1.0, 0.0, f2, f2, f2, w[0], 1.0, *consts)
     target_rows(True, f2, f2, one, one, idx, f2, f2, f2, w, 1.0, -0.3, *consts)
     lookahead(True, f2, f2, f2, idx, w, 1.0, 0.5, 20.0, -0.3, *consts, 3.5, 1.5)
+    target_states(f2, f2, f2, idx, w, 1.0, 0.5)
     feasible_intervals(one, one, 0.0, 1.0, 1e-12)
     feasible_intervals(f2, f2, one, one, 1e-12)
     closed_forms(True, live, f2[:, :1], f2[:, :1], one, 0.0, 1.0, one, 1e-6, 1.0, 1.0)
     qp_verdict(True, one, one, 0.5, 0.0, 1.0, 1e-6, one.copy())
-    one_speed_box(True, 1.0, 0.0, 1.0, 0.5, 0.5)
+    command_box(True, 1.0, 0.0, 1.0, 0.5, 0.5)
     pet_sweep(np.zeros((1, 1, 1, 2), np.int64), 0, pet_rows(), np.full((1, 1), -1), 0, idx[None])
 
 

@@ -46,6 +46,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from bullet_cbf.cbf import pair_h
+
 DEADLOCK_SPEED = 0.5
 """A commanded speed at or below this counts as stopping [m/s]."""
 DEADLOCK_TIME = 3.0
@@ -178,8 +180,7 @@ class TrialMetrics:
         self._t.append(t)
         i, j = self.pairs
         if len(i):
-            d2 = (state[i, 0] - state[j, 0]) ** 2 + (state[i, 1] - state[j, 1]) ** 2
-            h = (d2 - self.pair_r2) / self.pair_r2
+            h = pair_h(state[i, 0] - state[j, 0], state[i, 1] - state[j, 1], self.pair_r2)
             k = int(np.argmin(h))
             if h[k] < self.min_h:
                 self.min_h = float(h[k])

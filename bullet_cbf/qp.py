@@ -6,7 +6,7 @@ route tangent, so each tick solves
     min_s  ½ h s² + g s
     s.t.   lbx ≤ s ≤ ubx                    (speed range [m/s])
            a_k s ≥ c_k,  k = 1..n           (CBF rows, [1/s]; see
-                                             :func:`bullet_cbf.cbf.speed_constraint_rows`)
+                                             :func:`bullet_cbf.cbf.row`)
 
 with h > 0.  :class:`SpeedQp` builds a CasADi conic solver for this problem ONCE and
 re-solves it each tick with new numbers; :func:`solve_closed_form` solves the same problem
@@ -306,7 +306,7 @@ def observation_rows(
     ``barrier`` (default: the car's own, ``obs.barrier``) says which form
     (:mod:`bullet_cbf.cbf`): ``"paper"`` — row k is ḣ_ik(s) + α·H(h_ik) ≥ 0 for
     v_i = s·t_i (paper Def. 2), a [1/m] and c [1/s]; ``"hocbf"`` — row k is
-    ψ̇_ik(s) + βψ_ik + γψ_ik³ ≥ 0 through the speed-loop model (:func:`~bullet_cbf.cbf.hocbf_rows`),
+    ψ̇_ik(s) + βψ_ik + γψ_ik³ ≥ 0 through the speed-loop model (:func:`~bullet_cbf.cbf.row`),
     a [1/(m s)] and c [1/s²].  Neighbour k enters with its estimated position,
     velocity (and, for ``hocbf``, acceleration).  ``ids`` defaults to every car in
     ``obs.others`` (already limited to sensing range), in sorted order so that equal
@@ -322,7 +322,7 @@ def observation_rows(
         ids, p = [k for k, f in zip(ids, keep, strict=True) if f], p[keep]
     if not ids:
         return [], np.zeros(0), np.zeros(0)
-    from bullet_cbf import kernels  # the rows of cbf.hocbf_rows / speed_constraint_rows
+    from bullet_cbf import kernels  # the rows of cbf.row
 
     v = np.array([obs.others[k].velocity for k in ids], dtype=float)
     me, form = obs.me, obs.barrier if barrier is None else barrier
@@ -356,12 +356,12 @@ def tick_rows(
 
 def command_bounds(obs: Observation, barrier: str | None = None) -> tuple[float, float]:
     """Bounds of the car's command [m/s]: its speed range, and for ``hocbf`` the box of
-    commands the speed-loop model can follow (:func:`bullet_cbf.cbf.speed_box`)."""
-    from bullet_cbf import kernels  # one car's speed_box (numba: ~1 µs, numpy's ~20)
+    commands the speed-loop model can follow (:func:`bullet_cbf.cbf.command_box`)."""
+    from bullet_cbf import kernels  # one car's cbf.command_box (numba: ~1 µs, numpy's ~20)
 
     form = obs.barrier if barrier is None else barrier
     lo, hi = obs.speed_range
-    return kernels.one_speed_box(
+    return kernels.command_box(
         form != "paper", float(obs.me.speed), float(lo), float(hi),
         BOX_BELOW, BOX_ABOVE,
     )  # fmt: skip

@@ -47,7 +47,7 @@ def test_the_hard_set_is_never_empty_and_the_decision_lies_in_it(others, v, yaw,
     assert got == pytest.approx(u_k.min())
     a = np.array([r[0] for r in rows])
     c = np.array([r[1] for r in rows])
-    lbx, ubx = kernels.one_speed_box(True, v, LO, HI, BOX_BELOW, BOX_ABOVE)
+    lbx, ubx = kernels.command_box(True, v, LO, HI, BOX_BELOW, BOX_ABOVE)
     x, override, _, _ = backup.decide(None, 2.0, -2.0 * nominal, a, c, lbx, ubx, LO, got)
     assert LO <= x <= got + 1e-12
     if not override:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from cbf_reference import barrier_rate, hocbf_rows, speed_box
 from observations import ALPHA, R, make_obs
 
 from bullet_cbf import cbf
@@ -19,10 +20,7 @@ from bullet_cbf.cbf import (
     MODEL_DECEL,
     SPEED_LOOP_GAIN,
     barrier,
-    barrier_rate,
-    hocbf_rows,
     kappa,
-    speed_box,
 )
 from bullet_cbf.qp import SpeedQp, command_bounds, observation_rows, solve_closed_form
 
@@ -96,14 +94,20 @@ def test_hocbf_rows_broadcast_over_targets_and_neighbours():
         np.testing.assert_allclose(psi[j], pj, rtol=1e-12)
 
 
-def test_speed_box_keeps_the_model_within_the_car():
+def test_the_command_box_keeps_the_model_within_the_car():
+    def box(form, u, lo, hi):
+        return cbf.command_box(form != "paper", u, lo, hi, cbf.BOX_BELOW, cbf.BOX_ABOVE)
+
     for u in (3.5, 12.0, 23.5):  # both ends inside [0, 25]
-        lo, hi = speed_box("hocbf", u, 0.0, 25.0)
+        lo, hi = box("hocbf", u, 0.0, 25.0)
         assert SPEED_LOOP_GAIN * (lo - u) == pytest.approx(-MODEL_DECEL)
         assert SPEED_LOOP_GAIN * (hi - u) == pytest.approx(MODEL_ACCEL)
-    assert speed_box("hocbf", 0.5, 0.0, 25.0) == (0.0, 0.5 + MODEL_ACCEL / SPEED_LOOP_GAIN)
-    assert speed_box("hocbf", 30.0, 0.0, 25.0) == (25.0, 25.0)  # above the range: its top
-    assert speed_box("paper", 12.0, 0.0, 25.0) == (0.0, 25.0)
+    assert box("hocbf", 0.5, 0.0, 25.0) == (0.0, 0.5 + MODEL_ACCEL / SPEED_LOOP_GAIN)
+    assert box("hocbf", 30.0, 0.0, 25.0) == (25.0, 25.0)  # above the range: its top
+    assert box("paper", 12.0, 0.0, 25.0) == (0.0, 25.0)
+    assert box("hocbf", 12.0, 0.0, 25.0) == tuple(
+        x.item() for x in speed_box("hocbf", 12.0, 0.0, 25.0)
+    )
 
 
 @pytest.mark.parametrize("form", cbf.BARRIERS)

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from cbf_reference import barrier_rate, hocbf_rows, speed_box, speed_constraint_rows
 
 from bullet_cbf import kernels
 from bullet_cbf.cbf import (
     HOCBF_BETA,
     HOCBF_GAMMA,
     SPEED_LOOP_GAIN,
-    hocbf_rows,
-    speed_constraint_rows,
 )
 from bullet_cbf.qp import BEHIND_COS, behind, feasible_intervals
 
@@ -134,7 +133,7 @@ def test_the_drivers_closed_forms_are_the_numpy_ones(form):
     """``closed_forms`` (CbfQp.act_batch's boxes, intervals, clipped nominal speeds and
     binding rows) equals the numpy code it replaced, bit for bit (signed zeros too), with
     empty, missing, NaN and exactly binding rows among them."""
-    from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN, speed_box
+    from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN
 
     rng = np.random.default_rng(11)
     g, n, tol = 40, 8, 1e-6
@@ -160,11 +159,11 @@ def test_the_drivers_closed_forms_are_the_numpy_ones(form):
     assert active.any() and not (lo <= hi).all() and np.isnan(x).any()
 
 
-def test_the_qp_verdict_and_one_speed_box_are_the_code_they_replaced():
-    """``qp_verdict`` (SpeedQp.solve's check of the solver's answer) and ``one_speed_box``
+def test_the_qp_verdict_and_command_box_are_the_code_they_replaced():
+    """``qp_verdict`` (SpeedQp.solve's check of the solver's answer) and ``command_box``
     (command_bounds) give the numbers of the Python/numpy they replaced, NaN rows and
     non-finite answers included."""
-    from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN, speed_box
+    from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN
 
     def old_verdict(ok, a, c, x, lbx, ubx, tol):
         viol = max(lbx - x, x - ubx, 0.0)
@@ -196,7 +195,7 @@ def test_the_qp_verdict_and_one_speed_box_are_the_code_they_replaced():
     for form in ("paper", "hocbf"):
         for u in [0.0, -0.0, -3.0, down, 25.0 - up, 30.0, *rng.uniform(0.0, 30.0, 200)]:
             lo, hi = speed_box(form, u, 0.0, 25.0)
-            got = kernels.one_speed_box(form != "paper", float(u), 0.0, 25.0, down, up)
+            got = kernels.command_box(form != "paper", float(u), 0.0, 25.0, down, up)
             assert got == (float(lo), float(hi))
             assert np.signbit(got).tolist() == np.signbit([lo, hi]).tolist()
 
@@ -226,7 +225,7 @@ def test_a_run_compiles_no_kernel_beyond_the_warm_up():
 
 def numpy_lookahead(hocbf, pos, vel, acc, col, alphas, radius, min_speed, s_max):
     """The numpy ImpactAware.lookahead that the kernel replaced (nodes at t_f given)."""
-    from bullet_cbf.cbf import barrier, barrier_rate, basis, speed_box
+    from bullet_cbf.cbf import barrier, basis
 
     form = "hocbf" if hocbf else "paper"
     p_j, v_j = pos[col], vel[col]
@@ -276,3 +275,29 @@ def test_the_lookahead_kernel_is_the_numpy_lookahead():
             np.testing.assert_array_equal(got[1], ref[1])
             seen_infeasible += int(ref[1].sum())
     assert seen_infeasible > 20  # the draws reach the infeasible branch, not only free roads
+
+
+def test_the_kernels_compile_the_definitions_of_cbf():
+    """One source per formula: the kernels of the rows and of the command box are the plain
+    functions of :mod:`bullet_cbf.cbf`, compiled (as the world's kernel is the geometry's
+    path search), and give their bits."""
+    from bullet_cbf import backup, backup_kernels, cbf
+    from bullet_cbf.world import geometry
+    from bullet_cbf.world import kernels as world_kernels
+
+    assert kernels._row.py_func is cbf.row
+    assert kernels.command_box.py_func is cbf.command_box
+    assert backup_kernels._pair.py_func is backup.pair_bound
+    assert world_kernels._nearest.py_func is geometry.nearest_on_path
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        x = rng.normal(scale=[10, 10, 1, 1, 8, 0.05, 10, 10, 8, 8, 2, 2])
+        w = np.abs(rng.normal(size=rng.integers(1, 4)))
+        consts = (float(rng.uniform(0.5, 16.0)), *CONSTANTS)
+        for hocbf in (True, False):
+            args = (hocbf, *x.tolist(), w, *consts)
+            assert kernels._row(*args) == tuple(float(v) for v in cbf.row(*args))
+        u, lo, hi = float(rng.uniform(-1, 30)), 0.0, float(rng.uniform(5, 25))
+        for hocbf in (True, False):
+            box = (hocbf, u, lo, hi, 3.5, 1.5)
+            assert kernels.command_box(*box) == cbf.command_box(*box)

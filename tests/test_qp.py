@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from cbf_reference import barrier_rate, speed_constraint_rows
 from observations import ALPHA, R, make_obs
 
 from bullet_cbf import control
-from bullet_cbf.cbf import barrier, barrier_rate, kappa, speed_constraint_rows
+from bullet_cbf.cbf import barrier, kappa
 from bullet_cbf.observation import LearnedAlpha, Observation
 from bullet_cbf.qp import (
     SOLVER_OPTIONS,
