@@ -3,9 +3,8 @@ of one car or of every driver of a tick, the drivers' lexicographic closed forms
 (``CbfQp.act_batch``) and the impact-aware lookahead of the targets' problems.
 
 The pair arithmetic is :func:`bullet_cbf.backup.pair_bound` itself, compiled; the behaviour
-rows are those of the ``hocbf`` form (:mod:`bullet_cbf.kernels`).  Importing this module
-compiles (or loads) every kernel for the types the tick passes, as :mod:`bullet_cbf.kernels`
-does.
+rows are those of the ``hocbf`` form (:mod:`bullet_cbf.kernels`).  :func:`warm` compiles
+(or loads) every kernel for the types the tick passes, as :mod:`bullet_cbf.kernels`'s does.
 """
 
 from __future__ import annotations
@@ -165,7 +164,7 @@ def observation_bound(obs, responsible: bool = True) -> tuple[float, int]:
     )  # fmt: skip
 
 
-def _warm() -> None:
+def warm() -> None:
     """Compile (or load) every kernel for the types of the tick."""
     f2, f3 = np.zeros((1, 2)), np.zeros((1, 1, 2))
     w, one, idx = np.ones((1, 2)), np.ones(1), np.zeros(1, dtype=np.int64)
@@ -176,6 +175,3 @@ def _warm() -> None:
     closed_forms(live, f2[:, :1], f2[:, :1], one, 0.0, 1.0, one, 1e-6, 1.0, 1.0, one)
     lookahead(f2, f2, f2, idx, w, 1.0, 6.0, 0.5, 20.0, -0.3, 5.0, 0.1, 2.0, 3.5, 1.5, 0.05,
               *consts)  # fmt: skip
-
-
-_warm()

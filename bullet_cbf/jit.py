@@ -8,15 +8,19 @@ order, with ``fastmath`` off (no reassociation, no fused multiply-add), so the
 results are the same every run; powers are products (``h*h*h``), not ``pow``, so
 that they do not depend on which libm or SIMD routine a machine has.
 
-The kernels live in modules that only the tick imports (``import bullet_cbf.sim``
-does not load numba, ~1 s), and are compiled once per machine: ``cache=True``
+The kernel modules (``kernels.py`` of the package and of ``world``, ``perception`` and
+``causality``, and ``backup_kernels.py``) are imported at the top of the modules that call
+them; a kernel compiles on its first call, and the tick's are compiled (or loaded) in
+one place, :func:`bullet_cbf.sim.compiled.warm_kernels`, when a Simulation is made.
+They are compiled once per machine: ``cache=True``
 writes the machine code next to the source (``__pycache__``) or, when that is not
 writable, under numba's user cache (``NUMBA_CACHE_DIR`` chooses another place).
 numba checks a cached kernel against its own source file only: after editing a
 function that a kernel of another file calls (:func:`cholesky` here, the CMS
 factorisation of :mod:`bullet_cbf.causality.rippa`, the path search of
-:mod:`bullet_cbf.world.geometry`), delete the ``__pycache__/*.nbi``/``*.nbc`` files
-(a fresh install has none; the kernels' equality tests catch a stale one).
+:mod:`bullet_cbf.world.geometry`, the CBF formulas of :mod:`bullet_cbf.cbf`), delete the
+``__pycache__/*.nbi``/``*.nbc`` files (a fresh install has none; the kernels' equality
+tests catch a stale one).
 """
 
 from __future__ import annotations

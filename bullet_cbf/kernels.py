@@ -12,13 +12,11 @@ replaced, in the same order (:func:`bullet_cbf.qp.behind`,
 :func:`bullet_cbf.qp.feasible_intervals`; the vector-algebra rows of
 ``tests/cbf_reference.py``); tests hold them to it.
 
-Importing this module compiles every kernel for the argument types the tick passes
-(or loads them from the disk cache, :mod:`bullet_cbf.jit`): a :class:`~bullet_cbf.sim.Simulation`
-imports it when it is made, so that no compilation happens inside a controller's
-time budget on the first tick (where it would run out the budget on a cold cache and
-make the first run of a machine differ from the next).  Every call site passes writable
-C-contiguous arrays (:func:`c_array`), so these are the only types; a test checks that
-a run compiles nothing more.
+:func:`warm` compiles every kernel for the argument types the tick passes (or loads them
+from the disk cache, :mod:`bullet_cbf.jit`); :func:`bullet_cbf.sim.compiled.warm_kernels`
+calls it when a Simulation is made.  Every call site passes writable C-contiguous arrays
+(:func:`c_array`), so these are the only types; a test checks that a run compiles nothing
+more.
 """
 
 from __future__ import annotations
@@ -344,7 +342,7 @@ def c_array(x, dtype=float) -> np.ndarray:
     return np.array(x, dtype=dtype, order="C")
 
 
-def _warm() -> None:
+def warm() -> None:
     """Compile (or load) every kernel for the types of the tick (see the module doc)."""
     f2, f3 = np.zeros((1, 2)), np.zeros((1, 1, 2))
     w, one, idx = np.ones((1, 2)), np.ones(1), np.zeros(1, dtype=np.int64)
@@ -368,6 +366,3 @@ def pet_rows():
     """An empty cell key → row map for :func:`pet_sweep` (here, cached: ``Dict.empty``
     called from Python compiles anew in every process, ~1 s)."""
     return numba.typed.Dict.empty(key_type=numba.types.int64, value_type=numba.types.int64)
-
-
-_warm()

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from bullet_cbf import kernels
 from bullet_cbf.cbf import pair_h
 
 DEADLOCK_SPEED = 0.5
@@ -248,7 +249,6 @@ class TrialMetrics:
         """Fold the ticks recorded since the last call into the TTC and PET minima, in
         chunks of :data:`SSM_CHUNK` ticks: the cost is linear in ticks and a summary
         after every tick (a gymnasium episode) costs one tick."""
-        from bullet_cbf import kernels  # numba: loaded by a running trial
 
         if self._pet_rows is None:
             self._pet_rows = kernels.pet_rows()

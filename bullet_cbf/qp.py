@@ -34,6 +34,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from bullet_cbf import kernels
 from bullet_cbf.cbf import (
     BOX_ABOVE,
     BOX_BELOW,
@@ -109,7 +110,6 @@ def feasible_intervals(
     |a_k| ≤ ``zero`` [1/m] does not depend on s: satisfied (c_k ≤ 0; c_k = −inf
     is a disabled row) or the set is empty, returned as (inf, −inf).
     """
-    from bullet_cbf import kernels  # a loop over rows (numba): numpy's calls cost more
 
     return kernels.feasible_intervals(a, c, lbx, ubx, zero)
 
@@ -257,7 +257,6 @@ class SpeedQp:
         self, h: float, g: float, a: ArrayLike, c: ArrayLike, lbx: float, ubx: float
     ) -> QpResult:
         """Solve min ½h s² + g s s.t. lbx ≤ s ≤ ubx, a_k s ≥ c_k; see :class:`QpResult`."""
-        from bullet_cbf import kernels  # numba (a SpeedQp's first solve, in _build, loads it)
 
         t0 = time.perf_counter()
         a, c = self._pack(h, g, a, c, lbx, ubx)
@@ -322,7 +321,6 @@ def observation_rows(
         ids, p = [k for k, f in zip(ids, keep, strict=True) if f], p[keep]
     if not ids:
         return [], np.zeros(0), np.zeros(0)
-    from bullet_cbf import kernels  # the rows of cbf.row
 
     v = np.array([obs.others[k].velocity for k in ids], dtype=float)
     me, form = obs.me, obs.barrier if barrier is None else barrier
@@ -342,7 +340,6 @@ def tick_rows(
     """:func:`observation_rows` of cars ``view.ids[cars[g]]`` (α ``alpha[g]``) at once:
     (rows, a, c), (G, n) each; no row of g for k (itself, untracked, behind) is False, 0, −inf.
     One pass of the numba kernel :func:`bullet_cbf.kernels.tick_rows` (same arithmetic)."""
-    from bullet_cbf import kernels
 
     live, *dense = view.estimates.dense()
     arrays = (kernels.c_array(x) for x in (*dense, view.position, view.tangent, view.speed,
@@ -357,7 +354,6 @@ def tick_rows(
 def command_bounds(obs: Observation, barrier: str | None = None) -> tuple[float, float]:
     """Bounds of the car's command [m/s]: its speed range, and for ``hocbf`` the box of
     commands the speed-loop model can follow (:func:`bullet_cbf.cbf.command_box`)."""
-    from bullet_cbf import kernels  # one car's cbf.command_box (numba: ~1 µs, numpy's ~20)
 
     form = obs.barrier if barrier is None else barrier
     lo, hi = obs.speed_range

@@ -8,6 +8,9 @@ products where numpy calls ``pow``.
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from cbf_reference import barrier_rate, hocbf_rows, speed_box, speed_constraint_rows
@@ -201,11 +204,15 @@ def test_the_qp_verdict_and_command_box_are_the_code_they_replaced():
 
 
 def test_a_run_compiles_no_kernel_beyond_the_warm_up():
-    """Every call site passes the warmed-up types, so nothing compiles inside a
-    controller's time budget (a cold cache would run it out on the first tick)."""
+    """Every call site passes the warmed-up types (:func:`~bullet_cbf.sim.compiled.warm_kernels`,
+    which a Simulation calls when it is made), so nothing compiles inside a controller's
+    time budget (a cold cache would run it out on the first tick)."""
     from bullet_cbf import scenario
     from bullet_cbf.sim import Simulation
+    from bullet_cbf.sim.compiled import warm_kernels
     from bullet_cbf.world import kernels as world_kernels
+
+    warm_kernels()
 
     dispatchers = [
         getattr(module, n)
@@ -301,3 +308,16 @@ def test_the_kernels_compile_the_definitions_of_cbf():
         for hocbf in (True, False):
             box = (hocbf, u, lo, hi, 3.5, 1.5)
             assert kernels.command_box(*box) == cbf.command_box(*box)
+
+
+def test_importing_a_kernel_module_compiles_nothing():
+    """Compiling is one explicit step (``warm_kernels``), not a side effect of an import."""
+    code = (
+        "from bullet_cbf import backup_kernels, kernels\n"
+        "from bullet_cbf.world import kernels as wk\n"
+        "import bullet_cbf.sim\n"
+        "ds = [getattr(m, n) for m in (kernels, backup_kernels, wk) for n in dir(m)]\n"
+        "print(sum(len(d.signatures) for d in ds if hasattr(d, 'signatures')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "0"

@@ -84,15 +84,17 @@ def test_estimates_mapping_is_the_banks_estimates():
     assert est.get("nobody") is None and "nobody" not in est
 
 
-def test_importing_the_simulator_imports_no_scipy_filterpy_or_gymnasium():
-    """Nor numba (~1 s): a Simulation loads the tick's kernels when it is made."""
+def test_importing_the_simulator_imports_no_filterpy_or_gymnasium():
+    """Nor the RL or the reference-tracker stacks.  numba (and the scipy it loads, 0.3 s)
+    is imported, by the modules that call kernels, at their top; compiling waits for a
+    Simulation (``tests/test_kernels.py``)."""
     import subprocess
     import sys
 
     code = (
         "import sys, bullet_cbf.sim; "
         "print(sorted({m.split('.')[0] for m in sys.modules}"
-        " & {'scipy', 'filterpy', 'gymnasium', 'numba'}))"
+        " & {'filterpy', 'gymnasium', 'torch', 'optuna'}))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -55,6 +55,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from bullet_cbf.causality import kernels
+
 _CONSTANT_RTOL = 1e-10
 """A series whose std is below this fraction of its magnitude counts as constant."""
 
@@ -270,7 +272,6 @@ def cms_rows(S: NDArray, u: NDArray, opts: CmsOptions) -> NDArray:
     n = u.shape[-1] - (opts.embedding - 1) * opts.delay
     if opts.centres is not None and opts.centres < n:
         return _cms_rows_numpy(S, u, opts)
-    from bullet_cbf.causality import kernels  # here: import bullet_cbf.sim loads no numba
 
     status = kernels.cms_rows_rippa(
         np.ascontiguousarray(S, dtype=float),

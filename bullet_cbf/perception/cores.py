@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from bullet_cbf.perception import kernels
 from bullet_cbf.perception.filters import (
     GATE,
     UKF_POINTS,
@@ -57,7 +58,6 @@ Cholesky accepts P (``kernels.cholesky_verdicts``); below it numpy decides."""
 def _positive_definite(p: NDArray, idx: NDArray) -> NDArray:
     """Which P of rows idx are finite and positive definite, as ``_cholesky`` decides:
     a numba kernel for the clear cases, numpy's LAPACK for the near-singular ones."""
-    from bullet_cbf.perception import kernels  # numba: loaded by the first tick
 
     verdict = np.empty(len(idx), dtype=np.int8)
     undecided = kernels.cholesky_verdicts(p, idx, PD_MARGIN, verdict)
@@ -102,7 +102,6 @@ class _Batched:
         R diagonal ⇒ the joint update equals four scalar updates in sequence (no matrix
         inverse), and Σ νⱼ²/sⱼ of the sequential innovations is exactly yᵀS⁻¹y.
         """
-        from bullet_cbf.perception import kernels  # numba: loaded by the first tick
 
         rows = r[None] if r.ndim == 2 else r
         accept = np.empty(len(idx), dtype=bool)
@@ -126,7 +125,6 @@ class _BatchedEkf(_Batched):
         return _positive_definite(self.p, idx)
 
     def predict(self, idx: NDArray, dt: float) -> NDArray:
-        from bullet_cbf.perception import kernels  # numba: loaded by the first tick
 
         ok = self.verdicts(idx)  # a non-positive-definite P ⇒ reset, as for the UKF
         params = self.model.params

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bullet_cbf.observation import Estimate
+from bullet_cbf.perception import kernels
 from bullet_cbf.perception.cores import CORES
 from bullet_cbf.perception.filters import (
     GATE,
@@ -167,8 +168,6 @@ class TrackerBank:
                 good, zm, r = good[old], zm[old], _rows(r, old)
             self._correct(t, good, zm, r)
 
-        from bullet_cbf.perception import kernels  # numba: loaded by the first tick
-
         x, p = self.core.x, self.core.p
         sane = np.empty(len(x), dtype=bool)
         kernels.sane_rows(x, p, sane)  # finite x and P, positive variances
@@ -184,7 +183,6 @@ class TrackerBank:
         """:meth:`update` of the batched CTRV EKF: the same steps in one numba kernel
         (:func:`bullet_cbf.perception.kernels.ekf_bank_step`) after numpy-exact
         positive-definiteness verdicts; ``fused = False`` runs them step by step."""
-        from bullet_cbf.perception import kernels  # numba: loaded by the first tick
 
         core, prm, model = self.core, self.params, self.model
         pred, ok, dt = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool), 0.0

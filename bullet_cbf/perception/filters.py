@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from bullet_cbf.perception import kernels
 from bullet_cbf.perception.sensing import NoiseParams, wrap_angle
 
 if TYPE_CHECKING:
@@ -198,7 +199,6 @@ class CtrvModel:
     def estimates(self, x: NDArray, p: NDArray, idx: NDArray) -> tuple[NDArray, ...]:
         """:meth:`report` and :meth:`acceleration` of rows idx of x (n, 5), p (n, 5, 5),
         in one numba kernel (the tick's)."""
-        from bullet_cbf.perception import kernels  # numba: loaded by the first tick
 
         pos, vel, acc = (np.empty((len(idx), 2)) for _ in range(3))
         cov = np.empty((len(idx), 4, 4))

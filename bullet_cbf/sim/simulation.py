@@ -41,6 +41,7 @@ from bullet_cbf.scenario import (
 )
 from bullet_cbf.sim import record
 from bullet_cbf.sim.agent import Agent, Hook, Tick, decide_batches, tick_arrays
+from bullet_cbf.sim.compiled import warm_kernels
 from bullet_cbf.sim.events import EventEngine, burst_noise
 from bullet_cbf.sim.online import OnlineLearning
 from bullet_cbf.world.lowlevel import LowLevel, LowLevelParams
@@ -70,11 +71,7 @@ class Simulation:
             scenario = scenario.with_controllers(controllers)
         check_duration(scenario, duration, "duration")
         check_timeout(controller_timeout, "controller_timeout")
-        # numba's kernels are compiled (or loaded) now, not inside a controller's budget
-        import bullet_cbf.backup_kernels
-        import bullet_cbf.kernels
-        import bullet_cbf.world.kernels  # noqa: F401
-
+        warm_kernels()
         self.scenario = scenario
         self.gui = gui
         self.duration = duration if duration is not None else scenario.spec.duration

@@ -6,9 +6,9 @@ The search and the interpolation are the plain functions of
 :mod:`bullet_cbf.world.geometry` that the Python methods call, compiled here (one
 source, ``fastmath`` off, see :mod:`bullet_cbf.jit`); ``tests/world/test_world_kernels.py``
 holds the kernel equal to the methods, bit for bit.  The methods serve where no
-simulation runs (building a track, checking a scenario): ``import bullet_cbf.sim``
-loads no numba; a :class:`~bullet_cbf.sim.Simulation` imports this module when it is
-made (:func:`_warm` compiles or loads the kernels outside every time budget).
+simulation runs (building a track, checking a scenario); :func:`warm`, called by
+:func:`bullet_cbf.sim.compiled.warm_kernels` when a Simulation is made, compiles or
+loads the kernel outside every time budget.
 """
 
 from __future__ import annotations
@@ -37,10 +37,7 @@ def follow(xs, ys, zs, hs, ks, gs, ss, ds, length, profile, x, y, s_hint, steps,
     out[8] = profile[_floor_index(s, ds, profile.shape[0])]  # LowLevel.speed_limit(s)
 
 
-def _warm() -> None:
+def warm() -> None:
     """Compile (or load) every kernel for the types the tick passes."""
     a = np.zeros(4)
     follow(a, a, a, a, a, a, a, 1.0, 3.0, a, 0.5, 0.0, 0.0, 6, np.empty(9))
-
-
-_warm()

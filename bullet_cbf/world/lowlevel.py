@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bullet_cbf.world import kernels
 from bullet_cbf.world.geometry import LOCATE_WINDOW, Path, PathSample, floor_index
 from bullet_cbf.world.vehicle import CarParams, CarState
 
@@ -116,7 +117,6 @@ class LowLevel:
         """(s, lateral, sample at s, speed limit at s) of a car at (x, y) last at
         ``s_hint``: :meth:`Path.locate`, :meth:`Path.sample` and :meth:`speed_limit` in
         one numba kernel (:func:`bullet_cbf.world.kernels.follow`, the same numbers)."""
-        from bullet_cbf.world import kernels  # numba: loaded when a Simulation is made
 
         path, out = self.path, self._where
         kernels.follow(
