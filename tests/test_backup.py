@@ -67,8 +67,8 @@ def test_the_bound_inverts_the_travel(v, u, cos, px, py, vk, yaw):
     t_i = np.array([cos, math.sqrt(1 - cos * cos)])
     p_k, v_k = np.array([px, py]), np.array([vk * math.cos(yaw), vk * math.sin(yaw)])
     u_max, value = bound(np.zeros(2), t_i, v, p_k, v_k)
-    d = max(np.linalg.norm(p_k), 1e-9)
-    e = p_k / d
+    d = float(np.linalg.norm(p_k))
+    e = p_k / d if d > 1e-9 else t_i  # coincident centres: the line of centres is i's heading
     ci = float(t_i @ e)
     if ci <= 1e-9 or value < 0.0:
         return
