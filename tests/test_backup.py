@@ -14,6 +14,7 @@ from bullet_cbf import backup, backup_kernels, kernels, scenario
 from bullet_cbf.cbf import BOX_ABOVE, BOX_BELOW
 from bullet_cbf.qp import BEHIND_COS
 from bullet_cbf.sim import Simulation
+from bullet_cbf.sim.compiled import warm_kernels
 
 DT, LO, HI, R = 0.05, 0.0, 25.0, 6.0
 coord = st.floats(-60.0, 60.0, allow_nan=False)
@@ -126,7 +127,9 @@ def brake_scenario(name: str) -> scenario.Scenario:
 @pytest.mark.parametrize(("name", "duration"), [("ramp_merge", 8.0), ("roundabout", 12.0)])
 def test_a_noise_free_run_of_the_brake_form_is_never_infeasible_and_safe(name, duration):
     """0 infeasible ticks, no emergency brake, no collision and h ≥ 0 on every pair and
-    tick; the form's counters are in the summary; no kernel compiles inside the run."""
+    tick; the form's counters are in the summary; no kernel compiles inside the run
+    (beyond the warm-up a Simulation does when it is made)."""
+    warm_kernels()
     dispatchers = [getattr(backup_kernels, n) for n in dir(backup_kernels)]
     dispatchers = [d for d in dispatchers if hasattr(d, "signatures")]
     before = {d.__name__: len(d.signatures) for d in dispatchers}
