@@ -179,7 +179,7 @@ def test_a_controller_that_exits_or_interrupts_itself_is_a_controller_error(
         assert errors[0]["error"].startswith(("SystemExit: 3", "KeyboardInterrupt"))
     with Simulation(scenario.load(ramp), controllers={"ego": f"{bad}:Exits"}) as sim:
         sim.step()  # the API too (no CLI handler): an exit in act is contained
-        assert sim.controller_errors[0]["error"] == "SystemExit: 3"
+        assert sim.log.controller_errors[0]["error"] == "SystemExit: 3"
 
 
 def test_an_exit_from_the_controllers_other_code_is_contained_too(bad: Path, tmp_path) -> None:
@@ -188,7 +188,7 @@ def test_an_exit_from_the_controllers_other_code_is_contained_too(bad: Path, tmp
     for cls, said in (("Weird", "from __float__"), ("BadKey", "from batch_key")):
         with Simulation(sc, controllers={"s1": f"{bad}:{cls}"}, duration=0.2) as sim:
             sim.run()
-            assert [e["error"] for e in sim.controller_errors] == [f"SystemExit: {said}"] * 4
+            assert [e["error"] for e in sim.log.controller_errors] == [f"SystemExit: {said}"] * 4
 
 
 def test_exits_while_loading_are_controller_errors_naming_the_controller(

@@ -225,7 +225,7 @@ def test_a_run_compiles_no_kernel_beyond_the_warm_up():
     for name in ("roundabout", "ramp_merge_paper"):
         with Simulation(scenario.load(name), seed=2, duration=2.0) as sim:
             sim.run(keep=False)
-        assert not sim.controller_errors
+        assert not sim.log.controller_errors
     assert {d.__name__: len(d.signatures) for d in dispatchers} == before
     assert all(before.values())
 

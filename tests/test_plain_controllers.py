@@ -175,7 +175,7 @@ def test_set_controller_event_installs_a_plain_class(plain_file: Path) -> None:
             cmds.append(sim.agents["s1"].cmd)
         assert type(sim.agents["s1"].controller).__name__ == "Mine"
         assert all(c == SPEED for c in cmds[6:]) and cmds[0] != SPEED
-        assert sim.controller_errors == []
+        assert sim.log.controller_errors == []
 
 
 def test_cli_batch_with_a_plain_class_and_a_failing_batch_exits_1(

@@ -56,7 +56,7 @@ def test_batched_drivers_decide_as_each_car_alone(monkeypatch, name, form, secon
     monkeypatch.setattr(cls, "act_batch", classmethod(checking))
     sim.run(keep=False)
     n_cars = len(sim.ids)
-    assert not sim.controller_errors
+    assert not sim.log.controller_errors
     assert counts["decisions"] == sim.ticks * n_cars  # every car is an interval driver
     # the run exercised bound rows and (at the merge) infeasible ticks, not only free roads
     assert counts["active"] >= 10

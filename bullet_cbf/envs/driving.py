@@ -149,7 +149,7 @@ class ScenarioEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             )
         tick = self.driven.step({self.ego: action})
         reward, terminated, terms = self.seat.settle(tick)
-        # tick.done: the duration, or a scripted end_trial event (sim.stop_reason)
+        # tick.done: the duration, or a scripted end_trial event (sim.log.stop_reason)
         truncated = not terminated and tick.done
         self._ended = bool(terminated or truncated)
         if self.render_mode == "human":

@@ -291,7 +291,7 @@ class Seat:
         u = self._action
         s_before, was_off, was_done, errors = self._before
         if agent.errors > errors:
-            last = sim.controller_errors[-1] if sim.controller_errors else {}
+            last = sim.log.controller_errors[-1] if sim.log.controller_errors else {}
             raise RuntimeError(
                 f"{self.vehicle}'s driver failed inside the simulation: "
                 f"{last.get('error', '?')}\n{last.get('traceback', '')}"
@@ -345,10 +345,10 @@ class Seat:
                 "other": other,
                 "impulse": None if hit is None else hit["impulse"],
                 "count": self.collisions,
-                "total": len(sim.collisions),
+                "total": len(sim.log.collisions),
             },
             "min_distance": None if math.isinf(self.min_distance) else self.min_distance,
-            "min_distance_any": None if math.isinf(sim.min_distance) else sim.min_distance,
+            "min_distance_any": None if math.isinf(sim.log.min_distance) else sim.log.min_distance,
             "infeasible_steps": {k: a.infeasible_steps for k, a in sim.agents.items()},
             "emergency_brakes": {k: a.emergency_brakes for k, a in sim.agents.items()},
             "completion_time": agent.completed,
@@ -356,7 +356,7 @@ class Seat:
             "is_success": agent.completed is not None
             and self.collisions == 0
             and not agent.off_road,
-            "stop_reason": sim.stop_reason,
+            "stop_reason": sim.log.stop_reason,
         }
 
     def cost_info(self) -> dict[str, Any]:

@@ -71,8 +71,8 @@ def record(
             img = Image.fromarray(render.top_down(s.world, centre, half, size))
             render.draw_cars(img, s.world, centre, half, colours)
             note = None
-            if s.collisions:  # from the first contact on, so no frame skip hides it
-                first = s.collisions[0]
+            if s.log.collisions:  # from the first contact on, so no frame skip hides it
+                first = s.log.collisions[0]
                 note = f"collision {first['a']}-{first['b']} t={first['t']:.2f} s"
             render.annotate(img, half, legend, tick.t, note)
             frames.append(img)

@@ -270,7 +270,7 @@ Action = Annotated[
 ]
 ACTION = TypeAdapter(Action)
 """Validates one action given as a dict (``ACTION.validate_python``): the Python API's
-``sim.scripts.apply(sim, {...})``."""
+``sim.event_engine.apply(sim, {...})``."""
 
 
 class EventSpec(Model):

@@ -43,9 +43,6 @@ def _read_only_mapping(mapping: Any) -> MappingProxyType:
     return mapping if isinstance(mapping, MappingProxyType) else MappingProxyType(mapping)
 
 
-ONSETS_KEPT = 200
-"""Infeasibility onsets listed in ``summary()`` (all are counted) [-]."""
-
 OVERRUN_STRIKES = 3
 """Consecutive overruns of a controller's time budget that end the trial [-]: one is a
 hiccup (the car brakes for a tick), three in a row a controller that hangs."""
@@ -71,7 +68,8 @@ class Agent:
     lateral: float = 0.0
     cmd: float = 0.0
     steer: float = 0.0
-    emergency: bool = False
+    infeasible: bool = False
+    """This tick's QP was infeasible or the controller failed (the ``infeasible`` column)."""
     infeasible_steps: int = 0
     unreachable: bool = False
     """This tick's command is one the car cannot follow (:func:`bullet_cbf.cbf.unreachable`)."""
@@ -192,24 +190,22 @@ class Agent:
                         f"{a.id}'s controller overran its {sim.controller_timeout:g} s "
                         f"time budget {a.overruns} ticks in a row"
                     )
-            if len(sim.controller_errors) < 100:
-                sim.controller_errors.append(
-                    {
-                        "t": round(sim.t, 4),
-                        "vehicle": a.id,
-                        "error": f"{type(exc).__name__}: {exc}",
-                        "traceback": "".join(traceback.format_exception(exc, limit=3)),
-                    }
-                )
+            sim.log.controller_error(
+                {
+                    "t": round(sim.t, 4),
+                    "vehicle": a.id,
+                    "error": f"{type(exc).__name__}: {exc}",
+                    "traceback": "".join(traceback.format_exception(exc, limit=3)),
+                }
+            )
             speed, infeasible, brake = 0.0, True, True
             a.info = {"error": type(exc).__name__}
         if infeasible:
             a.infeasible_steps += 1
-            if not a.emergency:
+            if not a.infeasible:
                 a.emergency_brakes += 1
-                if len(sim.infeasible_onsets) < ONSETS_KEPT:
-                    sim.infeasible_onsets.append({"t": round(sim.t, 4), "vehicle": a.id})
-        a.emergency = infeasible
+                sim.log.infeasible_onset(sim.t, a.id)
+        a.infeasible = infeasible
         a.override_steps += bool(a.info.get("override"))
         a.certificate_violations += bool(a.info.get("certificate_violations"))
         a.cmd = min(max(speed, 0.0), sim.speed_range[1])

@@ -7,7 +7,7 @@ Timing.  Triggers are checked on the state at reset and after every tick (time t
 an event whose condition holds at t fires at t, before the controllers decide at t,
 so its action shapes the command applied over [t, t + dt].  ``repeat = true`` re-arms
 an event once its condition has been false again.  Every firing and every expiry is
-appended to ``sim.events`` (``{"t", "event": "scripted" | "expired", "name", ...}``).
+recorded in ``sim.log.events`` (``{"t", "event": "scripted" | "expired", "name", ...}``).
 
 Spawning a car mid-run is not supported: the sensors, trackers and the learner are
 sized at reset.
@@ -188,7 +188,7 @@ class EventEngine:
         """Do ``action`` now (an action model or its dict) and log it; returns the log entry.
 
         Also the Python API's way to act from a hook:
-        ``sim.scripts.apply(sim, {"type": "brake", "vehicle": "s1", "deceleration": 8})``;
+        ``sim.event_engine.apply(sim, {"type": "brake", "vehicle": "s1", "deceleration": 8})``;
         a bad action is a ScenarioError naming the field, as in a scenario file.
         """
         if isinstance(action, Mapping):
@@ -258,7 +258,7 @@ class EventEngine:
                 control.start(ctrl, a.id, sim.seed)
             except Exception as exc:
                 entry["error"] = f"{type(exc).__name__}: {exc}"
-                sim.controller_errors.append(
+                sim.log.controller_error(
                     {"t": round(sim.t, 4), "vehicle": a.id, "error": entry["error"]}
                 )
             else:
@@ -275,7 +275,7 @@ class EventEngine:
         elif isinstance(action, EndTrial):
             sim.stop(action.reason or name)
             entry["reason"] = action.reason
-        sim.events.append(entry)
+        sim.log.event(entry)
         return entry
 
     def _override(self, sim: Simulation, a: Agent, new: Override | None) -> None:
@@ -288,11 +288,11 @@ class EventEngine:
             ov = a.override
             if ov is not None and t >= ov.until - EPS_T:
                 self._override(sim, a, None)
-                sim.events.append({"t": t, "event": "expired", "name": ov.name, "vehicle": a.id})
+                sim.log.event({"t": t, "event": "expired", "name": ov.name, "vehicle": a.id})
         if any(t >= until - EPS_T for _, until, _ in self._bursts):
             for name, until, _ in self._bursts:
                 if t >= until - EPS_T:
-                    sim.events.append({"t": t, "event": "expired", "name": name})
+                    sim.log.event({"t": t, "event": "expired", "name": name})
             self._bursts = [b for b in self._bursts if t < b[1] - EPS_T]
             self._apply_bursts(sim)
 

@@ -34,7 +34,7 @@ def trajectory_row(sim: Simulation, a: Agent) -> dict[str, Any]:
         "route_s": a.s,
         "lateral": a.lateral,
         "nominal_speed": a.info.get("nominal_speed", a.cruise),
-        "infeasible": int(a.emergency),
+        "infeasible": int(a.infeasible),
         "off_road": int(a.off_road),
     }
     est = sim.estimates.get(sim.observer, {}).get(a.id)
@@ -75,20 +75,20 @@ def summary(sim: Simulation) -> dict[str, Any]:
             a.id: sim.scenario.resolve(a.spec, "controller") for a in sim.agents.values()
         },
         "safety_radius": {a.id: a.radius for a in sim.agents.values()},
-        "collisions": sim.collisions,
-        "min_distance": None if math.isinf(sim.min_distance) else sim.min_distance,
-        "min_distance_pair": sim.min_distance_pair,
+        "collisions": sim.log.collisions,
+        "min_distance": None if math.isinf(sim.log.min_distance) else sim.log.min_distance,
+        "min_distance_pair": sim.log.min_distance_pair,
         "completion_time": completion,
         "infeasible_steps": {a.id: a.infeasible_steps for a in sim.agents.values()},
         "emergency_brakes": {a.id: a.emergency_brakes for a in sim.agents.values()},
-        "infeasible_onsets": sim.infeasible_onsets,
+        "infeasible_onsets": sim.log.infeasible_onsets,
         "barrier": {a.id: a.barrier for a in sim.agents.values()},
         **_brake_summary(sim),
         **sim.metrics.summary(task_time),
-        "off_road": [e for e in sim.events if e["event"] == "off_road"],
-        "events": sim.events,
-        "stop_reason": sim.stop_reason,
-        "controller_errors": sim.controller_errors,
+        "off_road": [e for e in sim.log.events if e["event"] == "off_road"],
+        "events": sim.log.events,
+        "stop_reason": sim.log.stop_reason,
+        "controller_errors": sim.log.controller_errors,
         "estimation": dict(sim.trackers.stats),
         "learning": _learning_summary(sim),
     }
@@ -119,15 +119,7 @@ def _learning_summary(sim: Simulation) -> dict[str, Any] | None:
 
 def contacts(sim: Simulation, found: list) -> list[dict[str, Any]]:
     """This tick's new collisions (contacts that were not touching a tick ago), recorded."""
-    touching = {(c.a, c.b) for c in found}
-    new = []
-    for c in found:
-        if (c.a, c.b) not in sim._touching:
-            ev = {"t": round(c.t, 4), "a": c.a, "b": c.b, "impulse": round(c.impulse, 3)}
-            sim.collisions.append(ev)
-            new.append(ev)
-    sim._touching = touching
-    return new
+    return sim.log.contacts(found)
 
 
 def progress(sim: Simulation) -> None:
@@ -135,14 +127,13 @@ def progress(sim: Simulation) -> None:
     if sim._pairs:
         d = sim._pair_distances
         k = int(np.argmin(d))
-        if d[k] < sim.min_distance:
-            sim.min_distance, sim.min_distance_pair = float(d[k]), sim._pairs[k]
+        sim.log.distance(d[k], sim._pairs[k])
     for a in sim.agents.values():
         if a.completed is None and a.s >= a.goal_s():
             a.completed = sim.t
         if not a.off_road and sim.scenario.track.off_road(a.state.x, a.state.y, a.lateral):
             a.off_road = True
-            sim.events.append({"t": sim.t, "event": "off_road", "vehicle": a.id})
+            sim.log.event({"t": sim.t, "event": "off_road", "vehicle": a.id})
 
 
 def metrics(sim: Simulation, rows: list[dict[str, Any]]) -> None:

@@ -43,6 +43,7 @@ from bullet_cbf.sim import record
 from bullet_cbf.sim.agent import Agent, Hook, Tick, decide_batches, tick_arrays
 from bullet_cbf.sim.compiled import warm_kernels
 from bullet_cbf.sim.events import EventEngine, burst_noise
+from bullet_cbf.sim.log import TrialLog
 from bullet_cbf.sim.online import OnlineLearning
 from bullet_cbf.world.lowlevel import LowLevel, LowLevelParams
 from bullet_cbf.world.track import ROUTE_END_MARGIN
@@ -90,7 +91,7 @@ class Simulation:
         starting point and the impact-aware ego's ᾱ of a car it has not learned."""
         self.prior_alpha.flags.writeable = False
         self.hooks: list[Hook] = []
-        self.scripts: EventEngine | None = None
+        self.event_engine: EventEngine | None = None
         self.world: World | None = None
         self.reset(scenario.trial_seed(seed))
 
@@ -101,8 +102,8 @@ class Simulation:
         released again."""
         seed = self.scenario.trial_seed(seed)
         self.close()
-        if self.scripts is not None:
-            self.scripts.undo(self)  # a noise burst must not outlive its trial
+        if self.event_engine is not None:
+            self.event_engine.undo(self)  # a noise burst must not outlive its trial
         try:
             self._build(seed)
         except BaseException:
@@ -154,12 +155,9 @@ class Simulation:
             ("sensing", "control", "learning", "lowlevel", "physics", "bookkeeping"), 0.0
         )
         """Wall time per phase of the tick [s] (for ``bullet-cbf bench``; never logged)."""
-        self.collisions: list[dict[str, Any]] = []
-        self._touching: set[tuple[str, str]] = set()
-        self.min_distance = math.inf
-        self.min_distance_pair: tuple[str, str] | None = None
-        self.controller_errors: list[dict[str, Any]] = []
-        self.events: list[dict[str, Any]] = []
+        self.log = TrialLog()
+        """The trial's record: events, collisions, controller errors, infeasibility
+        onsets, the closest approach, why it stopped (:mod:`bullet_cbf.sim.log`)."""
         self.learned: dict[str, LearnedAlpha] = {}
         self.causality: dict[tuple[str, str], float] = {}
         ls = spec.learning
@@ -177,9 +175,7 @@ class Simulation:
                 target.radius,
                 self.prior_alpha,
             )
-        self.stop_reason: str | None = None
-        """Why the trial ended early (an ``end_trial`` event or :meth:`stop`), else None."""
-        self.scripts = EventEngine(spec.events)
+        self.event_engine = EventEngine(spec.events)
         first = next(iter(self.agents.values())).car.params
         self.metrics = TrialMetrics(
             self.ids,
@@ -191,7 +187,6 @@ class Simulation:
             [command_gain(a.barrier, self.dt) for a in self.agents.values()],
         )
         """min h, deadlock, deviations, TTC and PET of this trial (:mod:`bullet_cbf.metrics`)."""
-        self.infeasible_onsets: list[dict[str, Any]] = []
         self._read_states()
         # Everything built so far lives for the whole trial: keep it out of the
         # garbage collector's scans (they cost ~60 µs per tick in the trackers).
@@ -267,11 +262,11 @@ class Simulation:
         if self.ended:
             raise SimulationError(
                 f"step(): the trial has ended at t = {self.t:g} s "
-                f"({self.stop_reason or 'its duration'}); reset(seed) to run another"
+                f"({self.log.stop_reason or 'its duration'}); reset(seed) to run another"
             )
         clock = time.perf_counter
         t0 = clock()
-        self.scripts.before_control(self)
+        self.event_engine.before_control(self)
         truth = self._truth_array()
         meas = self.last_measurements = self.sensor.measure(self.t, truth)
         self.estimates = self.trackers.update(self.t, meas)
@@ -327,21 +322,22 @@ class Simulation:
         timing["lowlevel"] += t3 - t2
         timing["physics"] += t4 - t3
         timing["bookkeeping"] += clock() - t4
-        self.scripts.after_step(self, tick)  # scripted events fire here (bullet_cbf.sim.events)
+        self.event_engine.after_step(
+            self, tick
+        )  # scripted events fire here (bullet_cbf.sim.events)
         for hook in self.hooks:
             hook(self, tick)
-        tick.done = tick.done or self.stop_reason is not None
+        tick.done = tick.done or self.log.stop_reason is not None
         return tick
 
     @property
     def ended(self) -> bool:
         """The trial is over: its duration has run, or :meth:`stop` was called."""
-        return self.stop_reason is not None or self.t >= self.duration - 1e-9
+        return self.log.stop_reason is not None or self.t >= self.duration - 1e-9
 
     def stop(self, reason: str) -> None:
         """End the trial after the current tick (``run()`` returns; ``tick.done`` is True)."""
-        if self.stop_reason is None:
-            self.stop_reason = reason
+        self.log.stop(reason)
 
     # -- whole runs ----------------------------------------------------------------------
     def run(

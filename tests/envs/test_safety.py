@@ -232,9 +232,9 @@ def test_safety_filter_on_the_shipped_ramp_prevents_every_collision():
         with Simulation(sc, seed=seed, controllers={"ego": "cbf_qp"}) as sim:
             ego = sim.agents["ego"]
             done = False
-            while ego.completed is None and not sim.collisions and not done:
+            while ego.completed is None and not sim.log.collisions and not done:
                 done = sim.step().done
-            if any("ego" in (c["a"], c["b"]) for c in sim.collisions):
+            if any("ego" in (c["a"], c["b"]) for c in sim.log.collisions):
                 reference.add(seed)
     print("filtered", sorted(filtered), "unfiltered", sorted(unfiltered), "ref", sorted(reference),
           "filtered off road or short of the goal", sorted(off_road))  # fmt: skip

@@ -25,7 +25,7 @@ from bullet_cbf import scenario
 from bullet_cbf.cbf import barrier
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.scenario.events import EventSpec
-from bullet_cbf.sim import Simulation, events, output
+from bullet_cbf.sim import Simulation, TrialLog, events, output
 
 ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
@@ -50,7 +50,7 @@ def rows_of(ticks: list, vehicle: str) -> dict[float, dict]:
 
 
 def scripted(sim: Simulation) -> list[dict]:
-    return [e for e in sim.events if e["event"] == "scripted"]
+    return [e for e in sim.log.events if e["event"] == "scripted"]
 
 
 # -- the hard brake ---------------------------------------------------------------------------
@@ -122,7 +122,7 @@ def test_time_trigger_fires_at_its_tick_and_a_timed_brake_expires():
         base = sim.lowlevel_params.decel_max
     fired = {e["name"]: e["t"] for e in scripted(sim)}
     assert fired == {"slow": 1.0, "between": 0.55}
-    assert {e["name"]: e["t"] for e in sim.events if e["event"] == "expired"} == {"slow": 1.5}
+    assert {e["name"]: e["t"] for e in sim.log.events if e["event"] == "expired"} == {"slow": 1.5}
     s1 = rows_of(ticks, "s1")
     assert s1[1.0]["cmd_speed"] == pytest.approx(20.0)  # decided at 0.95: before the event
     assert s1[1.05]["cmd_speed"] < 19.7  # decided at 1.0: braking
@@ -218,7 +218,7 @@ def test_end_trial_stops_run_early_and_is_in_the_summary():
     assert len(ticks) == 30 and ticks[-1].t == 1.5 and ticks[-1].done
     assert not any(t.done for t in ticks[:-1])
     assert summary["stop_reason"] == "enough" and summary["duration"] == 1.5
-    assert summary["events"] == sim.events and summary["events"][0]["action"] == "end_trial"
+    assert summary["events"] == sim.log.events and summary["events"][0]["action"] == "end_trial"
     json.loads(output.summary_json(summary))  # serialisable
 
 
@@ -272,12 +272,12 @@ def test_events_fire_once_unless_repeat():
         for name, repeat in (("once", False), ("again", True))
     ]
     engine = events.EventEngine(specs)
-    sim = SimpleNamespace(t=0.0, ticks=0, events=[], agents={}, causality={})
+    sim = SimpleNamespace(t=0.0, ticks=0, log=TrialLog(), agents={}, causality={})
     sim.stop = lambda reason: None
     for k, idx in enumerate((0.2, 0.8, 0.9, 0.1, 0.7)):
         sim.t, sim.ticks, sim.causality = k * 0.05, k, {("s1", "ego"): idx}
         engine.after_step(sim, None)
-    got = [(e["name"], round(e["t"], 2)) for e in sim.events]
+    got = [(e["name"], round(e["t"], 2)) for e in sim.log.events]
     assert got == [("once", 0.05), ("again", 0.05), ("again", 0.2)]
 
 
@@ -286,14 +286,14 @@ def test_hooks_can_act_through_the_engine():
 
         def act(s, tick):
             if tick.t == pytest.approx(0.5):
-                s.scripts.apply(s, {"type": "set_speed", "vehicle": "s1", "speed": 12.0})
+                s.event_engine.apply(s, {"type": "set_speed", "vehicle": "s1", "speed": 12.0})
 
         sim.hooks.append(act)
         ticks = sim.run()
         with pytest.raises(scenario.ScenarioError, match=r"action\.vehicle: no vehicle 'sx'"):
-            sim.scripts.apply(sim, {"type": "release", "vehicle": "sx"})
+            sim.event_engine.apply(sim, {"type": "release", "vehicle": "sx"})
         with pytest.raises(scenario.ScenarioError, match=r"action\.deceleration: Input should"):
-            sim.scripts.apply(sim, {"type": "brake", "vehicle": "s1", "deceleration": -1})
+            sim.event_engine.apply(sim, {"type": "brake", "vehicle": "s1", "deceleration": -1})
     s1 = rows_of(ticks, "s1")
     assert s1[0.5]["cmd_speed"] == pytest.approx(20.0) and s1[0.55]["cmd_speed"] == 12.0
     (ev,) = scripted(sim)
@@ -388,7 +388,7 @@ def test_readme_event_syntax_loads_fires_and_is_deterministic():
     for _ in range(2):
         with Simulation(scenario.loads(text, "ramp_merge.toml"), SEED, duration=3.0) as sim:
             ticks = sim.run()
-            outs.append((output.trajectory_csv(ticks), json.dumps(sim.events)))
+            outs.append((output.trajectory_csv(ticks), json.dumps(sim.log.events)))
     assert outs[0] == outs[1]
     fired = {e["name"]: e for e in scripted(sim)}
     assert {"s1 brakes", "fog"} <= set(fired)

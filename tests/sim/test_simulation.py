@@ -56,7 +56,7 @@ def test_misuse_of_a_running_simulation_names_the_call() -> None:
     sim.set_noise({"position_std": 1.5})  # what a noise event may change
     assert sim.noise.position_std == 1.5 and sim.sensor.params.position_std == 1.5
     with pytest.raises(ScenarioError, match=r"^scripts\.apply: action: unknown action type"):
-        sim.scripts.apply(sim, {"type": "teleport", "vehicle": "s1"})
+        sim.event_engine.apply(sim, {"type": "teleport", "vehicle": "s1"})
     with pytest.raises(ScenarioError, match=r"^run\(until=\.\.\.\): must be a time"):
         sim.run(until=math.nan)
     ticks = sim.run()
@@ -149,7 +149,7 @@ def test_a_controller_that_mutates_its_observation_changes_nothing_else(tmp_path
     for cls in ("Polite", "Vandal"):
         with Simulation(sc, seed=4, duration=2.0, controllers={"ego": f"{path}:{cls}"}) as sim:
             ticks = sim.run()
-            assert sim.controller_errors == []
+            assert sim.log.controller_errors == []
             files[cls] = (
                 output.trajectory_csv(ticks),
                 output.causality_csv(sim.online.records),

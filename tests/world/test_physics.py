@@ -500,7 +500,7 @@ def _run_pair(text: str) -> tuple[list[dict], np.ndarray, np.ndarray]:
                     rows["rear"]["x"] - rows["front"]["x"], rows["rear"]["y"] - rows["front"]["y"]
                 )
             )
-        collisions = list(sim.collisions)
+        collisions = list(sim.log.collisions)
     return collisions, np.asarray(ts), np.asarray(dist)
 
 
