@@ -67,12 +67,13 @@ def test_batch_and_plot_help_list_their_outputs(capsys) -> None:
     assert "alpha-table" in text and "never runs its controllers" in text
 
 
-def test_the_readme_names_every_option_of_every_command() -> None:
-    """The README's synopses and prose name every option each command takes (--no-progress,
-    bench --quick, --retry-failed were missing once)."""
+def test_the_docs_name_every_option_of_every_command() -> None:
+    """The docs' synopses and prose (README.md and docs/) name every option each command
+    takes (--no-progress, bench --quick, --retry-failed were missing once)."""
     import argparse
 
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    root = Path(__file__).resolve().parents[2]
+    readme = "\n".join(p.read_text() for p in [root / "README.md", *(root / "docs").glob("*.md")])
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     missing = [
@@ -83,7 +84,7 @@ def test_the_readme_names_every_option_of_every_command() -> None:
         if opt.startswith("--") and opt != "--help" and f"{opt}" not in readme
     ]
     assert missing == []
-    synopsis = next(ln for ln in readme.splitlines() if ln.startswith("`bullet-cbf run SCENARIO"))
+    synopsis = next(ln for ln in readme.splitlines() if ln.startswith("`bullet-cbf run SCENARIO ["))
     for opt in sub.choices["run"]._option_string_actions:
         if opt.startswith("--") and opt != "--help":
             assert opt in synopsis, opt

@@ -28,7 +28,7 @@ from bullet_cbf.scenario.events import EventSpec
 from bullet_cbf.sim import Simulation, events, output
 
 ROOT = Path(__file__).resolve().parents[2]
-README = ROOT / "README.md"
+SCRIPTING_PAGE = ROOT / "docs" / "scripting.md"
 SEED = 0
 NEAR_MERGE_30 = {"type": "near_merge", "vehicle": "ego", "distance": 30.0}
 
@@ -358,9 +358,10 @@ def test_second_event_is_located_by_its_index_and_names_are_unique():
         scenario.from_dict({**data, "events": [ok | {"name": "a"}, ok | {"name": "a"}]}, "r.toml")
 
 
-# -- the README and the example script run as written -------------------------------------------
+# -- the docs' event syntax and the example script run as written --------------------------------
+# (every python block of the docs runs as a script in tests/test_docs.py)
 def _blocks(lang: str) -> list[str]:
-    return re.findall(rf"^```{lang}\n(.*?)^```", README.read_text(), flags=re.S | re.M)
+    return re.findall(rf"^```{lang}\n(.*?)^```", SCRIPTING_PAGE.read_text(), flags=re.S | re.M)
 
 
 def _run_python(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
@@ -371,17 +372,10 @@ def _run_python(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.parametrize("k", range(len(_blocks("python"))))
-def test_readme_python_example_runs_as_written(k, tmp_path):
-    code = _blocks("python")[k]
-    (tmp_path / "example.py").write_text(code)
-    res = _run_python(["example.py"], tmp_path)
-    assert res.returncode == 0, res.stderr[-3000:]
-
-
-def test_readme_event_syntax_loads_fires_and_is_deterministic():
-    """The README's ``[[events]]`` appended to the shipped ramp merge; two runs of the same
-    seed give the same bytes (noise bursts do not shift the random streams)."""
+def test_docs_event_syntax_loads_fires_and_is_deterministic():
+    """The ``[[events]]`` of ``docs/scripting.md`` appended to the shipped ramp merge; two
+    runs of the same seed give the same bytes (noise bursts do not shift the random
+    streams)."""
     (block,) = [b for b in _blocks("toml") if "[[events]]" in b]
     text = (SCENARIOS_DIR / "ramp_merge.toml").read_text() + "\n" + block
     outs = []
