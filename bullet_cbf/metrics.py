@@ -2,7 +2,7 @@
 
 A :class:`TrialMetrics` is fed once per control tick by the simulation (true poses,
 velocities, commands) and computes the trial's metrics on demand
-(:meth:`TrialMetrics.summary`).  Definitions (also in the README):
+(:meth:`TrialMetrics.summary`).  Definitions (also in ``docs/outputs.md``):
 
 * **min h** — the smallest h_jk = (d² − R²)/R² over every pair and tick (centre
   distance d [m], R the smaller of the two cars' safety radii), with its pair and

@@ -8,10 +8,10 @@ Trains one PPO agent on ``bullet_cbf/RampMerge-v0`` through
 :class:`~bullet_cbf.envs.CbfSafetyFilter` and one on the bare env, with SB3's defaults
 (``MlpPolicy``, n_steps 2048, batch 64, 10 epochs, lr 3e-4) and the env's defaults
 (``speed`` action, normalised observation), then evaluates each deterministic
-policy on 10 held-out seeds, both with and without the filter.  It uses the reward
-before issue 28 (``reward="progress"``, ``--reward``), with which the README's numbers
-for it were measured; ``bullet-cbf reproduce rl`` is the benchmark with the ``"time"``
-reward, the cost and the baselines.  It prints the
+policy on 10 held-out seeds, both with and without the filter.  It uses the
+``"progress"`` reward preset (``reward="progress"``, ``--reward``), with which its
+numbers in ``docs/rl.md`` were measured; ``bullet-cbf reproduce rl`` is the benchmark
+with the ``"time"`` reward, the cost and the baselines.  It prints the
 learning curve (per PPO rollout: training episodes, the share that reached the goal,
 collisions) and the evaluation table, and writes them as JSON with ``--out``.
 """
@@ -39,7 +39,7 @@ EVAL_SEEDS = range(10_000, 10_010)
 
 
 REWARD = "progress"
-"""The reward preset of this example (the one its README numbers were measured with)."""
+"""The reward preset of this example (the one its numbers in docs/rl.md were measured with)."""
 
 
 def make_env(filtered: bool, seed: int | None = None, reward: str = REWARD) -> gym.Env:

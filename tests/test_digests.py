@@ -3,7 +3,7 @@ short runs (the roundabout with its learner, the ramp merge, and the ramp merge 
 scripted event of every action kind) against what is stored in ``tests/data``.
 
 Two guards, because the last printed digit of a run depends on the CPU, not only on the
-code (measured; the README's "Reproducibility" says how): numpy dispatches its ``sin``,
+code (measured; "Reproducibility" in ``docs/outputs.md`` says how): numpy dispatches its ``sin``,
 ``cos`` and ``exp`` to AVX-512 kernels that round differently from the AVX2/baseline
 ones, and OpenBLAS picks its kernels per CPU.
 

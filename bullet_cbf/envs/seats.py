@@ -47,9 +47,9 @@ overridden by its keyword:
   (seeds 100–119, :mod:`bullet_cbf.experiments.rl`): with 10 the sweep over constant
   speeds peaks inside the range, at 20 m/s (return 1.9, no collision); 22.5 and 25 m/s
   collide in 6 and 5 of 20 trials, the slower constants pay the time.
-* ``"progress"`` — the reward before issue 28 (``time_weight`` 0): progress 1 [1/m],
-  comfort 0.1, deviation 0.1, collision and off road 100, goal 0; the earlier numbers
-  (README, ``examples/train_ppo.py``) were measured with it.
+* ``"progress"`` — no time term (``time_weight`` 0): progress 1 [1/m], comfort 0.1,
+  deviation 0.1, collision and off road 100, goal 0; the numbers of
+  ``examples/train_ppo.py`` (``docs/rl.md``) were measured with it.
 
 **Cost** per step, the safe-RL convention (Safety-Gymnasium, OmniSafe): ``info["cost"]``
 is the sum of three indicators, ``info["cost_terms"]`` holds them::

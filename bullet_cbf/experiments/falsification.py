@@ -24,7 +24,8 @@ from bullet_cbf.batch.options import BatchOptions
 from bullet_cbf.batch.store import BatchError
 
 DEFAULT_SPACE = "ramp_paper_form"
-"""The shipped space of the README's table: the paper's form at the paper's ramp spawn."""
+"""The shipped space of the samplers' table (``docs/falsification.md``): the paper's form
+at the paper's ramp spawn."""
 BUDGET = 200
 """Evaluations per search (``--trials``), as the issue asks."""
 SEARCHES = 3

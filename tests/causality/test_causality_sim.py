@@ -4,9 +4,9 @@ Measured with acceleration-level drivers (``barrier = "hocbf"``, lag 15, gate h 
 seeds 0-2: s5 constrained in 3/3 trials (by s4 and s6), AUC 0.955 over all pair-ticks,
 0.938 (ring, 19 positives) and 0.911 (merging, 75 positives), no collision, 90
 infeasible ticks (s5 56, s4 26, s6 8: the acceleration-level condition mostly acts
-through short infeasible episodes whose fallback brakes, see the README); the
-unaligned, ungated index scored 0.53.  The lag was chosen on development seeds
-1000-1005 (AUC 0.962 at 15 against 0.948 at 25).
+through short infeasible episodes whose fallback brakes, see
+docs/barriers-and-safety.md); the unaligned, ungated index scored 0.53.  The lag was
+chosen on development seeds 1000-1005 (AUC 0.962 at 15 against 0.948 at 25).
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ that ``bullet-cbf run`` reproduces exactly, the folder guard, the plots (which i
 controller), several drivers on one study, and a two-node Ray cluster.
 
 Trials are kept short (the space cuts them at 3 s: the cars are at the merge by then),
-the paper's form on both cars, noise-free, as the README's table searches it."""
+the paper's form on both cars, noise-free, as the samplers' table of
+docs/falsification.md searches it."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Loading a scenario refuses bad input early (bullet_cbf.scenario.load, issue 24):
 special files and oversized files before they are read, counts and depths before any
 validation allocates, other encodings by name; and a bare name finds ``./NAME.toml``
-before the shipped scenario of that name, as the README says."""
+before the shipped scenario of that name, as ``docs/outputs.md`` says."""
 
 from __future__ import annotations
 

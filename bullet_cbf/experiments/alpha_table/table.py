@@ -8,7 +8,7 @@ the paper's values and our relative error, and Fig. 2a/2b of one representative 
 into ``OUT/figures`` (``bullet-cbf plot OUT --fig2 [--trial N]`` draws them again, for any
 trial: :func:`rerun_figures`).  The trial is :mod:`.trial` (its names are importable from here),
 the figures :mod:`.figures`; how the trial is set up, what data each method sees and
-why: the README, "The α table (paper Table I)".
+why: ``docs/experiments.md``, "The α table (paper Table I)".
 """
 
 from __future__ import annotations
