@@ -197,17 +197,17 @@ class EventEngine:
             except ValidationError as exc:
                 loc, msg = first_error(exc)
                 where = f"action.{field_path(loc)}" if loc else "action"
-                raise ScenarioError(f"scripts.apply: {where}: {msg}") from None
+                raise ScenarioError(f"event_engine.apply: {where}: {msg}") from None
         elif not isinstance(getattr(action, "type", None), str):
             raise ScenarioError(
-                f"scripts.apply: action: expected a dict or an action model, got "
+                f"event_engine.apply: action: expected a dict or an action model, got "
                 f"{type(action).__name__}"
             )
         vid = getattr(action, "vehicle", None)
         if vid is not None and vid not in sim.agents:
             known = ", ".join(sim.ids)
             raise ScenarioError(
-                f"scripts.apply: action.vehicle: no vehicle '{vid}' (vehicles: {known})"
+                f"event_engine.apply: action.vehicle: no vehicle '{vid}' (vehicles: {known})"
             )
         entry: dict[str, Any] = {
             "t": sim.t,

@@ -55,7 +55,7 @@ def test_misuse_of_a_running_simulation_names_the_call() -> None:
         sim.set_noise(0.5)
     sim.set_noise({"position_std": 1.5})  # what a noise event may change
     assert sim.noise.position_std == 1.5 and sim.sensor.params.position_std == 1.5
-    with pytest.raises(ScenarioError, match=r"^scripts\.apply: action: unknown action type"):
+    with pytest.raises(ScenarioError, match=r"^event_engine\.apply: action: unknown action type"):
         sim.event_engine.apply(sim, {"type": "teleport", "vehicle": "s1"})
     with pytest.raises(ScenarioError, match=r"^run\(until=\.\.\.\): must be a time"):
         sim.run(until=math.nan)
