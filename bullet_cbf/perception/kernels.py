@@ -5,14 +5,14 @@ the batched EKF over them (:func:`ekf_bank_step`, held equal to the step-by-step
 
 Each kernel is a loop over the (observer, target) pairs doing, on the bank's stacked x
 (n, dim) and P (n, dim, dim) (in place where it steps them), the arithmetic of the numpy
-code it replaced (``ctrv_fx``, ``ctrv_jacobian``, ``ctrv_process_noise``,
+functions it stands for (``ctrv_fx``, ``ctrv_jacobian``, ``ctrv_process_noise``,
 ``CtrvModel.report`` / ``acceleration`` of :mod:`bullet_cbf.perception.filters`,
 ``wrap_angle``) in the same order, so the results equal numpy's to rounding: the small
 matrix products are summed left to right (BLAS may group or fuse them) and sin/cos are
 libm's (numpy may use SIMD ones).  ``tests/perception/test_tracker_kernels.py`` holds the two to
 1e-12.  numpy's Cholesky test of positive definiteness is kept exactly: the kernel
 certifies the clear cases and leaves the near-singular ones to numpy
-(:func:`cholesky_verdicts`).  Imported only by the tick (numba costs ~1 s to import).
+(:func:`cholesky_verdicts`).
 """
 
 from __future__ import annotations

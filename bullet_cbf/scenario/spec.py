@@ -70,8 +70,8 @@ class PhysicsSpec(Model):
     step's cost (≈ 5.6 µs each on ≈ 225 µs fixed).  20 is the lowest count that passes
     every physical test (braking to 8 m/s², the ring lap, climbing, contacts; the
     suite) with a margin: at 15 they pass too (only a slow test pinning one seed's
-    min h moved); at 10 the emergency brake no longer reaches 8 m/s² (the probe
-    reported in issue 15).  It was 30 before the fast tick."""
+    min h moved); at 10 the emergency brake falls short of 8 m/s² (CHANGELOG.md has the
+    count's history)."""
 
     @model_validator(mode="after")
     def _divides(self) -> PhysicsSpec:
@@ -146,7 +146,7 @@ class LearningSpec(Model):
     """Delay-embedding length E [ticks]."""
     lag: Annotated[int, Field(ge=0, le=1000)] = 0
     """Alignment [ticks]: tick s is labelled with the index of the window ending at
-    s + lag (0: the window ending at s, the original behaviour)."""
+    s + lag (0: the window ending at s)."""
     gate_closing_speed: Annotated[float, Field(gt=0)] | None = None
     """v_c of the proximity gate [m/s]: the largest relative speed of two cars (None:
     no gate). See the module doc."""
