@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import one_error, read_summary, run_cli, write_ramp
+from cli_helpers import one_error, read_summary, run_cli, write_ramp
 
 from bullet_cbf import control, scenario
 from bullet_cbf.cli import process

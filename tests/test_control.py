@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import ramp_text, read_csv, read_summary, rows_of, run_cli, write_ramp
+from cli_helpers import ramp_text, read_csv, read_summary, rows_of, run_cli, write_ramp
 
 from bullet_cbf import control, scenario
 from bullet_cbf.sim import OVERRUN_STRIKES, Simulation, output

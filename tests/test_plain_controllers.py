@@ -18,7 +18,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from test_scenario_cli import ramp_text, read_csv, rows_of, run_cli, write_ramp
+from cli_helpers import ramp_text, read_csv, rows_of, run_cli, write_ramp
 
 import bullet_cbf  # noqa: F401
 from bullet_cbf import control, scenario

@@ -15,8 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
-from test_scenario_cli import (
+from cli_helpers import (
     RUN_FILES,
     assert_nothing_written,
     one_error,
@@ -24,6 +23,7 @@ from test_scenario_cli import (
     run_cli,
     write_ramp,
 )
+from PIL import Image
 
 import bullet_cbf
 from bullet_cbf import cli, control

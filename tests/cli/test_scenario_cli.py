@@ -5,20 +5,14 @@ the field, and must leave nothing behind; a good run writes trajectory.csv,
 summary.json and snapshot.png, byte-identical for the same scenario and seed.
 
 The CLI runs in-process through :func:`bullet_cbf.cli.main` (fast); one test runs
-``python -m bullet_cbf.cli`` in a subprocess for the real exit status.
-
-A note on the ramp scenario: the shipped ``scenarios/ramp_merge.toml`` is rejected
-by its own overlap check today (see ``test_shipped_scenario_loads_by_name``), so the
-tests that need a runnable ramp merge use :func:`ramp_text`, the shipped text with
-one change: s1 starts 52–60 m (instead of 38–46 m) before the merge point.  The bad
-scenario files are built from that valid text by changing one thing each.
+``python -m bullet_cbf.cli`` in a subprocess for the real exit status.  The bad
+scenario files are built from :func:`cli_helpers.ramp_text` (a runnable ramp merge: see
+``tests/cli_helpers.py``) by changing one thing each.
 """
 
 from __future__ import annotations
 
-import csv
 import hashlib
-import io
 import json
 import math
 import os
@@ -29,6 +23,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import (
+    RUN_FILES,
+    S1_START,
+    assert_nothing_written,
+    edit,
+    one_error,
+    ramp_text,
+    read_csv,
+    read_summary,
+    rows_of,
+    run_cli,
+    write_ramp,
+)
 from PIL import Image
 
 import bullet_cbf
@@ -37,9 +44,6 @@ from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.scenario import ScenarioError
 from bullet_cbf.sim import Simulation, output
 
-SHIPPED_RAMP = SCENARIOS_DIR / "ramp_merge.toml"
-S1_START = "start = { distance_to_merge = [52.0, 60.0] }"
-"""s1's start in :func:`ramp_text` (the shipped 38–46 m is rejected as overlapping)."""
 REQUIRED_COLUMNS = [
     "t", "vehicle", "x", "y", "z", "yaw", "speed", "cmd_speed", "steer",
     "est_x", "est_y", "est_vx", "est_vy",
@@ -50,69 +54,6 @@ SUMMARY_KEYS = [
 ]  # fmt: skip
 CONTROL_RATE = 20.0
 """control_rate of both shipped scenarios [Hz]."""
-
-
-RUN_FILES = [
-    "causality.csv", "learning.csv", "scenario.toml", "snapshot.png", "summary.json",
-    "trajectory.csv",
-]  # fmt: skip
-"""What ``run`` writes for a scenario with a ``[learning]`` target (both shipped ones)."""
-
-
-# -- helpers ---------------------------------------------------------------------------
-def ramp_text() -> str:
-    """The shipped ramp_merge.toml with s1 moved to 52–60 m before the merge (valid)."""
-    text = SHIPPED_RAMP.read_text()
-    head, sep, last = text.rpartition("[[vehicles]]")
-    assert sep and 'id = "s1"' in last, "ramp_merge.toml: the last vehicle should be s1"
-    last, n = re.subn(r"start = \{[^}]*\}", S1_START, last, count=1)
-    assert n == 1, "ramp_merge.toml: s1 has no inline start table"
-    return head + sep + last
-
-
-def edit(text: str, old: str, new: str) -> str:
-    """Replace the first ``old`` (which must be there) by ``new``."""
-    assert old in text, f"{old!r} not in the scenario text"
-    return text.replace(old, new, 1)
-
-
-def write_ramp(folder: Path, text: str | None = None, name: str = "ramp_merge.toml") -> Path:
-    path = folder / name
-    path.write_text(ramp_text() if text is None else text)
-    return path
-
-
-def run_cli(capsys: pytest.CaptureFixture[str], *argv: object) -> tuple[int, str, str]:
-    rc = cli.main([str(a) for a in argv])
-    cap = capsys.readouterr()
-    return rc, cap.out, cap.err
-
-
-def one_error(err: str) -> str:
-    """The single error line on stderr (without the 'bullet-cbf: error: ' prefix)."""
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1, f"expected exactly one message, got:\n{err}"
-    assert lines[0].startswith("bullet-cbf: error: "), lines[0]
-    return lines[0].removeprefix("bullet-cbf: error: ")
-
-
-def assert_nothing_written(out: Path, keep: set[str]) -> None:
-    """``out`` was not created and its parent holds only the ``keep`` files."""
-    assert not out.exists()
-    left = {p.name for p in out.parent.iterdir()}
-    assert left == keep, f"stray files: {sorted(left - keep)}"
-
-
-def read_csv(folder: Path) -> list[dict[str, str]]:
-    return list(csv.DictReader(io.StringIO((folder / "trajectory.csv").read_text())))
-
-
-def read_summary(folder: Path) -> dict:
-    return json.loads((folder / "summary.json").read_text())
-
-
-def rows_of(rows: list[dict[str, str]], vehicle: str) -> list[dict[str, str]]:
-    return [r for r in rows if r["vehicle"] == vehicle]
 
 
 @pytest.fixture

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import one_error, run_cli, write_ramp
+from cli_helpers import one_error, run_cli, write_ramp
 
 from bullet_cbf.experiments.alpha_table.table import ALPHA_TABLE_LAYOUT
 from bullet_cbf.experiments.causality_report import CAUSALITY_LAYOUT

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import one_error, run_cli
+from cli_helpers import one_error, run_cli
 
 SPACE = """scenario = "ramp_merge_paper"
 [overrides]

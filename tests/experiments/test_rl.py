@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import one_error, run_cli
+from cli_helpers import one_error, run_cli
 
 from bullet_cbf import scenario
 from bullet_cbf.experiments import rl

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import one_error, run_cli
+from cli_helpers import one_error, run_cli
 
 from bullet_cbf.falsify.objective import evaluate, run_folder_objective
 from bullet_cbf.falsify.search import evaluation_text, open_study, search

@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import assert_nothing_written, one_error, run_cli
+from cli_helpers import assert_nothing_written, one_error, run_cli
 
 from bullet_cbf import scenario
 from bullet_cbf.falsify.space import (

@@ -9,7 +9,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import one_error, run_cli, write_ramp
+from cli_helpers import one_error, run_cli, write_ramp
 
 from bullet_cbf import batch, cli
 

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import one_error, ramp_text, run_cli
+from cli_helpers import one_error, ramp_text, run_cli
 
 from bullet_cbf import scenario
 from bullet_cbf.paths import SCENARIOS_DIR

@@ -62,7 +62,7 @@ BASE_TEXT = (SCENARIOS_DIR / "ramp_merge.toml").read_text().replace(
     "start = { distance_to_merge = [38.0, 46.0] }\nspeed = 20.0\nalpha",
     "start = { distance_to_merge = [52.0, 60.0] }\nspeed = 20.0\nalpha",
 ) + EVENTS
-"""The shipped ramp with s1 moved back (as in test_scenario_cli) and three events."""
+"""The shipped ramp with s1 moved back (as in cli_helpers.ramp_text) and three events."""
 BASE = tomllib.loads(BASE_TEXT)
 ROUNDABOUT = tomllib.loads((SCENARIOS_DIR / "roundabout.toml").read_text())
 

@@ -14,7 +14,7 @@ import stat
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import RUN_FILES, one_error, read_summary, run_cli, write_ramp
+from cli_helpers import RUN_FILES, one_error, read_summary, run_cli, write_ramp
 
 from bullet_cbf import cli
 from bullet_cbf.sim import output

@@ -15,7 +15,7 @@ import gc
 import math
 
 import pytest
-from test_scenario_cli import ramp_text
+from cli_helpers import ramp_text
 
 import bullet_cbf
 from bullet_cbf import scenario
@@ -73,7 +73,7 @@ def test_misuse_of_a_running_simulation_names_the_call() -> None:
 
 
 def test_a_duration_shorter_than_one_tick_is_refused_everywhere(tmp_path, capsys) -> None:
-    from test_scenario_cli import one_error, run_cli, write_ramp
+    from cli_helpers import one_error, run_cli, write_ramp
 
     with pytest.raises(ScenarioError, match=r"^duration: 1e-09 s is shorter than one control"):
         Simulation(ramp(), duration=1e-9)
