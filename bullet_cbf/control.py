@@ -4,9 +4,9 @@ A controller decides, once per control tick, the desired speed along its car's
 route [m/s]; the low level (:mod:`bullet_cbf.world.lowlevel`) turns that into wheel
 torques and steering.  A spec is one of
 
-* a registered name (``nominal``, ``constant``, ``cbf_qp``, ``impact_aware``, ``idm``)
-  — the built-ins are files in the shipped ``controllers/`` folder;
-* an import string ``package.module:Class``;
+* a registered name (``nominal``, ``constant``, ``scripted``, ``cbf_qp``, ``impact_aware``,
+  ``idm``): the built-ins, classes of :mod:`bullet_cbf.controllers` (:data:`BUILTIN`);
+* an import string ``package.module:Class`` (``bullet_cbf.controllers:CbfQp`` too);
 * a file ``path/to/file.py:Class`` (a relative path in a scenario file is relative to
   the scenario file's folder; on the command line, to the current folder);
 * a name registered by a third party in the entry-point group ``bullet_cbf.controllers``.
@@ -41,24 +41,39 @@ from bullet_cbf.containment import (  # noqa: F401 (the time budget is part of t
     time_budget,
 )
 from bullet_cbf.observation import Observation, TickArrays
-from bullet_cbf.paths import CONTROLLERS_DIR
 
 ENTRY_POINT_GROUP = "bullet_cbf.controllers"
 
 BUILTIN = {
-    "nominal": "nominal.py:Nominal",
-    "constant": "constant.py:Constant",
-    "scripted": "constant.py:Scripted",
-    "cbf_qp": "cbf_qp.py:CbfQp",
-    "impact_aware": "impact_aware.py:ImpactAware",
-    "idm": "idm.py:Idm",
+    "nominal": "bullet_cbf.controllers.nominal:Nominal",
+    "constant": "bullet_cbf.controllers.constant:Constant",
+    "scripted": "bullet_cbf.controllers.constant:Scripted",
+    "cbf_qp": "bullet_cbf.controllers.cbf_qp:CbfQp",
+    "impact_aware": "bullet_cbf.controllers.impact_aware:ImpactAware",
+    "idm": "bullet_cbf.controllers.idm:Idm",
 }
-"""Registered names → files in the shipped ``controllers/`` folder."""
+"""Registered names → import strings of the built-ins (:mod:`bullet_cbf.controllers`).
+They are imported by name when a spec names them (never by this module's import), so
+the package's import graph has no edge from here to the controllers built on it."""
 
 MOVED = {"bullet_cbf.alpha_table:PaceCar": "bullet_cbf.experiments.alpha_table.trial:PaceCar"}
 """Import strings that scenario texts stored before a class moved name, and where it is
 now: batch folders of ``reproduce alpha-table`` written before the package was split into
 subpackages keep loading."""
+
+MOVED_FILES = {
+    "nominal.py:Nominal": BUILTIN["nominal"],
+    "constant.py:Constant": BUILTIN["constant"],
+    "constant.py:Scripted": BUILTIN["scripted"],
+    "cbf_qp.py:CbfQp": BUILTIN["cbf_qp"],
+    "impact_aware.py:ImpactAware": BUILTIN["impact_aware"],
+    "idm.py:Idm": BUILTIN["idm"],
+}
+"""The built-ins as files of the shipped ``controllers/`` folder, before they became the
+package :mod:`bullet_cbf.controllers`, and their import strings now.  A spec
+``…/controllers/cbf_qp.py:CbfQp`` (relative or absolute: a scenario text, a batch
+folder's manifest or a counterexample file may hold one) whose file no longer exists
+names the package's class; a file that exists is loaded as it is."""
 
 
 class ControllerError(ValueError):
@@ -184,8 +199,7 @@ def resolve(spec: str, base: Path | None = None) -> type:
 def _named(spec: str, base: Path | None) -> Any:
     """What ``spec`` names, before it is checked to be a controller."""
     if spec in BUILTIN:
-        file, cls = BUILTIN[spec].split(":")
-        return getattr(_load_file(CONTROLLERS_DIR / file), cls)
+        return _imported(BUILTIN[spec])
     eps = _entry_points()
     if spec in eps:
         try:
@@ -200,22 +214,41 @@ def _named(spec: str, base: Path | None) -> Any:
         known = sorted(set(BUILTIN) | set(eps))
         raise ControllerError(f"unknown controller '{spec}' (known: {', '.join(known)})")
     target, cls_name = spec.rsplit(":", 1)
-    if target.endswith(".py"):
-        path = Path(target)
-        module = _load_file(path if base is None or path.is_absolute() else base / path)
-    else:
-        try:
-            module = importlib.import_module(target)
-        except BaseException as exc:
-            if not contained(exc):
-                raise
-            raise ControllerError(
-                f"cannot import controller module '{target}': {_said(exc)}"
-            ) from exc
+    if not target.endswith(".py"):
+        return _imported(spec)
+    path = Path(target)
+    path = path if base is None or path.is_absolute() else base / path
+    moved = _moved_file(path, cls_name)
+    if moved is not None:
+        return _imported(moved)
+    return _attribute(_load_file(path), spec, cls_name)
+
+
+def _imported(spec: str) -> Any:
+    """What the import string ``package.module:Name`` names."""
+    target, name = spec.rsplit(":", 1)
     try:
-        return getattr(module, cls_name)
+        module = importlib.import_module(target)
+    except BaseException as exc:
+        if not contained(exc):
+            raise
+        raise ControllerError(f"cannot import controller module '{target}': {_said(exc)}") from exc
+    return _attribute(module, spec, name)
+
+
+def _attribute(module: Any, spec: str, name: str) -> Any:
+    try:
+        return getattr(module, name)
     except AttributeError:
-        raise ControllerError(f"controller '{spec}': no class '{cls_name}'") from None
+        raise ControllerError(f"controller '{spec}': no class '{name}'") from None
+
+
+def _moved_file(path: Path, cls_name: str) -> str | None:
+    """The import string of :data:`MOVED_FILES` that a missing ``controllers/<file>.py``
+    of a built-in stands for (None: ``path`` is to be loaded as a file)."""
+    if path.parent.name != "controllers" or path.is_file():
+        return None
+    return MOVED_FILES.get(f"{path.name}:{cls_name}")
 
 
 def create(spec: str, params: dict[str, Any] | None = None, base: Path | None = None) -> Any:

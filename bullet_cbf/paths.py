@@ -1,4 +1,8 @@
-"""Where the shipped assets, scenarios and controllers live (wheel or checkout)."""
+"""Where the shipped assets, scenarios and example controllers live (wheel or checkout).
+
+The example controllers (``controllers/``: ``template.py``) are files a user
+copies and names by path; the built-ins are the package :mod:`bullet_cbf.controllers`.
+"""
 
 from __future__ import annotations
 

@@ -186,10 +186,20 @@ LAYERS = {
         "bullet_cbf.bench",
         "bullet_cbf.envs",
     ),
+    "bullet_cbf.controllers": (
+        "bullet_cbf.sim",
+        "bullet_cbf.batch",
+        "bullet_cbf.experiments",
+        "bullet_cbf.figures",
+        "bullet_cbf.bench",
+        "bullet_cbf.envs",
+        "bullet_cbf.falsify",
+        "bullet_cbf.cli",
+    ),
 }
 """Package → what it must not import (the README's "Layout"): the schema knows nothing
 of the runtime, the world and perception nothing of scenarios, the simulation nothing of
-what is built on it."""
+what is built on it, the built-in controllers nothing but the protocol and the formulas."""
 
 
 def test_the_layers_import_one_way() -> None:
@@ -202,6 +212,24 @@ def test_the_layers_import_one_way() -> None:
         if t.startswith(banned)
     ]
     assert wrong == []
+
+
+USES_BUILTINS = {"bullet_cbf.envs.safety", "bullet_cbf.bench.qp"}
+"""The only modules outside :mod:`bullet_cbf.controllers` that import a built-in: the
+safety filter solves the ``cbf_qp`` driver's QP, the QP benchmark times both drivers'.
+The rest reaches a controller through its spec (:func:`bullet_cbf.control.resolve`),
+when a run, a batch or a video names it: reading or plotting results never imports one."""
+
+
+def test_the_built_in_controllers_are_imported_only_where_they_are_used() -> None:
+    users = {
+        m
+        for m, targets in graph().items()
+        if not m.startswith("bullet_cbf.controllers")
+        and any(t == "bullet_cbf.controllers" or t.startswith("bullet_cbf.controllers.")
+                for t in targets)
+    }  # fmt: skip
+    assert users == USES_BUILTINS
 
 
 def test_batch_folders_from_before_the_layout_still_name_their_controller() -> None:

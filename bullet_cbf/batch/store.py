@@ -193,9 +193,10 @@ def _installed_from() -> dict[str, Any]:
 
 
 def code_sha256(package: Path | None = None, controllers: Path | None = None) -> str:
-    """sha256 over the Python sources of the package, every subpackage included, and of
-    the shipped controllers (default: this installation's); each file is hashed with its
-    path relative to its root."""
+    """sha256 over the Python sources of the package, every subpackage included (the
+    built-in controllers, :mod:`bullet_cbf.controllers`, too), and of the shipped example
+    controllers (``controllers/``, which a scenario may name by path) (default: this
+    installation's); each file is hashed with its path relative to its root."""
     import hashlib
 
     from bullet_cbf.paths import CONTROLLERS_DIR

@@ -28,7 +28,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bullet_cbf import control
+from bullet_cbf.controllers.cbf_qp import CbfQp
+from bullet_cbf.controllers.impact_aware import ImpactAware
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, SelfState
 from bullet_cbf.qp import DEFAULT_SOLVER, SOLVER_OPTIONS, SpeedQp, solve_closed_form
 
@@ -141,10 +142,10 @@ def bench(n: int = 2000, seed: int = 0) -> dict:
     controllers = {
         # the drivers' CasADi path (their default, "interval", is the closed form, timed
         # per tick in the loop benchmark)
-        "cbf_qp": control.create("cbf_qp", {"solver": DEFAULT_SOLVER}),
-        "impact_aware": control.create("impact_aware"),
-        "cbf_qp_paper": control.create("cbf_qp", {"solver": DEFAULT_SOLVER}),
-        "impact_aware_paper": control.create("impact_aware"),
+        "cbf_qp": CbfQp(solver=DEFAULT_SOLVER),
+        "impact_aware": ImpactAware(),
+        "cbf_qp_paper": CbfQp(solver=DEFAULT_SOLVER),
+        "impact_aware_paper": ImpactAware(),
     }
     ipopt = IpoptSpeedQp(NEIGHBOURS)
     out: dict[str, Any] = {"n": n, "neighbours": NEIGHBOURS, "solver": DEFAULT_SOLVER}

@@ -6,7 +6,7 @@ For the agent's desired speed a [m/s] the filter solves
          s.t.  row_k(s) ≥ 0   for every neighbour k the ego estimates (not behind)
                s in the command bounds
 
-— the problem of the ``cbf_qp`` driver (``controllers/cbf_qp.py``) with a in place
+— the problem of the ``cbf_qp`` driver (:class:`~bullet_cbf.controllers.CbfQp`) with a in place
 of its nominal speed, solved by that very controller (built once, re-solved each
 tick; CasADi DAQP).  The rows are the ego's barrier form (``barrier``, default the
 ego's own from the scenario, ``brake`` on the shipped ones since issue 26, ``hocbf``
@@ -81,6 +81,7 @@ from numpy.typing import ArrayLike
 
 from bullet_cbf import control
 from bullet_cbf.cbf import BARRIERS, DEFAULT_Q
+from bullet_cbf.controllers.cbf_qp import CbfQp
 from bullet_cbf.observation import Observation
 from bullet_cbf.qp import command_bounds
 
@@ -134,7 +135,7 @@ class CbfCertifier:
         """Barrier form of the rows (None: the car's own, ``obs.barrier``)."""
         self.tol = float(tol)
         """Smallest |s − a| reported as a modification [m/s]."""
-        self.qp = control.create("cbf_qp", {"q": q, "solver": solver})
+        self.qp = CbfQp(q=q, solver=solver)
 
     def certify_action(self, obs: Observation, speed: float) -> tuple[float, dict[str, Any]]:
         """(command applied [m/s], report) for a desired ``speed`` given the car's ``obs``."""

@@ -133,7 +133,7 @@ def test_plotting_a_falsify_folder_imports_no_controller(tmp_path: Path) -> None
         "from bullet_cbf.paths import CONTROLLERS_DIR\n"
         f"print(len(plot_folder(Path({str(out)!r}))))\n"
         "bad = [m for m, mod in list(sys.modules.items()) if str(getattr(mod, '__file__', '')"
-        ").startswith(str(CONTROLLERS_DIR))]\n"
+        ").startswith(str(CONTROLLERS_DIR)) or m.startswith('bullet_cbf.controllers')]\n"
         "assert not bad, bad\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env())

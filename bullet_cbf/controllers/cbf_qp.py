@@ -147,8 +147,14 @@ class CbfQp(Controller):
         return Decision(speed=x, infeasible=False, emergency_brake=False, info=info)
 
     def batch_key(self) -> tuple | None:
-        """Interval drivers with the same q and tolerance decide together (one call a tick)."""
+        """Interval drivers with the same q and tolerance decide together (one call a tick).
+
+        A subclass that overrides :meth:`act` but not :meth:`act_batch` decides alone,
+        through its own ``act`` (the batch would not know of its change)."""
         if self.params.solver != "interval":
+            return None
+        cls = type(self)
+        if cls.act is not CbfQp.act and cls.act_batch.__func__ is CbfQp.act_batch.__func__:
             return None
         return (self.params.q, self.params.active_tol)
 
