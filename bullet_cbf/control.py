@@ -73,7 +73,8 @@ MOVED_FILES = {
 package :mod:`bullet_cbf.controllers`, and their import strings now.  A spec
 ``…/controllers/cbf_qp.py:CbfQp`` (relative or absolute: a scenario text, a batch
 folder's manifest or a counterexample file may hold one) whose file no longer exists
-names the package's class; a file that exists is loaded as it is."""
+names the package's class; a file that exists is loaded as it is (the shipped
+``controllers/idm.py`` is an example that still defines ``Idm``)."""
 
 
 class ControllerError(ValueError):

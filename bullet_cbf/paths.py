@@ -1,6 +1,6 @@
 """Where the shipped assets, scenarios and example controllers live (wheel or checkout).
 
-The example controllers (``controllers/``: ``template.py``) are files a user
+The example controllers (``controllers/``: ``template.py``, ``idm.py``) are files a user
 copies and names by path; the built-ins are the package :mod:`bullet_cbf.controllers`.
 """
 

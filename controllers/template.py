@@ -22,7 +22,7 @@ No base class is needed: the simulation drives any object with a callable
 * ``Params``, ``batch_key`` and ``act_batch`` — subclass
   :class:`bullet_cbf.control.Controller` for parameters validated by a pydantic model (an
   unknown or out-of-range parameter is an error at load, naming it), or subclass a
-  built-in (:mod:`bullet_cbf.controllers`).
+  built-in (:mod:`bullet_cbf.controllers`; ``controllers/idm.py`` is an example).
 
 ``act`` is handed a :class:`bullet_cbf.observation.Observation`: the car's own state
 (``obs.me``: position, speed, route tangent, curvature speed limit, ...), the *estimated*

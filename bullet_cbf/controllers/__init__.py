@@ -23,7 +23,7 @@ own controller may subclass one::
 
 and is named by its file (``controller = "cautious.py:Cautious"``).  The examples a user
 copies are files outside the package, in the shipped ``controllers/`` folder
-(``template.py``: a plain class).
+(``template.py``: a plain class; ``idm.py``: a subclass of :class:`Idm`).
 
 The classes are imported on first use (``from bullet_cbf.controllers import CbfQp``
 imports ``cbf_qp`` only): nothing here runs until a controller is named, and

@@ -1,16 +1,8 @@
 """Intelligent Driver Model (Treiber, Hennecke & Helbing 2000): a car-following baseline.
 
-This file is also the example to copy when writing your own controller:
-
-1. subclass :class:`bullet_cbf.control.Controller`;
-2. list the parameters in a nested ``Params`` (pydantic, units in the description;
-   a scenario that sets an unknown parameter is rejected with its name);
-3. implement ``act(obs) -> float | Decision`` returning the desired speed [m/s]
-   along the route.  Use only what ``obs`` gives you: your own state and the
-   *estimated* states of the others.
-
-Import from ``bullet_cbf.*`` with absolute imports: controller files are loaded by
-file path, not as a package.
+Registered as ``idm``.  The shipped ``controllers/idm.py`` is the example to copy of a
+controller built on this one (a subclass, loaded by its file path);
+``controllers/template.py`` is one written from scratch.
 
 IDM acceleration towards the desired speed v0 with a leader at gap g:
 

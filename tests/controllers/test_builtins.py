@@ -2,8 +2,8 @@
 subclassable from a user's file, named by name, import string, path and entry point, and
 the specs stored before they moved (``…/controllers/cbf_qp.py:CbfQp``) still load.
 
-The shipped ``controllers/`` folder holds the example a user copies (``template.py``).
-``import bullet_cbf`` and plotting a folder
+The shipped ``controllers/`` folder holds the examples a user copies (``template.py``,
+``idm.py``); they run as named by path.  ``import bullet_cbf`` and plotting a folder
 import none of the controllers.
 """
 
@@ -183,7 +183,8 @@ def test_a_stored_path_to_an_old_shipped_file_names_the_built_in(old: str, tmp_p
     assert control.resolve(f"{tmp_path / 'old_checkout' / file}:{name}") is want
     wheel = tmp_path / "site-packages" / "bullet_cbf" / "_shipped" / file
     assert control.resolve(f"{wheel}:{name}") is want
-    assert control.resolve(f"{CONTROLLERS_DIR / file.split('/')[1]}:{name}") is want
+    if name != "Idm":  # the shipped folder holds the example idm.py (below)
+        assert control.resolve(f"{CONTROLLERS_DIR / file.split('/')[1]}:{name}") is want
 
 
 def test_a_path_that_is_no_old_built_in_is_still_a_missing_file(tmp_path: Path) -> None:
@@ -231,6 +232,25 @@ def test_a_batch_folder_storing_an_old_path_reruns(
     with Simulation(again.scenario, seed=again.seed, controllers=again.controllers) as sim:
         sim.step()
         assert type(sim.agents["s1"].controller) is control.resolve("cbf_qp")
+
+
+def test_the_shipped_examples_run_by_path() -> None:
+    """``controllers/idm.py:Idm`` drives as ``idm``; its ``PatientIdm`` and the template's
+    ``MyController`` run without an error."""
+    runs = {}
+    for spec in ("idm", "controllers/idm.py:Idm", "controllers/idm.py:PatientIdm",
+                 "controllers/template.py:MyController"):  # fmt: skip
+        path_spec = spec if ":" not in spec else f"{CONTROLLERS_DIR.parent / spec}"
+        sc = scenario.loads(ramp_text(), "ramp.toml")
+        with Simulation(sc, seed=5, duration=1.0, controllers={"s1": path_spec}) as sim:
+            runs[spec] = output.trajectory_csv(sim.run())
+            assert sim.controller_errors == [], spec
+    assert runs["idm"] == runs["controllers/idm.py:Idm"]
+    assert runs["controllers/template.py:MyController"] != runs["idm"]
+    patient = control.create(
+        f"{CONTROLLERS_DIR / 'idm.py'}:PatientIdm", {"horizon": 30.0, "s0": 3.0}
+    )
+    assert (patient.params.T, patient.params.horizon, patient.params.s0) == (2.5, 30.0, 3.0)
 
 
 def test_plotting_a_run_folder_imports_no_controller(
