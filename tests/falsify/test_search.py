@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_scenario_cli import one_error, run_cli
+from cli_helpers import one_error, run_cli
 
 from bullet_cbf.falsify.objective import evaluate, run_folder_objective
 from bullet_cbf.falsify.search import evaluation_text, open_study, search
@@ -134,7 +134,7 @@ def test_plotting_a_falsify_folder_imports_no_controller(tmp_path: Path) -> None
         "from bullet_cbf.paths import CONTROLLERS_DIR\n"
         f"print(len(plot_folder(Path({str(out)!r}))))\n"
         "bad = [m for m, mod in list(sys.modules.items()) if str(getattr(mod, '__file__', '')"
-        ").startswith(str(CONTROLLERS_DIR))]\n"
+        ").startswith(str(CONTROLLERS_DIR)) or m.startswith('bullet_cbf.controllers')]\n"
         "assert not bad, bad\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env())
