@@ -189,22 +189,3 @@ def decide(qp, h: float, g: float, a: NDArray, c: NDArray, lbx: float, ubx: floa
         return res.x, False, res.active(tol), res.status
     s = min(max(least_violation(a, c, lbx, ubx), lo), bound)
     return s, True, violated(a, c, s, tol), "override"
-
-
-def brake_info(nominal, count, status, t_us, x, override, bound, bad, n_active, active) -> dict:
-    """A ``brake``-form decision's ``info``: the usual fields, never infeasible, plus
-    ``override``, ``certificate_bound`` [m/s] and ``certificate_violations`` (rows whose
-    certificate even the brake fails)."""
-    return {
-        "nominal_speed": nominal,
-        "n_constraints": count,
-        "status": status,
-        "solve_time_us": t_us,
-        "infeasible": False,
-        "override": bool(override),
-        "certificate_bound": float(bound),
-        "certificate_violations": int(bad),
-        "n_active": n_active,
-        "active": active,
-        "speed": float(x),
-    }

@@ -89,7 +89,8 @@ class Params(BaseModel):
 
 @dataclass
 class Decision:
-    """A controller's output for one tick."""
+    """A controller's output for one tick: what the simulation reads are its typed fields;
+    ``info`` is the controller's own, for whoever inspects it (never read by the loop)."""
 
     speed: float
     """Desired speed along the route [m/s]."""
@@ -97,8 +98,25 @@ class Decision:
     """True when the safety QP had no solution (counted and flagged)."""
     emergency_brake: bool | None = None
     """Emergency brake this tick; None: brake exactly when ``infeasible``."""
+    active: tuple[str, ...] = ()
+    """Ids of the cars whose CBF rows bind at the answer (infeasible: the rows it cannot
+    meet): the ``active`` column of ``trajectory.csv`` and the ground truth the causality
+    evaluation scores against.  A ``;``-joined string is read as those ids."""
+    nominal_speed: float | None = None
+    """The speed wanted before safety [m/s] (the ``nominal_speed`` column; None: the
+    car's cruise speed)."""
+    override: bool = False
+    """``brake`` form: the certificate overrode the behaviour rows (``override_steps``)."""
+    certificate_violation: bool = False
+    """``brake`` form: even the brake fails a certificate (``certificate_violations``)."""
     info: dict[str, Any] = field(default_factory=dict)
-    """Extra per-tick log fields (active constraints, solve time, ...)."""
+    """The controller's own per-tick details (row counts, solver status, ...)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.active, str):
+            self.active = tuple(k for k in self.active.split(";") if k)
+        else:
+            self.active = tuple(self.active)
 
 
 class Controller(ABC):

@@ -388,9 +388,3 @@ def behind(p_i: ArrayLike, t_i: ArrayLike, p_k: ArrayLike) -> NDArray:
 def ahead(obs: Observation, p: ArrayLike) -> NDArray:
     """The neighbours at positions ``p`` that the observing car keeps rows against."""
     return ~behind(obs.me.position, obs.me.tangent, p)
-
-
-def active_ids(ids: list[str], idx: ArrayLike) -> tuple[int, str]:
-    """(count, ';'-joined ids) of the rows ``idx`` — the per-tick activity label."""
-    names = [ids[k] for k in np.asarray(idx, dtype=int)]
-    return len(names), ";".join(names)

@@ -159,8 +159,8 @@ def test_cbf_qp_merge_respects_the_barrier():
     d = control.create("cbf_qp").act(obs)
     assert not d.infeasible
     assert constraint_at(obs, d.speed, "car1") >= -1e-6
-    assert d.speed < 20.0 and d.info["active"] == "car1" and d.info["n_active"] == 1
-    assert d.info["nominal_speed"] == 20.0 and d.info["solve_time_us"] > 0
+    assert d.speed < 20.0 and d.active == ("car1",) and d.info["n_active"] == 1
+    assert d.nominal_speed == 20.0 and d.info["solve_time_us"] > 0
 
 
 def hocbf_margin(obs: Observation, s: float, k: str) -> float:
@@ -180,7 +180,7 @@ def test_hocbf_cbf_qp_merge_brakes_within_the_box():
     lo, hi = command_bounds(obs)
     assert not d.infeasible and lo <= d.speed < 20.0 and (lo, hi) == (16.5, 21.5)
     assert hocbf_margin(obs, d.speed, "car1") >= -1e-6
-    assert d.info["active"] == "car1"
+    assert d.active == ("car1",)
 
 
 def test_infeasible_fallback_brakes_only_when_braking_helps():
@@ -210,7 +210,7 @@ def test_cbf_qp_head_on_respects_the_barrier():
     d = control.create("cbf_qp").act(obs)
     for k in ("car1", "car2"):
         assert constraint_at(obs, d.speed, k) >= -1e-6
-    assert d.speed < 20.0 and d.info["active"] == "car1"
+    assert d.speed < 20.0 and d.active == ("car1",)
 
 
 def several_neighbours() -> Observation:
@@ -229,7 +229,7 @@ def test_impact_aware_without_c2_is_the_cbf_qp():
     base = control.create("cbf_qp").act(obs)
     ia = control.create("impact_aware", {"c2": 0.0}).act(obs)
     assert ia.speed == pytest.approx(base.speed, abs=1e-9)
-    assert ia.info["active"] == base.info["active"] and ia.infeasible == base.infeasible
+    assert ia.active == base.active and ia.infeasible == base.infeasible
 
 
 def test_solver_choice_does_not_change_the_answer():
@@ -283,7 +283,7 @@ def test_impact_aware_keeps_its_row_against_a_car_behind():
     obs = make_obs(speed=1.0, nominal=1.0, others={"tgt": ((-6.0, -1.5), (6.0, 0.0))})
     d = control.create("impact_aware", {"c2": 0.0}).act(obs)
     assert d.info["n_constraints"] == 1 and not d.info["infeasible"]
-    assert d.info["active"] == "tgt" and d.speed > 1.0
+    assert d.active == ("tgt",) and d.speed > 1.0
 
 
 @pytest.mark.parametrize(

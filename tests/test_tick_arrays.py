@@ -44,13 +44,13 @@ def test_batched_drivers_decide_as_each_car_alone(monkeypatch, name, form, secon
             assert dec.infeasible == alone.infeasible == casadi.infeasible
             assert dec.speed == pytest.approx(alone.speed, rel=0, abs=1e-12)
             assert abs(dec.speed - casadi.speed) <= 1e-6
-            assert dec.info["active"] == alone.info["active"]
+            assert dec.active == alone.active
             assert dec.info["n_constraints"] == alone.info["n_constraints"]
             assert dec.emergency_brake == alone.emergency_brake
-            assert dec.info.get("override") == alone.info.get("override")
+            assert dec.override == alone.override
             counts["decisions"] += 1
             counts["infeasible"] += dec.infeasible
-            counts["active"] += bool(dec.info["active"])
+            counts["active"] += bool(dec.active)
         return out
 
     monkeypatch.setattr(cls, "act_batch", classmethod(checking))

@@ -12,7 +12,7 @@ with the car's own safety behaviour vector α [1/s] (``obs.alpha``) and h scaled
 R² (:mod:`bullet_cbf.cbf`).  The row is the car's barrier form (``obs.barrier``):
 ``paper`` — ḣ_ik(s) + α·H(h_ik) ≥ 0 with v_i = s·t_i; ``hocbf`` (default) — the
 same ψ_ik = ḣ_ik + α·H(h_ik) enforced at acceleration level,
-ψ̇_ik(s) + βψ_ik + γψ_ik³ ≥ 0 (:func:`bullet_cbf.cbf.hocbf_rows`).  Neighbours are the
+ψ̇_ik(s) + βψ_ik + γψ_ik³ ≥ 0 (:func:`bullet_cbf.cbf.row`).  Neighbours are the
 *estimates* in ``obs.others``.
 
 Where the acceleration limits live: NOT in this QP.  Per-tick bounds
@@ -28,7 +28,7 @@ Infeasible ⇒ ``Decision(speed=0.0, infeasible=True)``: the low level treats it
 an emergency brake (the paper's fallback).  In the ``brake`` form (:mod:`bullet_cbf.backup`)
 no tick is infeasible: the braking-distance certificates are hard upper bounds that always
 admit the brake command, the hocbf rows are the behaviour, and a tick at which they cannot
-be met inside the certificate's set is an *override* (``info["override"]``).
+be met inside the certificate's set is an *override* (``Decision.override``).
 
 How it is solved (``solver``): the QP has one variable, so its feasible set is an
 interval and the answer is s̄ clipped onto it.  The default ``"interval"`` computes
@@ -48,14 +48,14 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from bullet_cbf import backup
+from bullet_cbf import backup, backup_kernels, kernels
 from bullet_cbf.cbf import BOX_ABOVE, BOX_BELOW, DEFAULT_Q
 from bullet_cbf.control import Controller, Decision, Params
+from bullet_cbf.decisions import active_ids, brake_decision, qp_decision
 from bullet_cbf.observation import Observation, TickArrays
 from bullet_cbf.qp import (
     Solver,
     SpeedQp,
-    active_ids,
     command_bounds,
     fallback,
     observation_rows,
@@ -111,22 +111,12 @@ class CbfQp(Controller):
             res = solve_closed_form(2.0, -2.0 * nominal, a, c, lo, hi)
         else:
             res = self.qp.solve(2.0, -2.0 * nominal, a, c, lo, hi)
-        info = {
-            "nominal_speed": nominal,
-            "n_constraints": len(ids),
-            "status": res.status,
-            "solve_time_us": res.solve_time_us,
-            "infeasible": not res.feasible,
-        }
+        row = (nominal, len(ids), res.status, res.solve_time_us)
         if not res.feasible:
             speed, brake = fallback(a, c, lo, hi)
             # the rows it cannot meet are what drives the car now (the activity label)
-            info["n_active"], info["active"] = active_ids(ids, violated(a, c, speed))
-            info.update(speed=speed, emergency_brake=brake)
-            return Decision(speed=speed, infeasible=True, emergency_brake=brake, info=info)
-        info["n_active"], info["active"] = active_ids(ids, res.active(self.params.active_tol))
-        info["speed"] = res.x
-        return Decision(speed=res.x, infeasible=False, info=info)
+            return qp_decision(speed, False, *row, active_ids(ids, violated(a, c, speed)), brake)
+        return qp_decision(res.x, True, *row, active_ids(ids, res.active(self.params.active_tol)))
 
     def _act_brake(self, obs: Observation) -> Decision:
         """:meth:`act` in the ``brake`` form: certificate hard, behaviour rows when they fit."""
@@ -134,17 +124,14 @@ class CbfQp(Controller):
         lbx, ubx = command_bounds(obs)  # the behaviour's box (hocbf's)
         nominal = float(obs.nominal_speed)
         ids, a, c = observation_rows(obs, padded_alpha(obs.alpha, self.params.q))
-        from bullet_cbf import backup_kernels  # numba: loaded with the Simulation
 
         bound, bad = backup_kernels.observation_bound(obs)
         x, override, label, status = backup.decide(
             self.qp, 2.0, -2.0 * nominal, a, c, lbx, ubx, float(obs.speed_range[0]), bound,
             self.params.active_tol,
         )  # fmt: skip
-        n_active, active = active_ids(ids, label)
-        info = backup.brake_info(nominal, len(ids), status, (time.perf_counter() - t0) * 1e6, x,
-                          override, bound, bad, n_active, active)  # fmt: skip
-        return Decision(speed=x, infeasible=False, emergency_brake=False, info=info)
+        return brake_decision(nominal, len(ids), status, (time.perf_counter() - t0) * 1e6,
+                                     x, override, bound, bad, active_ids(ids, label))  # fmt: skip
 
     def batch_key(self) -> tuple | None:
         """Interval drivers with the same q and tolerance decide together (one call a tick).
@@ -166,7 +153,6 @@ class CbfQp(Controller):
         (:func:`bullet_cbf.qp.tick_rows`) and their QPs in one numba kernel
         (:func:`bullet_cbf.kernels.closed_forms`) — the same answers as the closed form
         car by car."""
-        from bullet_cbf import kernels  # numba: loaded when a Simulation is made
 
         t0 = time.perf_counter()
         par = controllers[0].params
@@ -186,9 +172,8 @@ class CbfQp(Controller):
         ids = view.ids
         by_name = sorted(range(len(ids)), key=ids.__getitem__)
 
-        def label(mask) -> tuple[int, str]:  # (count, ';'-joined ids): act() names in sorted order
-            names = [ids[k] for k in by_name if mask[k]]
-            return len(names), ";".join(names)
+        def label(mask) -> tuple[str, ...]:  # the ids, in act()'s (sorted) order
+            return tuple(ids[k] for k in by_name if mask[k])
 
         out = []
         # plain Python lists from here: per-element numpy indexing costs more than the maths
@@ -196,32 +181,21 @@ class CbfQp(Controller):
             zip(active.tolist(), ok.tolist(), x.tolist(), nominal.tolist(),
                 rows.sum(axis=1).tolist(), strict=True)
         ):  # fmt: skip
-            info = {
-                "nominal_speed": nom,
-                "n_constraints": count,
-                "status": "closed form" if good else "empty interval",
-                "solve_time_us": t_us,
-                "infeasible": not good,
-            }
+            row = (nom, count, "closed form" if good else "empty interval", t_us)
             if not good:
                 m = rows[g]
                 speed, brake = fallback(a[g, m], c[g, m], float(lbx[g]), float(ubx[g]))
                 unmet = np.zeros(len(ids), dtype=bool)
                 unmet[np.flatnonzero(m)[violated(a[g, m], c[g, m], speed)]] = True
-                info["n_active"], info["active"] = label(unmet)
-                info.update(speed=speed, emergency_brake=brake)
-                out.append(Decision(speed=speed, infeasible=True, emergency_brake=brake, info=info))
+                out.append(qp_decision(speed, False, *row, label(unmet), brake))
                 continue
-            info["n_active"], info["active"] = label(act)
-            info["speed"] = xg
-            out.append(Decision(speed=xg, infeasible=False, info=info))
+            out.append(qp_decision(xg, True, *row, label(act)))
         return out
 
 
 def _brake_batch(view, cars, rows, a, c, nominal, tol, t0) -> list[Decision]:
     """:meth:`CbfQp.act_batch` in the ``brake`` form: the certificate bounds of every car
     (:func:`bullet_cbf.backup_kernels.tick_bounds`) and the lexicographic closed forms."""
-    from bullet_cbf import backup_kernels, kernels
     from bullet_cbf.qp import BEHIND_COS
 
     lo, hi = (float(v) for v in view.speed_range)
@@ -241,11 +215,9 @@ def _brake_batch(view, cars, rows, a, c, nominal, tol, t0) -> list[Decision]:
     by_name = sorted(range(len(ids)), key=ids.__getitem__)
     out = []
     for g, count in enumerate(rows.sum(axis=1).tolist()):
-        names = [ids[k] for k in by_name if label[g, k]]
+        names = tuple(ids[k] for k in by_name if label[g, k])
         status = "override" if override[g] else "closed form"
-        info = backup.brake_info(
-            float(nominal[g]), count, status, t_us, x[g], override[g], bound[g], bad[g],
-            len(names), ";".join(names),
-        )  # fmt: skip
-        out.append(Decision(speed=float(x[g]), infeasible=False, emergency_brake=False, info=info))
+        out.append(brake_decision(
+            float(nominal[g]), count, status, t_us, x[g], override[g], bound[g], bad[g], names,
+        ))  # fmt: skip
     return out

@@ -79,7 +79,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, field_validator, model_validator
 
-from bullet_cbf import backup
+from bullet_cbf import backup, backup_kernels, kernels
 from bullet_cbf.cbf import (
     BOX_ABOVE,
     BOX_BELOW,
@@ -89,12 +89,12 @@ from bullet_cbf.cbf import (
     SPEED_LOOP_GAIN,
 )
 from bullet_cbf.control import Controller, Decision, Params
+from bullet_cbf.decisions import active_ids, brake_decision, qp_decision
 from bullet_cbf.observation import Observation
 from bullet_cbf.qp import (
     BEHIND_COS,
     Solver,
     SpeedQp,
-    active_ids,
     ahead,
     command_bounds,
     fallback,
@@ -216,7 +216,6 @@ class ImpactAware(Controller):
         predicted velocity [m/s].  One numba kernel over the targets
         (:func:`bullet_cbf.kernels.lookahead`; a Simulation loads it when it is made).
         """
-        from bullet_cbf import kernels
 
         par, r = self.params, obs.safety_radius
         ids = sorted(obs.others)
@@ -236,8 +235,6 @@ class ImpactAware(Controller):
         acc = np.array([np.zeros(2)] + [obs.others[k].acceleration for k in ids], dtype=float)
         s_max = float(par.target_max_speed or obs.speed_range[1])
         if self.target_barrier(obs) == backup.BRAKE:
-            from bullet_cbf import backup_kernels
-
             return backup_kernels.lookahead(
                 pos, vel, acc, kernels.c_array(col, np.int64), kernels.c_array(alphas),
                 float(r) ** 2, float(r), float(par.min_target_speed), s_max, BEHIND_COS,
@@ -287,33 +284,22 @@ class ImpactAware(Controller):
         if obs.barrier == backup.BRAKE:
             return self._decide_brake(obs, ids, a, c, g, lo, hi, targets, m, flagged)
         res = self.qp.solve(2.0 * par.c1, g, a, c, lo, hi)
-        info = {
-            "nominal_speed": nominal,
-            "m": dict(zip(targets, m.tolist(), strict=True)),
-            "m_min": float(m.min(initial=0.0)),
-            "predicted_infeasible": bool(flagged),
-            "predicted_infeasible_targets": ";".join(flagged),
-            "n_constraints": len(ids),
-            "status": res.status,
-            "solve_time_us": res.solve_time_us,
-            "infeasible": not res.feasible,
-        }
+        row = (nominal, len(ids), res.status, res.solve_time_us)
+        lookahead = _lookahead_info(targets, m, flagged)
         if not res.feasible:
             speed, brake = fallback(a, c, lo, hi)
             self._previous = speed
             # the rows it cannot meet are what drives the car now (the activity label)
-            info["n_active"], info["active"] = active_ids(ids, violated(a, c, speed))
-            info.update(speed=speed, emergency_brake=brake)
-            return Decision(speed=speed, infeasible=True, emergency_brake=brake, info=info)
-        info["n_active"], info["active"] = active_ids(ids, res.active(par.active_tol))
-        info["speed"] = self._previous = res.x
-        return Decision(speed=res.x, infeasible=False, info=info)
+            unmet = active_ids(ids, violated(a, c, speed))
+            return qp_decision(speed, False, *row, unmet, brake, **lookahead)
+        self._previous = res.x
+        return qp_decision(res.x, True, *row, active_ids(ids, res.active(par.active_tol)),
+                           **lookahead)  # fmt: skip
 
     def _decide_brake(self, obs, ids, a, c, g, lbx, ubx, targets, m, flagged) -> Decision:
         """The ``brake`` form's decision (:func:`bullet_cbf.backup.decide`): the QP over the
         behaviour rows inside the certificate's set [lo, U], or the override."""
         par = self.params
-        from bullet_cbf import backup_kernels  # numba: loaded with the Simulation
 
         bound, bad = backup_kernels.observation_bound(obs)
         x, override, label, status = backup.decide(
@@ -321,14 +307,18 @@ class ImpactAware(Controller):
             par.active_tol,
         )  # fmt: skip
         self._previous = x
-        info = backup.brake_info(
+        return brake_decision(
             float(obs.nominal_speed), len(ids), status, 0.0, x, override, bound, bad,
-            *active_ids(ids, label),
+            active_ids(ids, label), **_lookahead_info(targets, m, flagged),
         )  # fmt: skip
-        info.update(
-            m=dict(zip(targets, m.tolist(), strict=True)),
-            m_min=float(m.min(initial=0.0)),
-            predicted_infeasible=bool(flagged),
-            predicted_infeasible_targets=";".join(flagged),
-        )
-        return Decision(speed=x, infeasible=False, emergency_brake=False, info=info)
+
+
+def _lookahead_info(targets: list[str], m: NDArray, flagged: list[str]) -> dict:
+    """The lookahead's share of a decision's ``info``: m_j per target [1/s], the least
+    m_j, and the targets whose QP it predicts infeasible."""
+    return {
+        "m": dict(zip(targets, m.tolist(), strict=True)),
+        "m_min": float(m.min(initial=0.0)),
+        "predicted_infeasible": bool(flagged),
+        "predicted_infeasible_targets": ";".join(flagged),
+    }

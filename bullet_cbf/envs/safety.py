@@ -151,7 +151,7 @@ class CbfCertifier:
         decision = self.qp.act(posed)
         infeasible = bool(decision.infeasible)
         brake = infeasible and decision.emergency_brake is not False
-        override = bool(decision.info.get("override", False))
+        override = bool(decision.override)
         if infeasible:
             applied = 0.0 if brake else float(decision.speed)
             reason = "infeasible_brake" if brake else "infeasible_least_violation"
@@ -174,7 +174,7 @@ class CbfCertifier:
             "requested": speed,
             "speed": applied,
             "n_constraints": int(decision.info.get("n_constraints", 0)),
-            "active": str(decision.info.get("active", "")),
+            "active": ";".join(decision.active),
             "override": override,
             "certificate_bound": decision.info.get("certificate_bound"),
             "certificate_violations": int(decision.info.get("certificate_violations", 0)),
@@ -182,18 +182,17 @@ class CbfCertifier:
 
 
 def report_decision(report: dict[str, Any]) -> control.Decision:
-    """The :class:`~bullet_cbf.control.Decision` a certifier's report stands for."""
-    info = {"nominal_speed": report["requested"], "active": report["active"]}
-    # the brake form's counters reach the simulation (summary's override_steps,
-    # certificate_violations) as the cbf_qp driver's would
-    if report.get("certificate_bound") is not None:
-        info["override"] = report["override"]
-        info["certificate_violations"] = report["certificate_violations"]
+    """The :class:`~bullet_cbf.control.Decision` a certifier's report stands for (the brake
+    form's counters reach the simulation's ``override_steps`` and ``certificate_violations``
+    as the ``cbf_qp`` driver's would)."""
     return control.Decision(
         report["speed"],
         infeasible=report["infeasible"],
         emergency_brake=report["emergency_brake"],
-        info=info,
+        active=report["active"],
+        nominal_speed=report["requested"],
+        override=bool(report["override"]),
+        certificate_violation=bool(report["certificate_violations"]),
     )
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
@@ -83,7 +83,9 @@ class Agent:
     """Consecutive ticks at which the controller overran its time budget."""
     completed: float | None = None
     off_road: bool = False
-    info: dict[str, Any] = field(default_factory=dict)
+    decision: control.Decision | None = None
+    """This tick's :class:`~bullet_cbf.control.Decision` (None: a bare speed, or the
+    controller failed): what the loop reads of it are its typed fields."""
     sample: PathSample | None = None
     """The route at ``s`` (heading, grade, ...), read once per tick."""
     limit: float = 0.0
@@ -164,14 +166,14 @@ class Agent:
         :class:`~bullet_cbf.control.Decision`, or the exception its call raised (the car
         brakes and the error is logged)."""
         a = self
-        a.info = {}
+        a.decision = None
         brake = None
         exc = out if isinstance(out, BaseException) else None
         if exc is None:
             a.overruns = 0
             try:
                 if isinstance(out, control.Decision):
-                    speed, infeasible, a.info = float(out.speed), out.infeasible, dict(out.info)
+                    speed, infeasible, a.decision = float(out.speed), out.infeasible, out
                     brake = out.emergency_brake
                 else:
                     speed, infeasible = float(out), False
@@ -199,15 +201,16 @@ class Agent:
                 }
             )
             speed, infeasible, brake = 0.0, True, True
-            a.info = {"error": type(exc).__name__}
+            a.decision = None
         if infeasible:
             a.infeasible_steps += 1
             if not a.infeasible:
                 a.emergency_brakes += 1
                 sim.log.infeasible_onset(sim.t, a.id)
         a.infeasible = infeasible
-        a.override_steps += bool(a.info.get("override"))
-        a.certificate_violations += bool(a.info.get("certificate_violations"))
+        d = a.decision
+        a.override_steps += d is not None and bool(d.override)
+        a.certificate_violations += d is not None and bool(d.certificate_violation)
         a.cmd = min(max(speed, 0.0), sim.speed_range[1])
         a.unreachable = not infeasible and unreachable(
             a.barrier, a.state.speed, a.cmd, sim.dt, sim.lowlevel_params.decel_max

@@ -33,17 +33,16 @@ from typing import Any
 COLUMNS = [
     "t", "vehicle", "x", "y", "z", "yaw", "speed", "cmd_speed", "steer", "route_s",
     "lateral", "nominal_speed", "infeasible", "off_road",
-    "est_x", "est_y", "est_vx", "est_vy", "est_cov_trace", "active", "solve_us",
+    "est_x", "est_y", "est_vx", "est_vy", "est_cov_trace", "active",
 ]  # fmt: skip
 """Columns of ``trajectory.csv`` (one row per vehicle per control tick).
 
 ``est_*`` are the first vehicle's (the ego's) estimates of that vehicle: empty for the
 ego itself and for cars it does not track.  ``est_cov_trace`` is the trace of the 4×4
-covariance of (x, y, vx, vy).  ``solve_us`` is not written (it is wall time, and the
-file must be byte-identical across runs); it stays in memory for benchmarks.
+covariance of (x, y, vx, vy).  ``active``: the ``;``-joined ids of the cars whose CBF
+rows bind (:attr:`bullet_cbf.control.Decision.active`).  No wall time is written (the file
+is byte-identical across runs): a decision's solve time stays in its ``info``.
 """
-
-WRITTEN = [c for c in COLUMNS if c != "solve_us"]
 
 
 def _fmt(v: Any) -> str:
@@ -78,7 +77,7 @@ def rows_csv(
 
 
 def trajectory_csv(ticks: list) -> str:
-    return rows_csv((row for tick in ticks for row in tick.rows), WRITTEN)
+    return rows_csv((row for tick in ticks for row in tick.rows), COLUMNS)
 
 
 CAUSALITY_COLUMNS = ["t", "target", "neighbour", "h", "index", "causal", "truth_active"]

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 def trajectory_row(sim: Simulation, a: Agent) -> dict[str, Any]:
     """Car ``a``'s row of ``trajectory.csv`` at the current tick (its true state and
     command; the observer's estimate of it)."""
-    st = a.state
+    st, d = a.state, a.decision
     row = {
         "t": sim.t,
         "vehicle": a.id,
@@ -33,7 +33,7 @@ def trajectory_row(sim: Simulation, a: Agent) -> dict[str, Any]:
         "steer": a.steer,
         "route_s": a.s,
         "lateral": a.lateral,
-        "nominal_speed": a.info.get("nominal_speed", a.cruise),
+        "nominal_speed": a.cruise if d is None or d.nominal_speed is None else d.nominal_speed,
         "infeasible": int(a.infeasible),
         "off_road": int(a.off_road),
     }
@@ -49,8 +49,7 @@ def trajectory_row(sim: Simulation, a: Agent) -> dict[str, Any]:
         )
     else:
         row.update(est_x=None, est_y=None, est_vx=None, est_vy=None, est_cov_trace=None)
-    row["active"] = a.info.get("active", "")
-    row["solve_us"] = a.info.get("solve_us")
+    row["active"] = "" if d is None else ";".join(d.active)
     return row
 
 

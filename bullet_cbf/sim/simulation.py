@@ -281,12 +281,12 @@ class Simulation:
         t1b = clock()
         if self.online is not None:
             me = self.agents[self.observer].state
-            active = self.agents[self.online.target].info.get("active", "")
+            d = self.agents[self.online.target].decision
             self.learned, self.causality = self.online.update(
                 self.t,
                 np.array([me.x, me.y]),
                 self.estimates[self.observer],
-                set(filter(None, str(active).split(";"))),
+                set() if d is None else set(d.active),
             )
         t2 = clock()
         noise = self.noise.motion_perturbation(self.motion_rng, len(self.ids))

@@ -127,7 +127,7 @@ def test_a_user_subclass_named_in_a_scenario_file_takes_the_built_ins_params(
         for _ in range(10):
             sim.step()
             cmds.append(sim.agents["s1"].cmd)
-        assert max(cmds) <= CAP and sim.controller_errors == []
+        assert max(cmds) <= CAP and sim.log.controller_errors == []
     bad = edit(text, "params = { q = 3 }", "params = { q = 0 }")
     with pytest.raises(scenario.ScenarioError, match=r"vehicles\[1\]\.params\.q: Input"):
         scenario.load(write_ramp(tmp_path, bad, "bad.toml"))
@@ -211,7 +211,7 @@ def test_an_old_scenario_text_naming_the_shipped_file_drives_as_the_name(tmp_pat
     for sc in (scenario.load(old), scenario.loads(ramp_text(), "ramp.toml")):
         with Simulation(sc, seed=4, duration=1.0) as sim:
             runs.append(output.trajectory_csv(sim.run()))
-            assert sim.controller_errors == []
+            assert sim.log.controller_errors == []
     assert runs[0] == runs[1]
 
 
@@ -244,7 +244,7 @@ def test_the_shipped_examples_run_by_path() -> None:
         sc = scenario.loads(ramp_text(), "ramp.toml")
         with Simulation(sc, seed=5, duration=1.0, controllers={"s1": path_spec}) as sim:
             runs[spec] = output.trajectory_csv(sim.run())
-            assert sim.controller_errors == [], spec
+            assert sim.log.controller_errors == [], spec
     assert runs["idm"] == runs["controllers/idm.py:Idm"]
     assert runs["controllers/template.py:MyController"] != runs["idm"]
     patient = control.create(
