@@ -113,6 +113,11 @@ class Decision:
     """The controller's own per-tick details (row counts, solver status, ...)."""
 
     def __post_init__(self) -> None:
+        # controllers written to the earlier protocol put these in info: read them once, here
+        if not self.active and "active" in self.info:
+            self.active = str(self.info["active"])
+        if self.nominal_speed is None and "nominal_speed" in self.info:
+            self.nominal_speed = float(self.info["nominal_speed"])
         if isinstance(self.active, str):
             self.active = tuple(k for k in self.active.split(";") if k)
         else:

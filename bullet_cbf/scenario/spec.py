@@ -13,6 +13,8 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, model_validator
 
 from bullet_cbf.cbf import DEFAULT_BARRIER
+from bullet_cbf.learning.algorithm2 import DEFAULTS as ALGORITHM2
+from bullet_cbf.learning.algorithm2 import LearningDefaults
 from bullet_cbf.scenario.events import EventSpec
 from bullet_cbf.scenario.validation import Model
 from bullet_cbf.world.track import TRACKS, Track
@@ -130,9 +132,8 @@ class VehicleSpec(Model):
 class LearningSpec(Model):
     """The scenario's ``[learning]`` section (all optional; see bullet_cbf.sim.online).
 
-    The Algorithm 2 defaults (``ridge``, ``delta_*``) are those of
-    :class:`bullet_cbf.learning.LearningDefaults` (a test keeps them equal: this module
-    does not import the learner and its solvers)."""
+    The Algorithm 2 entries (``ridge``, ``delta_*``) take their defaults and their rules
+    from :class:`bullet_cbf.learning.LearningDefaults` (one source)."""
 
     target: str | None = None
     """Vehicle whose α the ego learns (None: no online learning)."""
@@ -152,20 +153,22 @@ class LearningSpec(Model):
     no gate). See the module doc."""
     gate_alpha_min: tuple[Annotated[float, Field(ge=0)], ...] = (0.1, 0.005)
     """α_min of the proximity gate [1/s]: the least α a driver may have (h scaled by R²)."""
-    ridge: Annotated[float, Field(ge=0)] = 1e-2
+    ridge: Annotated[float, Field(ge=0)] = ALGORITHM2.ridge
     """Algorithm 2 ridge r [-]."""
-    delta_c: Annotated[float, Field(gt=0)] = 1.0
+    delta_c: Annotated[float, Field(gt=0)] = ALGORITHM2.delta_c
     """Constraint-satisfaction gate δ_c [1/s]."""
-    delta_f: Annotated[float, Field(gt=0)] = 0.3
+    delta_f: Annotated[float, Field(gt=0)] = ALGORITHM2.delta_f
     """Interaction gate: |f̂| ≤ δ_f counts as f̂ ≈ 0 [1/s]."""
-    delta_rmse: Annotated[float, Field(gt=0)] = 0.02
+    delta_rmse: Annotated[float, Field(gt=0)] = ALGORITHM2.delta_rmse
     """Temporal-consistency gate δ_rmse [1/s]."""
 
     @model_validator(mode="after")
     def _gates(self) -> LearningSpec:
-        # the learner's own rule (bullet_cbf.learning.LearningDefaults), checked at load
-        if self.delta_f > self.delta_c:
-            raise ValueError(f"delta_f ({self.delta_f}) must be ≤ delta_c ({self.delta_c})")
+        # the learner's own rules (δ_f ≤ δ_c, ...), checked at load
+        LearningDefaults(
+            ridge=self.ridge, delta_c=self.delta_c, delta_f=self.delta_f,
+            delta_rmse=self.delta_rmse,
+        )  # fmt: skip
         return self
 
 

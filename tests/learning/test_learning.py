@@ -339,8 +339,7 @@ def test_mse_pads_a_shorter_alpha_with_zero_terms():
 
 
 def test_the_scenario_learning_section_defaults_are_the_learners() -> None:
-    """``[learning]`` restates Algorithm 2's defaults (the scenario schema does not import
-    the learner): they must be the same numbers."""
+    """``[learning]``'s Algorithm 2 entries default to the learner's own."""
     from bullet_cbf.scenario import LearningSpec
 
     spec, defaults = LearningSpec(), LearningDefaults()
