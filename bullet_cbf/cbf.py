@@ -3,7 +3,7 @@ and the command box.
 
 Each formula is a plain function of scalars (:func:`pair_h`, :func:`pair_rate`,
 :func:`class_k`, :func:`row`, :func:`command_box`) that the tick's numba kernels compile
-(:mod:`bullet_cbf.kernels`) and that the numpy functions here (:func:`barrier`,
+(:mod:`bullet_cbf.kernels`) and that the numpy functions here (:func:`barrier_h`,
 :func:`basis`, :func:`kappa`) call on arrays: one source.
 
 Scaling (chosen once, here): the barrier is made dimensionless by the safety
@@ -134,11 +134,11 @@ def class_k(h, w):
     return value, slope
 
 
-def row(hocbf, pi0, pi1, t0, t1, u, kap, pk0, pk1, vk0, vk1, ak0, ak1, w, rr, beta, gamma, gain):
+def row(hocbf, pi0, pi1, t0, t1, u, curv, pk0, pk1, vk0, vk1, ak0, ak1, w, rr, beta, gamma, gain):
     """One row a·s ≥ c of car i's command s against neighbour k, and ψ = ḣ + α·H(h).
 
     Car i at p_i [m] moves at speed u [m/s] along its route's unit tangent t_i, which
-    turns with curvature κ_i = ``kap`` [1/m] (positive to the left); k has position p_k,
+    turns with curvature κ_i = ``curv`` [1/m] (positive to the left); k has position p_k,
     velocity v_k [m/s] and acceleration a_k [m/s²] (estimated); α = w (q,) [1/s]; rr = R².
 
     ``hocbf`` False (the ``paper`` form): with v_i = s t_i, ḣ = a s + b, and the row is
@@ -155,18 +155,18 @@ def row(hocbf, pi0, pi1, t0, t1, u, kap, pk0, pk1, vk0, vk1, ak0, ak1, w, rr, be
     d0 = pi0 - pk0
     d1 = pi1 - pk1
     h = pair_h(d0, d1, rr)
-    kappa, slope = class_k(h, w)
+    ah, ah_slope = class_k(h, w)  # α·H(h), α·H'(h)
     if not hocbf:
-        return pair_rate(d0, d1, t0, t1, rr), pair_rate(d0, d1, vk0, vk1, rr) - kappa, 0.0
+        return pair_rate(d0, d1, t0, t1, rr), pair_rate(d0, d1, vk0, vk1, rr) - ah, 0.0
     dv0 = u * t0 - vk0
     dv1 = u * t1 - vk1
     h_dot = pair_rate(d0, d1, dv0, dv1, rr)
-    value = h_dot + kappa
-    uuk = u * u * kap
+    value = h_dot + ah
+    uuk = u * u * curv
     af0 = -gain * u * t0 + uuk * -t1 - ak0  # a_i without the command's share, minus a_k
     af1 = -gain * u * t1 + uuk * t0 - ak1
     h_ddot_free = 2.0 * ((dv0 * dv0 + dv1 * dv1) + (d0 * af0 + d1 * af1)) / rr
-    psi_dot_free = h_ddot_free + slope * h_dot
+    psi_dot_free = h_ddot_free + ah_slope * h_dot
     a = 2.0 * gain * (d0 * t0 + d1 * t1) / rr
     c = -psi_dot_free - beta * value - gamma * (value * value * value)
     return a, c, value
@@ -187,7 +187,7 @@ def command_box(hocbf, u, lo, hi, down, up):
     return low, min(max(u + up, low), hi)
 
 
-def barrier(p_j: ArrayLike, p_k: ArrayLike, radius: float) -> NDArray:
+def barrier_h(p_j: ArrayLike, p_k: ArrayLike, radius: float) -> NDArray:
     """Scaled barrier h_jk = (|p_j − p_k|² − R²)/R² [-] (:func:`pair_h`); positions in m,
     (..., 2)."""
     d = np.asarray(p_j, dtype=float) - np.asarray(p_k, dtype=float)

@@ -15,7 +15,7 @@ from bullet_cbf.cbf import (
     HOCBF_BETA,
     HOCBF_GAMMA,
     SPEED_LOOP_GAIN,
-    barrier,
+    barrier_h,
     basis,
     kappa,
 )
@@ -67,7 +67,7 @@ def speed_constraint_rows(
     Returns a [1/m] and c [1/s], shape (n,).
     """
     a, b = rate_affine_in_speed(p_i, t_i, p_k, v_k, radius)
-    c = -b - kappa(barrier(p_i, p_k, radius), alpha)
+    c = -b - kappa(barrier_h(p_i, p_k, radius), alpha)
     return a, c
 
 

@@ -19,7 +19,7 @@ from bullet_cbf.cbf import (
     MODEL_ACCEL,
     MODEL_DECEL,
     SPEED_LOOP_GAIN,
-    barrier,
+    barrier_h,
     kappa,
 )
 from bullet_cbf.qp import SpeedQp, command_bounds, observation_rows, solve_closed_form
@@ -39,7 +39,7 @@ def psi_along_model(
     pi = p_i + v_i * eps + 0.5 * a_i * eps**2
     pk = p_k + v_k * eps + 0.5 * a_k * eps**2
     vi, vk = v_i + a_i * eps, v_k + a_k * eps
-    h = barrier(pi, pk, radius)
+    h = barrier_h(pi, pk, radius)
     return float(barrier_rate(pi, pk, vi, vk, radius) + kappa(h, alpha))
 
 

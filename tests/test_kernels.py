@@ -232,11 +232,11 @@ def test_a_run_compiles_no_kernel_beyond_the_warm_up():
 
 def numpy_lookahead(hocbf, pos, vel, acc, col, alphas, radius, min_speed, s_max):
     """The numpy ImpactAware.lookahead that the kernel replaced (nodes at t_f given)."""
-    from bullet_cbf.cbf import barrier, basis
+    from bullet_cbf.cbf import barrier_h, basis
 
     form = "hocbf" if hocbf else "paper"
     p_j, v_j = pos[col], vel[col]
-    h_ij = barrier(pos[0], p_j, radius)
+    h_ij = barrier_h(pos[0], p_j, radius)
     f = barrier_rate(pos[0], p_j, vel[0], v_j, radius)
     m = np.minimum(f + np.einsum("jq,jq->j", basis(h_ij, alphas.shape[1]), alphas), 0.0)
     speed_j = np.hypot(v_j[:, 0], v_j[:, 1])

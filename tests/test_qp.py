@@ -8,7 +8,7 @@ from cbf_reference import barrier_rate, speed_constraint_rows
 from observations import ALPHA, R, make_obs
 
 from bullet_cbf import control
-from bullet_cbf.cbf import barrier, kappa
+from bullet_cbf.cbf import barrier_h, kappa
 from bullet_cbf.observation import LearnedAlpha, Observation
 from bullet_cbf.qp import (
     SOLVER_OPTIONS,
@@ -30,7 +30,7 @@ def ramp(distance: float, speed: float = 20.0, angle_deg: float = 20.0):
 def constraint_at(obs: Observation, s: float, k: str, alpha=ALPHA) -> float:
     """ḣ_ik + α·H(h_ik) [1/s] with v_i = s·t_i, straight from the cbf formulas."""
     e = obs.others[k]
-    h = barrier(obs.me.position, e.position, R)
+    h = barrier_h(obs.me.position, e.position, R)
     hd = barrier_rate(obs.me.position, e.position, s * obs.me.tangent, e.velocity, R)
     return float(hd + kappa(h, alpha))
 
@@ -46,7 +46,7 @@ def test_rows_are_the_cbf_condition():
     p_k, v_k = rng.normal(scale=10, size=(5, 2)), rng.normal(scale=10, size=(5, 2))
     a, c = speed_constraint_rows(p_i, t_i, p_k, v_k, ALPHA, R)
     for s in (0.0, 7.5, 21.0):
-        f = barrier_rate(p_i, p_k, s * t_i, v_k, R) + kappa(barrier(p_i, p_k, R), ALPHA)
+        f = barrier_rate(p_i, p_k, s * t_i, v_k, R) + kappa(barrier_h(p_i, p_k, R), ALPHA)
         np.testing.assert_allclose(a * s - c, f, rtol=1e-12, atol=1e-12)
 
 

@@ -19,7 +19,7 @@ evaluations broke the specification.
 
 STL signals (true states, from the trajectory rows as ``trajectory.csv`` writes them, so
 that a run folder gives the same numbers): ``d_A_B`` centre distance [m] and ``h_A_B``
-the barrier (h scaled by R², :func:`bullet_cbf.cbf.barrier`) of every pair, in either
+the barrier (h scaled by R², :func:`bullet_cbf.cbf.barrier_h`) of every pair, in either
 order; ``v_A`` speed [m/s]; ``done_A`` 1 from the tick car A completed its task, else 0.
 Vehicle ids with ``-`` cannot be named in a formula.
 
@@ -159,7 +159,7 @@ def signals(
                 out[name] = [math.dist(p, q) for p, q in zip(pa, pb, strict=True)]
             else:
                 r = min(radii[a], radii[b])
-                out[name] = [float(h) for h in cbf.barrier(pa, pb, r)]
+                out[name] = [float(h) for h in cbf.barrier_h(pa, pb, r)]
     return out
 
 

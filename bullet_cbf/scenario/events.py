@@ -21,7 +21,7 @@ Triggers (evaluated on the true state: the script is the experimenter, not a dri
   ``sim.causality[(target, neighbour)]`` crosses the threshold (needs ``[learning]``
   with that target);
 * ``barrier`` — ``vehicles`` = [a, b], ``above`` or ``below`` [-], optional ``radius``
-  [m] (default: a's safety radius): h_ab of :func:`bullet_cbf.cbf.barrier` crosses it.
+  [m] (default: a's safety radius): h_ab of :func:`bullet_cbf.cbf.barrier_h` crosses it.
 
 Actions:
 

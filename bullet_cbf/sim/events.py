@@ -24,7 +24,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from bullet_cbf import control
-from bullet_cbf.cbf import barrier
+from bullet_cbf.cbf import barrier_h
 from bullet_cbf.perception.sensing import NoiseParams
 from bullet_cbf.scenario.events import (
     ACTION,
@@ -170,7 +170,7 @@ class EventEngine:
         if isinstance(tr, BarrierTrigger):
             a, b = (sim.agents[v] for v in tr.vehicles)
             radius = a.radius if tr.radius is None else tr.radius
-            h = barrier((a.state.x, a.state.y), (b.state.x, b.state.y), radius)
+            h = barrier_h((a.state.x, a.state.y), (b.state.x, b.state.y), radius)
             return tr.holds(float(h))
         a = sim.agents[tr.vehicle]
         if isinstance(tr, NearPointTrigger):

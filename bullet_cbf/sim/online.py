@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from bullet_cbf.causality import CausalityMonitor
-from bullet_cbf.cbf import barrier, kappa
+from bullet_cbf.cbf import barrier_h, kappa
 from bullet_cbf.learning.algorithm2 import TargetAlphaLearner
 from bullet_cbf.observation import Estimate, LearnedAlpha
 from bullet_cbf.scenario.spec import LearningSpec
@@ -177,7 +177,7 @@ class OnlineLearning:
             seen = [k for k in self.neighbours if k == self.observer or k in estimates]
             if seen:  # one barrier call for all (row by row the same sums)
                 p_k = [own_position if k == self.observer else estimates[k].position for k in seen]
-                h = barrier(est_j.position, p_k, self.radius).tolist()
+                h = barrier_h(est_j.position, p_k, self.radius).tolist()
                 h_seen = dict(zip(seen, h, strict=True))
             else:
                 h_seen = {}

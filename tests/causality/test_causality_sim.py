@@ -215,7 +215,7 @@ def test_closed_form_equals_bruteforce_on_simulator_data() -> None:
     """Issue claim: closed-form leave-one-out == retraining (1e-8 relative) on the
     ego's own estimates of a roundabout run: u = |v̂_s5| and h_s5,k from the trackers."""
     from bullet_cbf.causality import cms_index, cms_index_bruteforce
-    from bullet_cbf.cbf import barrier
+    from bullet_cbf.cbf import barrier_h
     from bullet_cbf.sim import Simulation
 
     sc = scenario.load("roundabout")
@@ -227,7 +227,7 @@ def test_closed_form_equals_bruteforce_on_simulator_data() -> None:
             row = {"u": est["s5"].speed}
             for k, e in est.items():
                 if k != "s5":
-                    row[k] = float(barrier(est["s5"].position, e.position, 6.0))
+                    row[k] = float(barrier_h(est["s5"].position, e.position, 6.0))
             rows.append(row)
 
     with Simulation(sc, seed=1, duration=8.0) as sim:

@@ -28,7 +28,7 @@ from observations import make_obs
 
 import bullet_cbf  # noqa: F401
 from bullet_cbf import scenario as scenario_mod
-from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN, barrier
+from bullet_cbf.cbf import MODEL_ACCEL, MODEL_DECEL, SPEED_LOOP_GAIN, barrier_h
 from bullet_cbf.envs import CbfCertifier, CbfSafetyFilter, ScenarioEnv
 from bullet_cbf.qp import observation_rows, padded_alpha, solve_closed_form
 from bullet_cbf.sim import Simulation
@@ -148,10 +148,10 @@ def test_filter_sees_the_ego_estimates_not_the_truth():
 
 
 def _true_h(env: gym.Env) -> float:
-    """h of the ego and s1 at their true positions now (:func:`bullet_cbf.cbf.barrier`)."""
+    """h of the ego and s1 at their true positions now (:func:`bullet_cbf.cbf.barrier_h`)."""
     agents = env.unwrapped.sim.agents
     ego, s1 = ((agents[v].state.x, agents[v].state.y) for v in ("ego", "s1"))
-    return float(barrier(ego, s1, R_SAFE))
+    return float(barrier_h(ego, s1, R_SAFE))
 
 
 def _runs(sc, filtered: bool, seeds) -> list[dict]:

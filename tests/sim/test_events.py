@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from bullet_cbf import scenario
-from bullet_cbf.cbf import barrier
+from bullet_cbf.cbf import barrier_h
 from bullet_cbf.paths import SCENARIOS_DIR
 from bullet_cbf.scenario.events import EventSpec
 from bullet_cbf.sim import Simulation, TrialLog, events, output
@@ -249,7 +249,7 @@ def test_barrier_and_cms_triggers_fire_on_the_first_tick_their_condition_holds()
         sim.hooks.append(watch)
         ticks = sim.run()
     ego, s1 = rows_of(ticks, "ego"), rows_of(ticks, "s1")
-    h = {t: barrier((ego[t]["x"], ego[t]["y"]), (s1[t]["x"], s1[t]["y"]), radius) for t in ego}
+    h = {t: barrier_h((ego[t]["x"], ego[t]["y"]), (s1[t]["x"], s1[t]["y"]), radius) for t in ego}
     first_h = min(t for t in h if h[t] <= 3.0)  # seed 0 comes down to h = 2.76
     assert first_h > sim.dt, "h must start above the threshold (else the test shows nothing)"
     fired = {e["name"]: e["t"] for e in scripted(sim)}

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from pydantic import Field
 
 from bullet_cbf import learning
-from bullet_cbf.cbf import barrier
+from bullet_cbf.cbf import barrier_h
 from bullet_cbf.control import Controller, Params
 from bullet_cbf.experiments.alpha_table.layout import (
     LAYOUT,
@@ -194,7 +194,7 @@ class TrialRecorder:
         for k in sim.ids:
             if k == j:
                 continue
-            h = barrier(pos[j], pos[k], radius)
+            h = barrier_h(pos[j], pos[k], radius)
             out[k] = {
                 "h": h,
                 "h_dot": learning.forward_difference_rate(h, sim.dt),
