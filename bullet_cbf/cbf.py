@@ -71,6 +71,9 @@ from numpy.typing import ArrayLike, NDArray
 
 DEFAULT_Q = 2
 """Number of terms of the parametric basis H (the paper's figures use q = 2)."""
+DEFAULT_ALPHA = (1.0, 0.05)
+"""α [1/s] of a car that names none (``[defaults] alpha``), and the prior ᾱ of a target
+whose α has not been learned yet."""
 
 BARRIERS = ("hocbf", "paper", "brake")
 """The enforcement forms of the row ψ = ḣ + α·H ≥ 0 (see the module docstring)."""

@@ -187,6 +187,7 @@ LAYERS = {
         "bullet_cbf.envs",
     ),
     "bullet_cbf.controllers": (
+        "bullet_cbf.scenario",
         "bullet_cbf.sim",
         "bullet_cbf.batch",
         "bullet_cbf.experiments",
@@ -197,7 +198,7 @@ LAYERS = {
         "bullet_cbf.cli",
     ),
 }
-"""Package → what it must not import (the README's "Layout"): the schema knows nothing
+"""Package → what it must not import (docs/layout.md): the schema knows nothing
 of the runtime, the world and perception nothing of scenarios, the simulation nothing of
 what is built on it, the built-in controllers nothing but the protocol and the formulas."""
 

@@ -83,6 +83,7 @@ from bullet_cbf import backup, backup_kernels, kernels
 from bullet_cbf.cbf import (
     BOX_ABOVE,
     BOX_BELOW,
+    DEFAULT_ALPHA,
     DEFAULT_Q,
     HOCBF_BETA,
     HOCBF_GAMMA,
@@ -102,10 +103,9 @@ from bullet_cbf.qp import (
     padded_alpha,
     violated,
 )
-from bullet_cbf.scenario.spec import Defaults
 
-FALLBACK_PRIOR = Defaults.model_fields["alpha"].default
-"""ᾱ_j [1/s] for an observation that carries no prior: the schema's ``[defaults] alpha``."""
+FALLBACK_PRIOR = DEFAULT_ALPHA
+"""ᾱ_j [1/s] for an observation that carries no prior: ``[defaults] alpha``'s default."""
 
 
 class ImpactAwareParams(Params):

@@ -12,7 +12,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
-from bullet_cbf.cbf import DEFAULT_BARRIER
+from bullet_cbf.cbf import DEFAULT_ALPHA, DEFAULT_BARRIER
 from bullet_cbf.learning.algorithm2 import DEFAULTS as ALGORITHM2
 from bullet_cbf.learning.algorithm2 import LearningDefaults
 from bullet_cbf.scenario.events import EventSpec
@@ -175,7 +175,7 @@ class LearningSpec(Model):
 class Defaults(Model):
     controller: str = "nominal"
     nominal_speed: Annotated[float, Field(ge=0, le=40)] = 20.0
-    alpha: tuple[Annotated[float, Field(ge=0)], ...] = (1.0, 0.05)
+    alpha: tuple[Annotated[float, Field(ge=0)], ...] = DEFAULT_ALPHA
     safety_radius: PosFloat = 6.0
     barrier: Barrier = DEFAULT_BARRIER
     """``"brake"`` (default: hocbf's rows as behaviour under a braking-distance
