@@ -162,7 +162,7 @@ class CbfQp(Controller):
         nominal = view.nominal_speed[cars]
         if form == backup.BRAKE:
             return _brake_batch(view, cars, rows, a, c, nominal, par.active_tol, t0)
-        # speed_box, feasible_intervals, the clipped nominal speed and the binding rows
+        # cbf.command_box, the feasible intervals, the clipped nominal speed, the binding rows
         lo, hi = (float(v) for v in view.speed_range)  # floats: the one compiled signature
         lbx, ubx, _, _, x, ok, active = kernels.closed_forms(
             form != "paper", rows, a, c, kernels.c_array(view.speed[cars]), lo, hi,

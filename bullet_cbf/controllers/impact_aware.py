@@ -230,8 +230,8 @@ class ImpactAware(Controller):
         # target j against every node k ≠ j not behind it (row 0: the ego, whose predicted
         # velocity is a fixed term there), s_j in its command bounds.  The other nodes keep
         # their estimated accelerations (the ego's: none, it is predicted at constant
-        # speed).  One numba kernel, the arithmetic of cbf.hocbf_rows / speed_constraint_rows,
-        # cbf.speed_box and qp.feasible_intervals.
+        # speed).  One numba kernel: cbf.row compiled, with
+        # cbf.command_box and the feasible intervals.
         acc = np.array([np.zeros(2)] + [obs.others[k].acceleration for k in ids], dtype=float)
         s_max = float(par.target_max_speed or obs.speed_range[1])
         if self.target_barrier(obs) == backup.BRAKE:
