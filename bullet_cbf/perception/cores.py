@@ -112,14 +112,6 @@ class _Batched:
 class _BatchedEkf(_Batched):
     """filterpy's ExtendedKalmanFilter on stacked arrays: x ← f(x), P ← F P Fᵀ + Q."""
 
-    fused = True
-    """A bank of these steps in one numba kernel (``TrackerBank._update_ekf``); False for
-    a subclass unless it says so (its own methods would be skipped)."""
-
-    def __init_subclass__(cls, **kwargs: object) -> None:
-        super().__init_subclass__(**kwargs)
-        cls.fused = bool(cls.__dict__.get("fused", False))
-
     def verdicts(self, idx: NDArray) -> NDArray:
         """Which P of rows idx are finite and positive definite (numpy's verdict)."""
         return _positive_definite(self.p, idx)

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from bullet_cbf.observation import Estimate
 from bullet_cbf.perception import kernels
-from bullet_cbf.perception.cores import CORES
+from bullet_cbf.perception.cores import CORES, _BatchedEkf
 from bullet_cbf.perception.filters import (
     GATE,
     INIT_YAW_RATE_STD,
@@ -69,6 +69,12 @@ __all__ = [
 def _rows(r: NDArray, sel: NDArray) -> NDArray:
     """Rows sel of a per-row R stack; a single (4, 4) R serves every row."""
     return r if r.ndim == 2 else r[sel]
+
+
+def fuses(core: object) -> bool:
+    """Whether a bank's steps over ``core`` can run as one kernel: only for the batched
+    CTRV EKF itself, whose steps the kernel is (a subclass's own methods must run)."""
+    return type(core) is _BatchedEkf
 
 
 class TrackerBank:
@@ -117,9 +123,10 @@ class TrackerBank:
         self.stats = dict(nan_skipped=0, gated=0, resets=0, dropouts=0, timeouts=0)
         self._t: float | None = None
         self._history: deque | None = deque(maxlen=history) if history > 0 else None
-        self.fused = True
-        """The batched CTRV EKF steps in one numba kernel (False: the same kernels with
-        the numpy steps between them; the same numbers, see test_tracker_kernels.py)."""
+        self.fused = fuses(self.core)
+        """The bank's steps run as one numba kernel (``_update_ekf``): for the batched CTRV
+        EKF core only (:func:`fuses`).  False: the same kernels with the numpy steps
+        between them, the same numbers (``tests/perception/test_tracker_kernels.py``)."""
         self._r_diag = np.diag(self.model.r).copy() if isinstance(self.model, CtrvModel) else None
 
     def keep_history(self, ticks: int) -> None:
@@ -145,7 +152,7 @@ class TrackerBank:
         if self._t is not None and not t > self._t:
             raise ValueError(f"time must increase: {t} after {self._t}")
         z, status = m.z[self._oi, self._tj], m.status[self._oi, self._tj]
-        if self.fused and getattr(self.core, "fused", False):
+        if self.fused:
             return self._update_ekf(t, z, status)
         if self._t is not None and self.live.any():
             idx = np.flatnonzero(self.live)

@@ -14,7 +14,7 @@ import pytest
 from bullet_cbf import scenario
 from bullet_cbf.perception import cores, kernels
 from bullet_cbf.perception.cores import _BatchedEkf, _BatchedUkf, _cholesky, _store
-from bullet_cbf.perception.estimation import TrackerBank
+from bullet_cbf.perception.estimation import TrackerBank, fuses
 from bullet_cbf.perception.filters import GATE, ctrv_fx, ctrv_jacobian, ctrv_process_noise
 from bullet_cbf.perception.sensing import Measurements, NoiseParams, wrap_angle
 from bullet_cbf.sim import Simulation
@@ -150,8 +150,9 @@ def test_the_fused_ekf_bank_step_is_the_bank_step_by_step(trial) -> None:
     ids, noise, seen = trial
     fused, stepwise = TrackerBank(noise, ids, ids), TrackerBank(noise, ids, ids)
     stepwise.fused = False
-    assert fused.core.fused and type(fused.core) is _BatchedEkf
-    assert not type("Sub", (_BatchedEkf,), {}).fused  # a subclass's own methods must run
+    assert fused.fused and type(fused.core) is _BatchedEkf
+    sub = type("Sub", (_BatchedEkf,), {})(fused.model, 2)
+    assert not fuses(sub)  # a subclass's own methods must run
     blind = None  # a pair that gets no usable measurement for a while: it times out
     ticks = int(noise.track_timeout / (seen[1].t - seen[0].t)) + 4
     for k, m in enumerate(seen):
