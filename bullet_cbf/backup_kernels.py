@@ -3,17 +3,17 @@ of one car or of every driver of a tick, the drivers' lexicographic closed forms
 (``CbfQp.act_batch``) and the impact-aware lookahead of the targets' problems.
 
 The pair arithmetic is :func:`bullet_cbf.backup.pair_bound` itself, compiled; the behaviour
-rows are those of the ``hocbf`` form (:mod:`bullet_cbf.kernels`).  :func:`warm` compiles
-(or loads) every kernel for the types the tick passes, as :mod:`bullet_cbf.kernels`'s does.
+rows are those of the ``hocbf`` form (:mod:`bullet_cbf.cbf_kernels`).  :func:`warm` compiles
+(or loads) every kernel for the types the tick passes, as :mod:`bullet_cbf.cbf_kernels`'s does.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from bullet_cbf import backup, kernels
+from bullet_cbf import backup, cbf_kernels
+from bullet_cbf.cbf_kernels import _behind, command_box, interval, target_rows, target_states
 from bullet_cbf.jit import kernel
-from bullet_cbf.kernels import _behind, command_box, interval, target_rows, target_states
 
 _pair = kernel(backup.pair_bound)
 
@@ -109,7 +109,7 @@ def lookahead(
     pos, vel, acc, col, alphas, rr, radius, min_speed, s_max, cos_limit, beta, gamma, gain,
     down, up, dt, decel, leader, lag, accel, buffer,
 ):  # fmt: skip
-    """:func:`bullet_cbf.kernels.lookahead` for targets of the ``brake`` form: m_j [1/s];
+    """:func:`bullet_cbf.cbf_kernels.lookahead` for targets of the ``brake`` form: m_j [1/s];
     the target's problem predicted to need an override (its behaviour rows, hocbf, against
     its certificate set [0, U_j] at t_f: empty); and the ego's deficit d_j [1/s] (its
     behaviour row's shortfall at the target's best speed without the ego's rows)."""
@@ -159,7 +159,7 @@ def observation_bound(obs, responsible: bool = True) -> tuple[float, int]:
         p, v = p[keep], v[keep]
     me = obs.me
     return car_bound(
-        kernels.c_array(me.position), kernels.c_array(me.tangent), float(me.speed), p, v,
+        cbf_kernels.c_array(me.position), cbf_kernels.c_array(me.tangent), float(me.speed), p, v,
         float(obs.safety_radius), float(obs.dt), lo, hi, *backup.constants(),
     )  # fmt: skip
 

@@ -3,7 +3,7 @@ and the command box.
 
 Each formula is a plain function of scalars (:func:`pair_h`, :func:`pair_rate`,
 :func:`class_k`, :func:`row`, :func:`command_box`) that the tick's numba kernels compile
-(:mod:`bullet_cbf.kernels`) and that the numpy functions here (:func:`barrier_h`,
+(:mod:`bullet_cbf.cbf_kernels`) and that the numpy functions here (:func:`barrier_h`,
 :func:`basis`, :func:`kappa`) call on arrays: one source.
 
 Scaling (chosen once, here): the barrier is made dimensionless by the safety
@@ -109,7 +109,7 @@ most (on seeds 0–19, two CBF-QP-ego configurations dip to −0.004 and −0.01
 
 
 # The formulas, once: plain functions of scalars (or of numpy arrays, element by element)
-# that numba also compiles (bullet_cbf.kernels); the numpy functions below call them.
+# that numba also compiles (bullet_cbf.cbf_kernels); the numpy functions below call them.
 # Powers are products (h*h*h, not h**3: libm's pow differs between machines, bullet_cbf.jit).
 
 

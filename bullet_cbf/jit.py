@@ -8,10 +8,11 @@ order, with ``fastmath`` off (no reassociation, no fused multiply-add), so the
 results are the same every run; powers are products (``h*h*h``), not ``pow``, so
 that they do not depend on which libm or SIMD routine a machine has.
 
-The kernel modules (``kernels.py`` of the package and of ``world``, ``perception`` and
-``causality``, and ``backup_kernels.py``) are imported at the top of the modules that call
-them; a kernel compiles on its first call, and the tick's are compiled (or loaded) in
-one place, :func:`bullet_cbf.sim.compiled.warm_kernels`, when a Simulation is made.
+The kernel modules (``cbf_kernels.py`` and ``backup_kernels.py`` beside the formulas they
+compile, ``kernels.py`` of ``world``, ``perception`` and ``causality``) are imported at the
+top of the modules that call them; a kernel compiles on its first call, and the tick's
+are compiled (or loaded) in one place, :func:`bullet_cbf.sim.compiled.warm_kernels`, when
+a Simulation is made.
 They are compiled once per machine: ``cache=True``
 writes the machine code next to the source (``__pycache__``) or, when that is not
 writable, under numba's user cache (``NUMBA_CACHE_DIR`` chooses another place).

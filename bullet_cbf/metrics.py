@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bullet_cbf import kernels
+from bullet_cbf import cbf_kernels
 from bullet_cbf.cbf import pair_h
 
 DEADLOCK_SPEED = 0.5
@@ -251,7 +251,7 @@ class TrialMetrics:
         after every tick (a gymnasium episode) costs one tick."""
 
         if self._pet_rows is None:
-            self._pet_rows = kernels.pet_rows()
+            self._pet_rows = cbf_kernels.pet_rows()
         i, j = self.pairs
         while self._ssm_done < len(self._rows):
             k0 = self._ssm_done
@@ -267,7 +267,7 @@ class TrialMetrics:
                 drac = np.where(closing, dv / (2.0 * np.where(closing, ttc, 1.0)), 0.0)
                 self._drac = np.maximum(self._drac, drac.max(axis=0))
             cells = footprint_cells(corners, self.length, self.width, PET_CELL)
-            self._pet_last, self._pet_count = kernels.pet_sweep(
+            self._pet_last, self._pet_count = cbf_kernels.pet_sweep(
                 cells, k0, self._pet_rows, self._pet_last, self._pet_count, self._pet_gap
             )
             self._ssm_done = k0 + len(s)

@@ -14,7 +14,7 @@ exactly — the feasible set of a 1-D problem is an interval, so the answer is t
 unconstrained minimiser −g/h projected onto it.  The closed form is the reference of the
 tests and the documentation of what the solver must return; the conic plugin is DAQP by
 default (README, "Benchmarks", :mod:`bullet_cbf.bench.qp`).  Many cars' rows and intervals
-at once are numba kernels (:mod:`bullet_cbf.kernels`).
+at once are numba kernels (:mod:`bullet_cbf.cbf_kernels`).
 
 Feasibility is decided twice: the solver's own return status must be a success
 AND the returned s must satisfy every row and bound within ``tol`` (scaled by
@@ -34,7 +34,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from bullet_cbf import kernels
+from bullet_cbf import cbf_kernels
 from bullet_cbf.cbf import (
     BOX_ABOVE,
     BOX_BELOW,
@@ -111,7 +111,7 @@ def feasible_intervals(
     is a disabled row) or the set is empty, returned as (inf, −inf).
     """
 
-    return kernels.feasible_intervals(a, c, lbx, ubx, zero)
+    return cbf_kernels.feasible_intervals(a, c, lbx, ubx, zero)
 
 
 def feasible_interval(a: ArrayLike, c: ArrayLike, lbx: float, ubx: float) -> tuple[float, float]:
@@ -271,8 +271,8 @@ class SpeedQp:
         stats = self._fbuf.stats()
         t_us = (time.perf_counter() - t0) * 1e6
         margin = np.empty(a.size)  # verify: the solver's word is necessary, not sufficient
-        x, feasible = kernels.qp_verdict(
-            bool(stats.get("success", False)), kernels.c_array(a), kernels.c_array(c), x,
+        x, feasible = cbf_kernels.qp_verdict(
+            bool(stats.get("success", False)), cbf_kernels.c_array(a), cbf_kernels.c_array(c), x,
             float(lbx), float(ubx), float(self.tol), margin,
         )  # fmt: skip
         status = stats.get("return_status", "")
@@ -326,9 +326,9 @@ def observation_rows(
     me, form = obs.me, obs.barrier if barrier is None else barrier
     hocbf = form != "paper"
     acc = np.array([obs.others[k].acceleration for k in ids], dtype=float) if hocbf else v
-    a, c = kernels.car_rows(
-        hocbf, kernels.c_array(me.position), kernels.c_array(me.tangent), float(me.speed),
-        float(me.curvature), p, v, acc, kernels.c_array(alpha), float(obs.safety_radius) ** 2,
+    a, c = cbf_kernels.car_rows(
+        hocbf, cbf_kernels.c_array(me.position), cbf_kernels.c_array(me.tangent), float(me.speed),
+        float(me.curvature), p, v, acc, cbf_kernels.c_array(alpha), float(obs.safety_radius) ** 2,
         HOCBF_BETA, HOCBF_GAMMA, SPEED_LOOP_GAIN,
     )  # fmt: skip
     return ids, a, c
@@ -339,14 +339,14 @@ def tick_rows(
 ) -> tuple[NDArray, NDArray, NDArray]:
     """:func:`observation_rows` of cars ``view.ids[cars[g]]`` (α ``alpha[g]``) at once:
     (rows, a, c), (G, n) each; no row of g for k (itself, untracked, behind) is False, 0, −inf.
-    One pass of the numba kernel :func:`bullet_cbf.kernels.tick_rows` (same arithmetic)."""
+    One pass of the numba kernel :func:`bullet_cbf.cbf_kernels.tick_rows` (same arithmetic)."""
 
     live, *dense = view.estimates.dense()
-    arrays = (kernels.c_array(x) for x in (*dense, view.position, view.tangent, view.speed,
+    arrays = (cbf_kernels.c_array(x) for x in (*dense, view.position, view.tangent, view.speed,
               view.curvature, view.safety_radius, alpha))  # fmt: skip
-    return kernels.tick_rows(
-        barrier != "paper", responsible, kernels.c_array(cars, np.int64),
-        kernels.c_array(live, np.bool_), *arrays, BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA,
+    return cbf_kernels.tick_rows(
+        barrier != "paper", responsible, cbf_kernels.c_array(cars, np.int64),
+        cbf_kernels.c_array(live, np.bool_), *arrays, BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA,
         SPEED_LOOP_GAIN,
     )  # fmt: skip
 
@@ -357,7 +357,7 @@ def command_bounds(obs: Observation, barrier: str | None = None) -> tuple[float,
 
     form = obs.barrier if barrier is None else barrier
     lo, hi = obs.speed_range
-    return kernels.command_box(
+    return cbf_kernels.command_box(
         form != "paper", float(obs.me.speed), float(lo), float(hi),
         BOX_BELOW, BOX_ABOVE,
     )  # fmt: skip

@@ -1,6 +1,6 @@
 """numpy references of the CBF rows and the command box, written as vector algebra
 independently of :mod:`bullet_cbf.cbf`'s scalar definitions (which the kernels compile):
-the tests hold the two equal (``test_cbf.py``, ``test_kernels.py``).  Imported by name
+the tests hold the two equal (``test_cbf.py``, ``test_cbf_kernels.py``).  Imported by name
 (``pyproject.toml`` puts ``tests/`` on pytest's ``pythonpath``)."""
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bullet_cbf import backup, backup_kernels, kernels, scenario
+from bullet_cbf import backup, backup_kernels, cbf_kernels, scenario
 from bullet_cbf.cbf import BOX_ABOVE, BOX_BELOW
 from bullet_cbf.qp import BEHIND_COS
 from bullet_cbf.sim import Simulation
@@ -48,7 +48,7 @@ def test_the_hard_set_is_never_empty_and_the_decision_lies_in_it(others, v, yaw,
     assert got == pytest.approx(u_k.min())
     a = np.array([r[0] for r in rows])
     c = np.array([r[1] for r in rows])
-    lbx, ubx = kernels.command_box(True, v, LO, HI, BOX_BELOW, BOX_ABOVE)
+    lbx, ubx = cbf_kernels.command_box(True, v, LO, HI, BOX_BELOW, BOX_ABOVE)
     x, override, _, _ = backup.decide(None, 2.0, -2.0 * nominal, a, c, lbx, ubx, LO, got)
     assert LO <= x <= got + 1e-12
     if not override:
@@ -161,7 +161,7 @@ def test_the_tick_kernel_agrees_with_one_car_at_a_time():
                                         LO, HI, BEHIND_COS, *backup.constants())  # fmt: skip
     for i in range(n):
         keep = [k for k in range(n) if k != i
-                and not kernels._behind(*pos[i], *tan[i], *pos[k], BEHIND_COS)]  # fmt: skip
+                and not cbf_kernels._behind(*pos[i], *tan[i], *pos[k], BEHIND_COS)]  # fmt: skip
         want, _ = backup_kernels.car_bound(pos[i], tan[i], spd[i], pos[keep].copy(),
                                            vel[keep].copy(), R, DT, LO, HI,
                                            *backup.constants())  # fmt: skip

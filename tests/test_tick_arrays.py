@@ -87,7 +87,7 @@ def test_estimates_mapping_is_the_banks_estimates():
 def test_importing_the_simulator_imports_no_filterpy_or_gymnasium():
     """Nor the RL or the reference-tracker stacks.  numba (and the scipy it loads, 0.3 s)
     is imported, by the modules that call kernels, at their top; compiling waits for a
-    Simulation (``tests/test_kernels.py``)."""
+    Simulation (``tests/test_cbf_kernels.py``)."""
     import subprocess
     import sys
 

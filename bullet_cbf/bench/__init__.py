@@ -149,7 +149,7 @@ def bench(quick: bool = False) -> dict[str, Any]:
     # a 60 s roundabout run as a user starts it, against the loop time it prints
     out["run_process"] = bench_process.bench(20.0 if quick else 60.0)
     # what a worker pays once more, at its first Simulation: numba and the cached kernels
-    out["import_kernels_s"] = _import_seconds("bullet_cbf.kernels")
+    out["import_kernels_s"] = _import_seconds("bullet_cbf.cbf_kernels")
     ratios = {
         "full_pipeline_over_highway_env": side.get("full_pipeline_over_highway_env"),
         "nominal_loop_over_bare_physics": out["roundabout_nominal"]["loop_over_bare"],

@@ -48,7 +48,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from bullet_cbf import backup, backup_kernels, kernels
+from bullet_cbf import backup, backup_kernels, cbf_kernels
 from bullet_cbf.cbf import BOX_ABOVE, BOX_BELOW, DEFAULT_Q
 from bullet_cbf.control import Controller, Decision, Params
 from bullet_cbf.decisions import active_ids, brake_decision, qp_decision
@@ -151,7 +151,7 @@ class CbfQp(Controller):
     ) -> list[Decision]:
         """:meth:`act` of every car in ``cars`` at once: their rows as (G, n) arrays
         (:func:`bullet_cbf.qp.tick_rows`) and their QPs in one numba kernel
-        (:func:`bullet_cbf.kernels.closed_forms`) — the same answers as the closed form
+        (:func:`bullet_cbf.cbf_kernels.closed_forms`) — the same answers as the closed form
         car by car."""
 
         t0 = time.perf_counter()
@@ -164,9 +164,9 @@ class CbfQp(Controller):
             return _brake_batch(view, cars, rows, a, c, nominal, par.active_tol, t0)
         # cbf.command_box, the feasible intervals, the clipped nominal speed, the binding rows
         lo, hi = (float(v) for v in view.speed_range)  # floats: the one compiled signature
-        lbx, ubx, _, _, x, ok, active = kernels.closed_forms(
-            form != "paper", rows, a, c, kernels.c_array(view.speed[cars]), lo, hi,
-            kernels.c_array(nominal), float(par.active_tol), BOX_BELOW, BOX_ABOVE,
+        lbx, ubx, _, _, x, ok, active = cbf_kernels.closed_forms(
+            form != "paper", rows, a, c, cbf_kernels.c_array(view.speed[cars]), lo, hi,
+            cbf_kernels.c_array(nominal), float(par.active_tol), BOX_BELOW, BOX_ABOVE,
         )  # fmt: skip
         t_us = (time.perf_counter() - t0) * 1e6 / len(cars)
         ids = view.ids
@@ -200,14 +200,14 @@ def _brake_batch(view, cars, rows, a, c, nominal, tol, t0) -> list[Decision]:
 
     lo, hi = (float(v) for v in view.speed_range)
     live, pos, vel, _ = view.estimates.dense()
-    arrays = (kernels.c_array(x) for x in (pos, vel, view.position, view.tangent, view.speed,
+    arrays = (cbf_kernels.c_array(x) for x in (pos, vel, view.position, view.tangent, view.speed,
                                            view.safety_radius))  # fmt: skip
     bound, bad = backup_kernels.tick_bounds(
-        kernels.c_array(cars, np.int64), kernels.c_array(live, np.bool_), *arrays,
+        cbf_kernels.c_array(cars, np.int64), cbf_kernels.c_array(live, np.bool_), *arrays,
         float(view.dt), lo, hi, BEHIND_COS, *backup.constants(),
     )  # fmt: skip
     x, override, label = backup_kernels.closed_forms(
-        rows, a, c, kernels.c_array(view.speed[cars]), lo, hi, kernels.c_array(nominal),
+        rows, a, c, cbf_kernels.c_array(view.speed[cars]), lo, hi, cbf_kernels.c_array(nominal),
         float(tol), BOX_BELOW, BOX_ABOVE, bound,
     )  # fmt: skip
     t_us = (time.perf_counter() - t0) * 1e6 / len(cars)

@@ -79,7 +79,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, field_validator, model_validator
 
-from bullet_cbf import backup, backup_kernels, kernels
+from bullet_cbf import backup, backup_kernels, cbf_kernels
 from bullet_cbf.cbf import (
     BOX_ABOVE,
     BOX_BELOW,
@@ -214,7 +214,7 @@ class ImpactAware(Controller):
 
         ``alphas``: ᾱ_j per target, (len(targets), q) [1/s]; ``v_i``: the ego's
         predicted velocity [m/s].  One numba kernel over the targets
-        (:func:`bullet_cbf.kernels.lookahead`; a Simulation loads it when it is made).
+        (:func:`bullet_cbf.cbf_kernels.lookahead`; a Simulation loads it when it is made).
         """
 
         par, r = self.params, obs.safety_radius
@@ -236,14 +236,14 @@ class ImpactAware(Controller):
         s_max = float(par.target_max_speed or obs.speed_range[1])
         if self.target_barrier(obs) == backup.BRAKE:
             return backup_kernels.lookahead(
-                pos, vel, acc, kernels.c_array(col, np.int64), kernels.c_array(alphas),
+                pos, vel, acc, cbf_kernels.c_array(col, np.int64), cbf_kernels.c_array(alphas),
                 float(r) ** 2, float(r), float(par.min_target_speed), s_max, BEHIND_COS,
                 HOCBF_BETA, HOCBF_GAMMA, SPEED_LOOP_GAIN, BOX_BELOW, BOX_ABOVE, float(obs.dt),
                 *backup.constants(),
             )  # fmt: skip
-        return kernels.lookahead(
-            self.target_barrier(obs) != "paper", pos, vel, acc, kernels.c_array(col, np.int64),
-            kernels.c_array(alphas), float(r) ** 2, float(par.min_target_speed),
+        return cbf_kernels.lookahead(
+            self.target_barrier(obs) != "paper", pos, vel, acc, cbf_kernels.c_array(col, np.int64),
+            cbf_kernels.c_array(alphas), float(r) ** 2, float(par.min_target_speed),
             float(par.target_max_speed or obs.speed_range[1]), BEHIND_COS, HOCBF_BETA,
             HOCBF_GAMMA, SPEED_LOOP_GAIN, BOX_BELOW, BOX_ABOVE,
         )  # fmt: skip

@@ -7,10 +7,10 @@ time budget contains."""
 
 from __future__ import annotations
 
-from bullet_cbf import backup_kernels, kernels
+from bullet_cbf import backup_kernels, cbf_kernels
 from bullet_cbf.world import kernels as world_kernels
 
-_WARM = [kernels.warm, backup_kernels.warm, world_kernels.warm]
+_WARM = [cbf_kernels.warm, backup_kernels.warm, world_kernels.warm]
 """The warm-ups of the tick's kernel modules, each run once per process."""
 
 

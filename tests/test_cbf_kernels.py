@@ -1,4 +1,4 @@
-"""The numba kernels (:mod:`bullet_cbf.kernels`) compute what their numpy references do.
+"""The numba kernels (:mod:`bullet_cbf.cbf_kernels`) compute what their numpy references do.
 
 The references are the vectorised numpy functions of :mod:`bullet_cbf.cbf` and
 :mod:`bullet_cbf.qp` (and, for the intervals, the numpy code the kernel replaced,
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from cbf_reference import barrier_rate, hocbf_rows, speed_box, speed_constraint_rows
 
-from bullet_cbf import kernels
+from bullet_cbf import cbf_kernels
 from bullet_cbf.cbf import (
     HOCBF_BETA,
     HOCBF_GAMMA,
@@ -55,10 +55,10 @@ def test_one_cars_rows_are_the_numpy_rows_in_both_forms(q):
         x = random_car(rng, 7, q)
         args = (x["p_i"], x["t_i"], x["u"], x["kap"], x["p"], x["v"], x["acc"], x["alpha"])
         a, c, _ = hocbf_rows(*args, x["radius"])
-        ka, kc = kernels.car_rows(True, *args, x["radius"] ** 2, *CONSTANTS)
+        ka, kc = cbf_kernels.car_rows(True, *args, x["radius"] ** 2, *CONSTANTS)
         assert close(ka, a) and close(kc, c)
         a, c = speed_constraint_rows(x["p_i"], x["t_i"], x["p"], x["v"], x["alpha"], x["radius"])
-        ka, kc = kernels.car_rows(False, *args, x["radius"] ** 2, *CONSTANTS)
+        ka, kc = cbf_kernels.car_rows(False, *args, x["radius"] ** 2, *CONSTANTS)
         assert close(ka, a) and close(kc, c)
 
 
@@ -87,7 +87,7 @@ def test_the_lookaheads_target_rows_are_the_numpy_rows_without_self_and_behind()
             a[np.arange(targets), col], c[np.arange(targets), col] = 0.0, -np.inf
             back = behind(p_j[:, None], t_j[:, None], pos[None])
             a[back], c[back] = 0.0, -np.inf
-            ka, kc = kernels.target_rows(
+            ka, kc = cbf_kernels.target_rows(
                 hocbf, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, radius**2, BEHIND_COS,
                 *CONSTANTS,
             )  # fmt: skip
@@ -151,7 +151,7 @@ def test_the_drivers_closed_forms_are_the_numpy_ones(form):
     lo, hi = feasible_intervals(a, c, lbx, ubx)
     x = np.minimum(np.maximum(nominal, lo), hi)
     active = keep & (a * x[:, None] - c <= tol * (1.0 + np.abs(c)))
-    got = kernels.closed_forms(
+    got = cbf_kernels.closed_forms(
         form != "paper", keep, a, c, speed, 0.0, 25.0, nominal, tol,
         MODEL_DECEL / SPEED_LOOP_GAIN, MODEL_ACCEL / SPEED_LOOP_GAIN,
     )  # fmt: skip
@@ -189,7 +189,7 @@ def test_the_qp_verdict_and_command_box_are_the_code_they_replaced():
         args = (bool(trial % 7), a, c, x, 0.0, 25.0, 1e-6)
         want_x, want_ok, want_margin = old_verdict(*args)
         margin = np.empty(n)
-        got_x, got_ok = kernels.qp_verdict(*args, margin)
+        got_x, got_ok = cbf_kernels.qp_verdict(*args, margin)
         assert got_ok == want_ok and (got_x == want_x or (np.isnan(got_x) and np.isnan(want_x)))
         np.testing.assert_array_equal(margin, want_margin)
         verdicts.add(got_ok)
@@ -198,7 +198,7 @@ def test_the_qp_verdict_and_command_box_are_the_code_they_replaced():
     for form in ("paper", "hocbf"):
         for u in [0.0, -0.0, -3.0, down, 25.0 - up, 30.0, *rng.uniform(0.0, 30.0, 200)]:
             lo, hi = speed_box(form, u, 0.0, 25.0)
-            got = kernels.command_box(form != "paper", float(u), 0.0, 25.0, down, up)
+            got = cbf_kernels.command_box(form != "paper", float(u), 0.0, 25.0, down, up)
             assert got == (float(lo), float(hi))
             assert np.signbit(got).tolist() == np.signbit([lo, hi]).tolist()
 
@@ -216,7 +216,7 @@ def test_a_run_compiles_no_kernel_beyond_the_warm_up():
 
     dispatchers = [
         getattr(module, n)
-        for module in (kernels, world_kernels)
+        for module in (cbf_kernels, world_kernels)
         for n in dir(module)
         if not n.startswith("_")
     ]
@@ -245,7 +245,7 @@ def numpy_lookahead(hocbf, pos, vel, acc, col, alphas, radius, min_speed, s_max)
     a_j = acc[col]
     cross = v_j[:, 0] * a_j[:, 1] - v_j[:, 1] * a_j[:, 0]
     curv = np.where(known, cross / np.maximum(speed_j, 1e-9) ** 3, 0.0)
-    a, c = kernels.target_rows(
+    a, c = cbf_kernels.target_rows(
         hocbf, p_j, t_j, speed_j, curv, col, pos, vel, acc, alphas, radius**2, BEHIND_COS,
         *CONSTANTS,
     )  # fmt: skip
@@ -274,7 +274,7 @@ def test_the_lookahead_kernel_is_the_numpy_lookahead():
             alphas = rng.uniform(0.01, 2.0, (targets, 2))
             args = (hocbf, pos, vel, acc, col, alphas, 5.0, 0.5, 20.0)
             ref = numpy_lookahead(*args)
-            got = kernels.lookahead(
+            got = cbf_kernels.lookahead(
                 *args[:6], 25.0, 0.5, 20.0, BEHIND_COS, *CONSTANTS,
                 MODEL_DECEL / SPEED_LOOP_GAIN, MODEL_ACCEL / SPEED_LOOP_GAIN,
             )  # fmt: skip
@@ -292,8 +292,8 @@ def test_the_kernels_compile_the_definitions_of_cbf():
     from bullet_cbf.world import geometry
     from bullet_cbf.world import kernels as world_kernels
 
-    assert kernels._row.py_func is cbf.row
-    assert kernels.command_box.py_func is cbf.command_box
+    assert cbf_kernels._row.py_func is cbf.row
+    assert cbf_kernels.command_box.py_func is cbf.command_box
     assert backup_kernels._pair.py_func is backup.pair_bound
     assert world_kernels._nearest.py_func is geometry.nearest_on_path
     rng = np.random.default_rng(5)
@@ -303,20 +303,20 @@ def test_the_kernels_compile_the_definitions_of_cbf():
         consts = (float(rng.uniform(0.5, 16.0)), *CONSTANTS)
         for hocbf in (True, False):
             args = (hocbf, *x.tolist(), w, *consts)
-            assert kernels._row(*args) == tuple(float(v) for v in cbf.row(*args))
+            assert cbf_kernels._row(*args) == tuple(float(v) for v in cbf.row(*args))
         u, lo, hi = float(rng.uniform(-1, 30)), 0.0, float(rng.uniform(5, 25))
         for hocbf in (True, False):
             box = (hocbf, u, lo, hi, 3.5, 1.5)
-            assert kernels.command_box(*box) == cbf.command_box(*box)
+            assert cbf_kernels.command_box(*box) == cbf.command_box(*box)
 
 
 def test_importing_a_kernel_module_compiles_nothing():
     """Compiling is one explicit step (``warm_kernels``), not a side effect of an import."""
     code = (
-        "from bullet_cbf import backup_kernels, kernels\n"
+        "from bullet_cbf import backup_kernels, cbf_kernels\n"
         "from bullet_cbf.world import kernels as wk\n"
         "import bullet_cbf.sim\n"
-        "ds = [getattr(m, n) for m in (kernels, backup_kernels, wk) for n in dir(m)]\n"
+        "ds = [getattr(m, n) for m in (cbf_kernels, backup_kernels, wk) for n in dir(m)]\n"
         "print(sum(len(d.signatures) for d in ds if hasattr(d, 'signatures')))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

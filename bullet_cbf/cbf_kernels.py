@@ -210,7 +210,7 @@ def qp_verdict(ok, a, c, x, lbx, ubx, tol, margin):
     (``ok``), x is finite and no bound or row is violated by more than tol (rows relative
     to 1 + |c_k|); then x is clipped onto [lbx, ubx].  Returns (x, feasible) and writes
     margin ← a x − c (NaN for a non-finite x).  Python's max over the bounds, numpy's
-    over the rows (a NaN row drops every row's violation), as ``tests/test_kernels.py``'s
+    over the rows (a NaN row drops every row's violation), as ``tests/test_cbf_kernels.py``'s
     numpy reference."""
     viol = lbx - x
     if x - ubx > viol:
