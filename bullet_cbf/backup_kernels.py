@@ -12,7 +12,14 @@ from __future__ import annotations
 import numpy as np
 
 from bullet_cbf import backup, cbf_kernels
-from bullet_cbf.cbf_kernels import _behind, command_box, interval, target_rows, target_states
+from bullet_cbf.cbf_kernels import (
+    _behind,
+    _verdict,
+    command_box,
+    interval,
+    target_rows,
+    target_states,
+)
 from bullet_cbf.jit import kernel
 
 _pair = kernel(backup.pair_bound)
@@ -134,12 +141,9 @@ def lookahead(
             if k > 0:
                 rest = min(rest, b)
         lbx, ubx = command_box(True, speed[j], 0.0, s_max, down, up)
-        lo_, hi_ = interval(a[j], c[j], lbx, min(ubx, bound), 1e-12)
-        flagged[j] = known[j] and lo_ > hi_
-        lo_r, hi_r = interval(a[j, 1:], c[j, 1:], lbx, min(ubx, rest), 1e-12)
-        best = min(max(hi_r if a[j, 0] > 0.0 else lo_r, lbx), ubx)
-        if flagged[j] and lo_r <= hi_r:
-            deficit[j] = max(c[j, 0] - a[j, 0] * best, 0.0)
+        flagged[j], deficit[j] = _verdict(
+            a[j], c[j], lbx, ubx, min(ubx, bound), min(ubx, rest), known[j]
+        )
     return m, flagged, deficit
 
 

@@ -125,11 +125,11 @@ def pair_rate(d0, d1, dv0, dv1, rr):
 
 def class_k(h, w):
     """(α·H(h), α·H'(h)) [1/s]: H = [h, h³, …, h^(2q−1)], H' = dH/dh = [1, 3h², …], with
-    α = w (q,) [1/s].  h may be an array (then w[j] a scalar or an array broadcasting
-    to it)."""
+    α = w (q,) [1/s], an array or a list.  h may be an array (then w[j] a scalar or an
+    array broadcasting to it)."""
     value, slope = h * w[0], w[0]  # numpy's sums start from the first term, not from 0
     odd, even = h, 1.0  # h^(2j+1), h^(2j)
-    for j in range(1, w.shape[0]):
+    for j in range(1, len(w)):
         even = even * h * h
         odd = odd * h * h
         value = value + odd * w[j]
@@ -197,23 +197,35 @@ def barrier_h(p_j: ArrayLike, p_k: ArrayLike, radius: float) -> NDArray:
     return pair_h(d[..., 0], d[..., 1], float(radius) ** 2)
 
 
-def _weights(alpha: ArrayLike) -> NDArray:
-    """α (…, q) with its q axis first: :func:`class_k`'s w[j] broadcasts over the rest."""
-    return np.moveaxis(np.asarray(alpha, dtype=float), -1, 0)
+# On the scalars of a tick (the learner's one sample, the gate's pair) numpy's 0-d
+# arithmetic costs more than the formula: one value goes to class_k as a Python float, one α
+# as a list of floats (the same IEEE products and sums, so the same bits).
+
+
+def _values(h: ArrayLike) -> float | NDArray:
+    """h as :func:`class_k` takes it: a float when it is one value, else an array."""
+    h = np.asarray(h, dtype=float)
+    return float(h) if h.ndim == 0 else h
+
+
+def _weights(alpha: ArrayLike) -> list[float] | NDArray:
+    """α as :func:`class_k`'s w: one α (q,) as a list of floats; one per problem (…, q)
+    with its q axis first, so that w[j] broadcasts over the rest."""
+    alpha = np.asarray(alpha, dtype=float)
+    return alpha.tolist() if alpha.ndim == 1 else np.moveaxis(alpha, -1, 0)
 
 
 def basis(h: ArrayLike, q: int = DEFAULT_Q) -> NDArray:
     """Parametric basis H(h) = [h, h³, …, h^(2q−1)], shape (..., q): the terms
     :func:`class_k` sums (its value at the unit vectors)."""
-    h = np.asarray(h, dtype=float)
-    unit = np.eye(q)
-    return np.stack([class_k(h, unit[j])[0] for j in range(q)], axis=-1)
+    h, unit = _values(h), np.eye(q).tolist()
+    return np.stack([np.asarray(class_k(h, unit[j])[0], dtype=float) for j in range(q)], axis=-1)
 
 
 def kappa(h: ArrayLike, alpha: ArrayLike) -> NDArray:
     """Class-K term κ(h) = α·H(h) [1/s] (:func:`class_k`); α in 1/s, shape (q,) or
     broadcasting to (…, q) (one α per problem)."""
-    return np.asarray(class_k(np.asarray(h, dtype=float), _weights(alpha))[0], dtype=float)
+    return np.asarray(class_k(_values(h), _weights(alpha))[0], dtype=float)
 
 
 def constraint_value(h: ArrayLike, h_dot: ArrayLike, alpha: ArrayLike) -> NDArray:

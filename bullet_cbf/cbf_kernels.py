@@ -127,15 +127,24 @@ def lookahead(
     )
     for j in range(n_j):
         lbx, ubx = command_box(hocbf, speed[j], 0.0, s_max, down, up)
-        lo, hi = interval(a[j], c[j], lbx, ubx, 1e-12)
-        infeasible[j] = known[j] and lo > hi
-        # without the ego's row: if feasible, the ego alone can restore feasibility, and
-        # d_j is its row's shortfall at the target's best remaining speed
-        lo_r, hi_r = interval(a[j, 1:], c[j, 1:], lbx, ubx, 1e-12)
-        best = min(max(hi_r if a[j, 0] > 0.0 else lo_r, lbx), ubx)
-        if infeasible[j] and lo_r <= hi_r:
-            deficit[j] = max(c[j, 0] - a[j, 0] * best, 0.0)
+        infeasible[j], deficit[j] = _verdict(a[j], c[j], lbx, ubx, ubx, ubx, known[j])
     return m, infeasible, deficit
+
+
+@kernel
+def _verdict(a, c, lbx, ubx, top, top_rest, known):
+    """A target's predicted problem (rows a s ≥ c, the ego's first) in [lbx, top]: whether
+    it is empty (for a target fast enough to have a heading), and the ego's deficit [1/s].
+    Without the ego's row (in [lbx, top_rest]), if the rest is feasible the ego alone can
+    restore feasibility, and the deficit is its row's shortfall at the target's best
+    remaining speed (clipped onto [lbx, ubx])."""
+    lo, hi = interval(a, c, lbx, top, 1e-12)
+    empty = known and lo > hi
+    lo_r, hi_r = interval(a[1:], c[1:], lbx, top_rest, 1e-12)
+    best = min(max(hi_r if a[0] > 0.0 else lo_r, lbx), ubx)
+    if empty and lo_r <= hi_r:
+        return empty, max(c[0] - a[0] * best, 0.0)
+    return empty, 0.0
 
 
 @kernel

@@ -62,15 +62,12 @@ now: batch folders of ``reproduce alpha-table`` written before the package was s
 subpackages keep loading."""
 
 MOVED_FILES = {
-    "nominal.py:Nominal": BUILTIN["nominal"],
-    "constant.py:Constant": BUILTIN["constant"],
-    "constant.py:Scripted": BUILTIN["scripted"],
-    "cbf_qp.py:CbfQp": BUILTIN["cbf_qp"],
-    "impact_aware.py:ImpactAware": BUILTIN["impact_aware"],
-    "idm.py:Idm": BUILTIN["idm"],
+    f"{spec.split(':')[0].rsplit('.', 1)[1]}.py:{spec.split(':')[1]}": spec
+    for spec in BUILTIN.values()
 }
 """The built-ins as files of the shipped ``controllers/`` folder, before they became the
-package :mod:`bullet_cbf.controllers`, and their import strings now.  A spec
+package :mod:`bullet_cbf.controllers` (each file is its module's name now), and their
+import strings now.  A spec
 ``…/controllers/cbf_qp.py:CbfQp`` (relative or absolute: a scenario text, a batch
 folder's manifest or a counterexample file may hold one) whose file no longer exists
 names the package's class; a file that exists is loaded as it is (the shipped

@@ -31,15 +31,7 @@ def qp_decision(
     ``impact_aware``; car by car or batched): the answer ``speed`` [m/s], or, when the QP
     is infeasible, the fallback speed and ``brake``; ``info`` holds the counts, the
     solver's status and time, and ``info`` extras."""
-    details = {
-        "n_constraints": n_constraints,
-        "n_active": len(active),
-        "status": status,
-        "solve_time_us": solve_time_us,
-        "infeasible": not feasible,
-        "speed": speed,
-        **info,
-    }
+    details = _details(n_constraints, active, status, solve_time_us, not feasible, speed, info)
     if feasible:
         return Decision(speed, nominal_speed=nominal, active=active, info=details)
     details["emergency_brake"] = brake
@@ -53,18 +45,23 @@ def brake_decision(nominal, count, status, t_us, x, override, bound, bad, active
     never the emergency brake; ``override`` and ``certificate_violation`` (rows whose
     certificate even the brake fails: ``bad``) typed, ``info`` with the usual counts and
     ``certificate_bound`` [m/s], ``certificate_violations`` and the ``info`` extras."""
-    details = {
-        "n_constraints": count,
-        "n_active": len(active),
-        "status": status,
-        "solve_time_us": t_us,
-        "infeasible": False,
-        "certificate_bound": float(bound),
-        "certificate_violations": int(bad),
-        "speed": float(x),
-        **info,
-    }
+    certificate = {"certificate_bound": float(bound), "certificate_violations": int(bad)}
+    details = _details(count, active, status, t_us, False, float(x), certificate | info)
     return Decision(
         float(x), emergency_brake=False, active=active, nominal_speed=nominal,
         override=bool(override), certificate_violation=bool(bad), info=details,
     )  # fmt: skip
+
+
+def _details(count, active, status, t_us, infeasible, speed, extra) -> dict:
+    """A CBF driver's ``info``: its row count, binding rows, solver status and time [µs],
+    whether the QP was infeasible, the speed [m/s], and the ``extra`` fields."""
+    return {
+        "n_constraints": count,
+        "n_active": len(active),
+        "status": status,
+        "solve_time_us": t_us,
+        "infeasible": infeasible,
+        "speed": speed,
+        **extra,
+    }
