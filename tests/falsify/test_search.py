@@ -80,13 +80,14 @@ def finished(out: Path) -> int:
         return 0
 
 
-def running(out: Path) -> bool:
-    """A claimed evaluation is running in ``out``'s study (its number is set)."""
+def underway(out: Path) -> bool:
+    """Two evaluations of ``out``'s study are done and a third is running, in one look."""
     try:
         trials = open_study(out).get_trials()
     except Exception:
         return False
-    return any(t.state.name == "RUNNING" and "number" in t.user_attrs for t in trials)
+    done = sum(t.state.name == "COMPLETE" for t in trials)
+    return done >= 2 and any(t.state.name == "RUNNING" and "number" in t.user_attrs for t in trials)
 
 
 def test_a_counterexample_file_reproduces_its_evaluation_exactly(
@@ -145,7 +146,10 @@ def test_plotting_a_falsify_folder_imports_no_controller(tmp_path: Path) -> None
 def test_a_search_killed_with_sigkill_resumes_to_exactly_n_and_the_same_evaluations(
     tmp_path: Path,
 ) -> None:
-    space, n = space_file(tmp_path), 6
+    # n is large because a warm evaluation of this space takes about 0.2 s: the kill must
+    # land while one is underway, well before the last (a budget of 6 was over before a
+    # loaded machine's poll saw the study twice)
+    space, n = space_file(tmp_path), 40
     killed = tmp_path / "killed"
     proc = subprocess.Popen(
         falsify_cmd(space, killed, n, "--sampler", "random"),
@@ -155,10 +159,10 @@ def test_a_search_killed_with_sigkill_resumes_to_exactly_n_and_the_same_evaluati
         stderr=subprocess.DEVNULL,
     )
     deadline = time.monotonic() + 300
-    while not (finished(killed) >= 2 and running(killed)) and time.monotonic() < deadline:
+    while not underway(killed) and time.monotonic() < deadline:
         if proc.poll() is not None:
             break
-        time.sleep(0.1)
+        time.sleep(0.02)
     os.killpg(proc.pid, signal.SIGKILL)  # an evaluation is underway (a trial is running)
     proc.wait()
     study = open_study(killed)
