@@ -210,27 +210,13 @@ def _target_features(target: NDArray, opts: CmsOptions) -> tuple[NDArray, bool] 
     return np.exp(scale * cdist(X, X[centre_idx], "sqeuclidean")), False
 
 
-def _loo_residuals(features: NDArray, every_point: bool, Y: NDArray, ridge: float) -> NDArray:
-    """Closed-form leave-one-out residuals Y_m − N_m(u_m), shape of Y (n, k)."""
-    n = features.shape[0]
-    if every_point:
-        # Rippa: G = LLᵀ (LAPACK potrf), L⁻¹ (trtri, n³/3 flops), G⁻¹ = L⁻ᵀL⁻¹,
-        # so (G⁻¹)_mm is the squared norm of column m of L⁻¹ and c = L⁻ᵀ(L⁻¹Y).
-        from scipy.linalg.lapack import dpotrf, dtrtri  # here: import cost ≈ 0.3 s
-
-        G = features.copy()
-        G.flat[:: n + 1] += ridge
-        L, info = dpotrf(G, lower=1, clean=1, overwrite_a=1)
-        if info == 0:
-            Linv, info = dtrtri(L, lower=1, overwrite_c=1)
-        if info != 0:
-            raise np.linalg.LinAlgError(_not_positive_definite(ridge))
-        C = Linv.T @ (Linv @ Y)
-        return C / np.einsum("ij,ij->j", Linv, Linv)[:, None]
-    # PRESS via QR of the augmented system [A; √λ I]: H = Q₁Q₁ᵀ with Q₁ the top n rows,
-    # conditioned like √cond(AᵀA + λI) instead of cond(AᵀA + λI).
-    K = features.shape[1]
-    Q, _ = np.linalg.qr(np.vstack([features, np.sqrt(ridge) * np.eye(K)]))
+def _press_residuals(A: NDArray, Y: NDArray, ridge: float) -> NDArray:
+    """Closed-form leave-one-out residuals Y_m − N_m(u_m) of ridge least squares on the
+    n×K design A (K fixed centres), shape of Y (n, k): PRESS via QR of the augmented
+    system [A; √λ I], so H = Q₁Q₁ᵀ with Q₁ the top n rows, conditioned like
+    √cond(AᵀA + λI) instead of cond(AᵀA + λI)."""
+    n, K = A.shape
+    Q, _ = np.linalg.qr(np.vstack([A, np.sqrt(ridge) * np.eye(K)]))
     Q1 = Q[:n]
     resid = Y - Q1 @ (Q1.T @ Y)
     return resid / (1.0 - np.einsum("ij,ij->i", Q1, Q1))[:, None]
@@ -263,15 +249,18 @@ def cms_rows(S: NDArray, u: NDArray, opts: CmsOptions) -> NDArray:
     """Core of :func:`cms_index_batch` on validated, finite (P, T) and (T,) arrays (the
     online monitor's per-tick call: its windows are checked already).
 
-    With centres at every point (the default) one numba kernel does it all
-    (:func:`bullet_cbf.causality.kernels.cms_rows_rippa`, equal to the numpy path
-    :func:`_cms_rows_numpy` to rounding); K < n fixed centres take the numpy path."""
+    One implementation per network: centres at every point (the default) are one numba
+    kernel, Rippa's formula on a blocked Cholesky factor
+    (:func:`bullet_cbf.causality.kernels.cms_rows_rippa`); K < n fixed centres are
+    PRESS in numpy (:func:`_cms_rows_centres`).  Both are held to the brute-force
+    retraining (:func:`cms_index_bruteforce`), the kernel also to a LAPACK reference
+    in ``tests/cms_reference.py``."""
     out = np.zeros(S.shape[0])
     if S.shape[0] == 0:
         return out
     n = u.shape[-1] - (opts.embedding - 1) * opts.delay
     if opts.centres is not None and opts.centres < n:
-        return _cms_rows_numpy(S, u, opts)
+        return _cms_rows_centres(S, u, opts)
 
     status = kernels.cms_rows_rippa(
         np.ascontiguousarray(S, dtype=float),
@@ -286,28 +275,32 @@ def cms_rows(S: NDArray, u: NDArray, opts: CmsOptions) -> NDArray:
         out,
     )
     if status != kernels.OK:
-        raise np.linalg.LinAlgError(_not_positive_definite(opts.ridge))
+        raise np.linalg.LinAlgError(not_positive_definite(opts.ridge))
     return out
 
 
-def _not_positive_definite(ridge: float) -> str:
+def not_positive_definite(ridge: float) -> str:
+    """The message of a Gram matrix that cannot be factored."""
     return f"Gram matrix not positive definite; raise 'ridge' ({ridge})"
 
 
-def _cms_rows_numpy(S: NDArray, u: NDArray, opts: CmsOptions) -> NDArray:
-    """:func:`cms_rows` in numpy for any options (the kernel's reference in the tests)."""
-    out = np.zeros(S.shape[0])
-    if S.shape[0] == 0:
-        return out
-    feats = _target_features(u, opts)
+def source_embeddings(S: NDArray, opts: CmsOptions) -> tuple[NDArray, NDArray]:
+    """(which rows of S vary, their delay embeddings H (P', n, E) of the standardised
+    series): the cross maps' outputs."""
     zs, varying = _standardise(S, opts)
+    return varying, delay_embed(zs[varying], opts.embedding, opts.delay)
+
+
+def _cms_rows_centres(S: NDArray, u: NDArray, opts: CmsOptions) -> NDArray:
+    """:func:`cms_rows` with K < n fixed centres: one QR serves every source row."""
+    out = np.zeros(S.shape[0])
+    feats = _target_features(u, opts)
+    varying, H = source_embeddings(S, opts)
     if feats is None or not varying.any():
         return out
-    H = delay_embed(zs[varying], opts.embedding, opts.delay)  # (P', n, E)
     p, n, e = H.shape
     Y = H.transpose(1, 0, 2).reshape(n, p * e)
-    resid = _loo_residuals(feats[0], feats[1], Y, opts.ridge)
-    resid = resid.reshape(n, p, e).transpose(1, 0, 2)
+    resid = _press_residuals(feats[0], Y, opts.ridge).reshape(n, p, e).transpose(1, 0, 2)
     out[varying] = _index_from_residuals(resid, H, opts.sigma)
     return out
 

@@ -4,12 +4,11 @@ Cholesky factor and its inverse, Rippa's leave-one-out residuals and the indices
 call per tick instead of a few dozen numpy and LAPACK calls on 28×28 arrays.  The O(n³)
 part (the factor, its inverse, the residuals) is :mod:`bullet_cbf.causality.rippa`.
 
-The arithmetic is that of the numpy reference (:func:`bullet_cbf.causality.cms._cms_rows_numpy`)
-written as loops; sums run in index order (numpy sums pairwise, LAPACK blocks), so the
-indices agree with it to rounding (tests hold them to 1e-10 relative), and are the same
-bytes every run.  The kernel does not raise: a Gram matrix that is not positive definite
-returns a status that the caller turns into ``np.linalg.LinAlgError``.  Imported only when
-the first CMS window is scored (the first call compiles, or loads the disk cache).
+The arithmetic is that of the LAPACK reference in ``tests/cms_reference.py`` written as
+loops; sums run in index order (numpy sums pairwise, LAPACK blocks), so the indices agree
+with it to rounding (tests hold them to 1e-10 relative), and are the same bytes every run.
+The kernel does not raise: a Gram matrix that is not positive definite returns a status
+that the caller turns into ``np.linalg.LinAlgError``.
 """
 
 from __future__ import annotations

@@ -220,7 +220,7 @@ def test_batch_equals_individual_calls(options: dict) -> None:
     assert batch[-1] == 0.0
 
 
-# --- the numba kernel equals the numpy path --------------------------------------------
+# --- the numba kernel equals the LAPACK reference --------------------------------------------
 
 
 @pytest.mark.parametrize(
@@ -228,7 +228,9 @@ def test_batch_equals_individual_calls(options: dict) -> None:
     [{}, {"embedding": 2, "delay": 2}, {"width": 0.7, "ridge": 1e-2}, {"standardize": False}],
 )
 def test_kernel_equals_numpy_path_on_random_windows(options: dict) -> None:
-    from bullet_cbf.causality.cms import _cms_rows_numpy, cms_rows, make_options
+    from cms_reference import rippa_rows
+
+    from bullet_cbf.causality.cms import cms_rows, make_options
 
     opts = make_options(**options)
     for seed in range(40):
@@ -238,21 +240,23 @@ def test_kernel_equals_numpy_path_on_random_windows(options: dict) -> None:
         target = rng.normal(size=t).cumsum()
         sources[0] = 3.0 if seed % 5 == 0 else sources[0]  # a constant row scores 0
         fast = cms_rows(sources, target, opts)
-        np.testing.assert_allclose(fast, _cms_rows_numpy(sources, target, opts), rtol=1e-10)
+        np.testing.assert_allclose(fast, rippa_rows(sources, target, opts), rtol=1e-10)
         assert fast.tobytes() == cms_rows(sources, target, opts).tobytes()  # deterministic
 
 
 @pytest.mark.parametrize(
     "target", [np.zeros(30), np.tile([0.0, 1.0], 15), np.tile([1.0, 2.0, 2.0], 10)]
 )
-def test_kernel_special_windows_match_numpy(target: np.ndarray) -> None:
+def test_kernel_special_windows_match_the_reference(target: np.ndarray) -> None:
     """Constant target, and embeddings with repeated points (the median's special cases)."""
-    from bullet_cbf.causality.cms import _cms_rows_numpy, cms_rows, make_options
+    from cms_reference import rippa_rows
+
+    from bullet_cbf.causality.cms import cms_rows, make_options
 
     opts = make_options()
     sources = np.random.default_rng(3).normal(size=(3, 30))
     np.testing.assert_allclose(
-        cms_rows(sources, target, opts), _cms_rows_numpy(sources, target, opts), rtol=1e-10
+        cms_rows(sources, target, opts), rippa_rows(sources, target, opts), rtol=1e-10
     )
 
 
@@ -285,11 +289,13 @@ def test_kernel_median_equals_numpy_on_long_windows(m: int, make) -> None:
 
 @pytest.mark.parametrize("repeats", [8, 40])  # 30 and 158 delay vectors: unfused, fused
 def test_singular_gram_matrix_raises_linalg_error_on_both_paths(repeats: int) -> None:
-    from bullet_cbf.causality.cms import _cms_rows_numpy, cms_rows, make_options
+    from cms_reference import rippa_rows
+
+    from bullet_cbf.causality.cms import cms_rows, make_options
 
     opts = make_options(ridge=1e-20)
     target = np.tile([0.0, 1.0, 2.0, 5.0], repeats)  # delay vectors repeat: Φ is singular
     sources = np.random.default_rng(0).normal(size=(2, 4 * repeats))
-    for path in (cms_rows, _cms_rows_numpy):
+    for path in (cms_rows, rippa_rows):
         with pytest.raises(np.linalg.LinAlgError, match="not positive definite; raise 'ridge'"):
             path(sources, target, opts)
