@@ -30,7 +30,6 @@ if TYPE_CHECKING:
     from filterpy.kalman import KalmanFilter, UnscentedKalmanFilter
 # filterpy is imported where it is used (see bullet_cbf.perception.filters)
 
-_EYE5 = np.eye(5)
 
 
 def _cholesky(m: NDArray) -> tuple[NDArray, NDArray]:

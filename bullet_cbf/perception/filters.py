@@ -65,60 +65,44 @@ SLOW_SPEED = 0.5
 course atan2(vy, vx), random for a car at rest — gets std π: it cannot gate or steer."""
 UKF_POINTS = dict(n=5, alpha=1.0, beta=2.0, kappa=0.0)
 """Merwe sigma points of the unscented filter (5 states, no negative weight)."""
-_EYE5 = np.eye(5)
+
+# --- CTRV model on arrays (the formulas: bullet_cbf.perception.ctrv) ------------------
 
 
-# --- CTRV model, shared by both backends (works on (..., 5) arrays) ---------------
+def _rows(s: NDArray, dt: float | NDArray) -> tuple[NDArray, NDArray]:
+    """States (..., 5) as contiguous rows (m, 5) and dt (a scalar, or one per state) as (m,)."""
+    s = np.asarray(s, dtype=float)
+    rows = np.ascontiguousarray(s.reshape(-1, 5))
+    dts = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, float), s.shape[:-1]).ravel())
+    return rows, dts
 
 
 def ctrv_fx(s: NDArray, dt: float | NDArray) -> NDArray:
-    """CTRV transition over dt [s] (a scalar, or one per row of s (m, 5)): the chord of
-    the arc, written with sinc so that ω = 0 is exact."""
-    half = s[..., 4] * (0.5 * dt)
-    mid = s[..., 3] + half  # heading at mid-step: the direction of the chord
-    step = (s[..., 2] * dt) * np.sinc(half * (1.0 / np.pi))  # chord 2 (v/ω) sin(ω dt/2)
-    out = s.copy()
-    out[..., 0] += step * np.cos(mid)
-    out[..., 1] += step * np.sin(mid)
-    out[..., 3] = mid + half
-    return out
+    """CTRV transition (:func:`bullet_cbf.perception.ctrv.transition`) of states s (..., 5)
+    over dt [s] (a scalar, or one per state)."""
+    rows, dts = _rows(s, dt)
+    out = np.empty_like(rows)
+    kernels.ctrv_fx_rows(rows, dts, out)
+    return out.reshape(np.shape(s))
 
 
 def ctrv_jacobian(s: NDArray, dt: float | NDArray) -> NDArray:
-    """∂f/∂s of :func:`ctrv_fx` at states s (m, 5) over dt [s] (scalar or (m,)), (m, 5, 5)."""
-    v, hd = s[:, 2], 0.5 * dt
-    half = s[:, 4] * hd
-    mid = s[:, 3] + half
-    c, sn = np.cos(mid), np.sin(mid)
-    sinc = np.sinc(half * (1.0 / np.pi))
-    small = np.abs(half) < 1e-3  # d sinc/dh = (cos h − sinc h)/h cancels: use the series
-    dsinc = np.where(small, half * (half * half / 30.0 - 1.0 / 3.0),
-                     (np.cos(half) - sinc) / np.where(small, 1.0, half))  # fmt: skip
-    step = v * dt * sinc  # chord length
-    f = np.broadcast_to(_EYE5, (len(s), 5, 5)).copy()
-    f[:, 0, 2], f[:, 1, 2] = dt * sinc * c, dt * sinc * sn
-    f[:, 0, 3], f[:, 1, 3] = -step * sn, step * c
-    dchord = v * dt * hd * dsinc  # ∂chord/∂ω; the chord also turns by hd per unit ω
-    f[:, 0, 4] = dchord * c + hd * f[:, 0, 3]
-    f[:, 1, 4] = dchord * sn + hd * f[:, 1, 3]
-    f[:, 3, 4] = dt
-    return f
+    """∂f/∂s of :func:`ctrv_fx` at states s (m, 5) over dt [s] (scalar or (m,)), (m, 5, 5)
+    (:func:`bullet_cbf.perception.ctrv.jacobian`)."""
+    rows, dts = _rows(s, dt)
+    out = np.empty((len(rows), 5, 5))
+    kernels.ctrv_jacobian_rows(rows, dts, out)
+    return out
 
 
 def ctrv_process_noise(psi: NDArray, dt: float | NDArray, params: NoiseParams) -> NDArray:
-    """Q = G diag(σ_a², σ_ω̇²) Gᵀ for piecewise-constant accelerations over dt, (m, 5, 5).
-
-    G = [[½dt² cos ψ, ½dt² sin ψ, dt, 0, 0], [0, 0, 0, ½dt², dt]]ᵀ: the longitudinal
-    acceleration drives x, y along the heading of the prior and v; the yaw one ψ and ω.
-    """
-    h = 0.5 * dt * dt
-    g = np.stack([h * np.cos(psi), h * np.sin(psi), dt * np.ones_like(psi)], axis=1)
-    q = np.zeros((len(psi), 5, 5))
-    q[:, :3, :3] = params.accel_std**2 * (g[:, :, None] * g[:, None, :])
-    w2 = params.yaw_accel_std**2
-    q[:, 3, 3], q[:, 4, 4] = w2 * h * h, w2 * dt * dt
-    q[:, 3, 4] = q[:, 4, 3] = w2 * h * dt
-    return q
+    """Q of prior headings psi (m,) over dt [s] (scalar or (m,)), (m, 5, 5)
+    (:func:`bullet_cbf.perception.ctrv.process_noise`)."""
+    psi = np.ascontiguousarray(psi, dtype=float)
+    dts = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, float), psi.shape))
+    out = np.empty((len(psi), 5, 5))
+    kernels.ctrv_noise_rows(psi, dts, params.accel_std**2, params.yaw_accel_std**2, out)
+    return out
 
 
 def mean_angles(sigmas: NDArray, w: NDArray) -> NDArray:
@@ -183,22 +167,12 @@ class CtrvModel:
 
     def report(self, x: NDArray, p: NDArray) -> tuple[NDArray, NDArray, NDArray]:
         """Position (m, 2), velocity (m, 2) and the linearised covariance J P Jᵀ (m, 4, 4)."""
-        c, s, v = np.cos(x[:, 3]), np.sin(x[:, 3]), x[:, 2]
-        jac = np.zeros((len(x), 4, 5))
-        jac[:, 0, 0] = jac[:, 1, 1] = 1.0
-        jac[:, 2, 2], jac[:, 2, 3] = c, -v * s
-        jac[:, 3, 2], jac[:, 3, 3] = s, v * c
-        vel = np.stack([v * c, v * s], axis=1)
-        return x[:, :2].copy(), vel, jac @ p @ jac.transpose(0, 2, 1)
-
-    def acceleration(self, x: NDArray) -> NDArray:
-        """The model's acceleration (m, 2) [m/s²]: the turn ω × v (CTRV keeps |v| constant)."""
-        turn, yaw = x[:, 4] * x[:, 2], x[:, 3]  # ω v [m/s²], heading [rad]
-        return np.stack([-turn * np.sin(yaw), turn * np.cos(yaw)], axis=1)
+        x, p = np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(p, dtype=float)
+        return self.estimates(x, p, np.arange(len(x)))[:3]
 
     def estimates(self, x: NDArray, p: NDArray, idx: NDArray) -> tuple[NDArray, ...]:
-        """:meth:`report` and :meth:`acceleration` of rows idx of x (n, 5), p (n, 5, 5),
-        in one numba kernel (the tick's)."""
+        """:meth:`report` and the model's acceleration (m, 2) [m/s²] (the turn ω × v: CTRV
+        keeps |v| constant) of rows idx of x (n, 5), p (n, 5, 5), in one numba kernel."""
 
         pos, vel, acc = (np.empty((len(idx), 2)) for _ in range(3))
         cov = np.empty((len(idx), 4, 4))

@@ -1,18 +1,17 @@
-"""numba kernels of the trackers: the CTRV extended filter's predict, the Kalman update of
-the batched CTRV backends (:mod:`bullet_cbf.perception.cores`), the CTRV report and the
-bank's sanity test (:mod:`bullet_cbf.perception.estimation`); and the whole bank step of
-the batched EKF over them (:func:`ekf_bank_step`, held equal to the step-by-step bank).
+"""numba kernels of the trackers: the CTRV model of :mod:`bullet_cbf.perception.ctrv`
+compiled (its transition, Jacobian and process noise, per row and in the extended
+filter's predict), the Kalman update of the batched CTRV backends
+(:mod:`bullet_cbf.perception.cores`), the CTRV report and the bank's sanity test
+(:mod:`bullet_cbf.perception.estimation`); and the whole bank step of the batched EKF
+over them (:func:`ekf_bank_step`, held equal to the step-by-step bank).
 
-Each kernel is a loop over the (observer, target) pairs doing, on the bank's stacked x
-(n, dim) and P (n, dim, dim) (in place where it steps them), the arithmetic of the numpy
-functions it stands for (``ctrv_fx``, ``ctrv_jacobian``, ``ctrv_process_noise``,
-``CtrvModel.report`` / ``acceleration`` of :mod:`bullet_cbf.perception.filters`,
-``wrap_angle``) in the same order, so the results equal numpy's to rounding: the small
-matrix products are summed left to right (BLAS may group or fuse them) and sin/cos are
-libm's (numpy may use SIMD ones).  ``tests/perception/test_tracker_kernels.py`` holds the two to
-1e-12.  numpy's Cholesky test of positive definiteness is kept exactly: the kernel
-certifies the clear cases and leaves the near-singular ones to numpy
-(:func:`cholesky_verdicts`).
+Each kernel is a loop over the (observer, target) pairs, on the bank's stacked x (n, dim)
+and P (n, dim, dim) (in place where it steps them); small matrix products are summed left
+to right (BLAS may group or fuse them) and sin/cos are libm's, so the results are the
+same bytes on every machine.  ``tests/perception/test_tracker_kernels.py`` holds them to
+the vector-algebra reference of ``tests/ctrv_reference.py`` to 1e-12.  numpy's Cholesky
+test of positive definiteness is kept exactly: the kernel certifies the clear cases and
+leaves the near-singular ones to numpy (:func:`cholesky_verdicts`).
 """
 
 from __future__ import annotations
@@ -21,26 +20,22 @@ import math
 
 import numpy as np
 
-from bullet_cbf.jit import cholesky, kernel
+from bullet_cbf.jit import callable_from_kernels, cholesky, kernel
+from bullet_cbf.perception import ctrv
+
+callable_from_kernels(ctrv.sinc_of, ctrv.chord)
+_transition = kernel(ctrv.transition)
+_jacobian = kernel(ctrv.jacobian)
+_process_noise = kernel(ctrv.process_noise)
 
 _TWO_PI = 2.0 * np.pi
 _INV_TWO_PI = 0.5 / np.pi
-_INV_PI = 1.0 / np.pi
 
 
 @kernel
 def _wrap(a):
     """``sensing.wrap_angle`` of one angle."""
     return a - _TWO_PI * np.rint(a * _INV_TWO_PI)
-
-
-@kernel
-def _sinc_of(half):
-    """``np.sinc(half / π)`` as numpy computes it: sin(y)/y of y = π (half/π), 1 at 0."""
-    y = np.pi * (half * _INV_PI)
-    if y == 0.0:
-        return 1.0  # numpy: sin(eps)/eps, exactly 1
-    return math.sin(y) / y
 
 
 @kernel
@@ -98,8 +93,6 @@ def cholesky_verdicts(p, idx, certain, out):
 def ctrv_ekf_predict(x, p, idx, dt, accel_var, yaw_var):
     """EKF predict of rows idx over dt [s]: x ← f(x), P ← F P Fᵀ + Q with F = ∂f/∂x and
     Q of the prior heading (σ_a² = accel_var, σ_ω̇² = yaw_var)."""
-    hd = 0.5 * dt
-    h = 0.5 * dt * dt
     f = np.eye(5)
     q = np.zeros((5, 5))
     fp = np.empty((5, 5))
@@ -108,39 +101,43 @@ def ctrv_ekf_predict(x, p, idx, dt, accel_var, yaw_var):
         k = idx[i]
         s = x[k]
         pk = p[k]
-        v, psi = s[2], s[3]
-        # the Jacobian (filters.ctrv_jacobian)
-        half = s[4] * hd
-        mid = psi + half
-        c, sn = math.cos(mid), math.sin(mid)
-        sinc = _sinc_of(half)
-        if abs(half) < 1e-3:  # d sinc/dh = (cos h − sinc h)/h cancels: the series
-            dsinc = half * (half * half / 30.0 - 1.0 / 3.0)
-        else:
-            dsinc = (math.cos(half) - sinc) / half
-        step = v * dt * sinc
-        f[0, 2], f[1, 2] = dt * sinc * c, dt * sinc * sn
-        f[0, 3], f[1, 3] = -step * sn, step * c
-        dchord = v * dt * hd * dsinc
-        f[0, 4] = dchord * c + hd * f[0, 3]
-        f[1, 4] = dchord * sn + hd * f[1, 3]
-        f[3, 4] = dt
-        # the process noise (filters.ctrv_process_noise) of the prior heading
-        g[0], g[1], g[2] = h * math.cos(psi), h * math.sin(psi), dt
-        for a in range(3):
-            for b in range(3):
-                q[a, b] = accel_var * (g[a] * g[b])
-        q[3, 3], q[4, 4] = yaw_var * h * h, yaw_var * dt * dt
-        q[3, 4] = q[4, 3] = yaw_var * h * dt
-        # the transition (filters.ctrv_fx), with the same chord
-        s[0] += step * c
-        s[1] += step * sn
-        s[3] = mid + half
-        # P ← (F P) Fᵀ + Q
-        sandwich(f, pk, fp, pk)
+        _jacobian(s, dt, f)
+        _process_noise(s[3], dt, accel_var, yaw_var, g, q)
+        _transition(s, dt, s)
+        sandwich(f, pk, fp, pk)  # P ← (F P) Fᵀ + Q
         for a in range(5):
             for b in range(5):
                 pk[a, b] += q[a, b]
+
+
+@kernel
+def ctrv_fx_rows(s, dt, out):
+    """out[i] ← f(s[i]) over dt[i] (``filters.ctrv_fx``)."""
+    for i in range(s.shape[0]):
+        _transition(s[i], dt[i], out[i])
+
+
+@kernel
+def ctrv_jacobian_rows(s, dt, out):
+    """out[i] ← ∂f/∂s at s[i] over dt[i] (``filters.ctrv_jacobian``)."""
+    for i in range(s.shape[0]):
+        f = out[i]
+        for a in range(5):
+            for b in range(5):
+                f[a, b] = 1.0 if a == b else 0.0
+        _jacobian(s[i], dt[i], f)
+
+
+@kernel
+def ctrv_noise_rows(psi, dt, accel_var, yaw_var, out):
+    """out[i] ← Q of heading psi[i] over dt[i] (``filters.ctrv_process_noise``)."""
+    g = np.empty(3)
+    for i in range(psi.shape[0]):
+        q = out[i]
+        for a in range(5):
+            for b in range(5):
+                q[a, b] = 0.0
+        _process_noise(psi[i], dt[i], accel_var, yaw_var, g, q)
 
 
 @kernel

@@ -1,13 +1,16 @@
-"""The numba kernels of the batched CTRV trackers equal the numpy code they replaced.
+"""The numba kernels of the batched CTRV trackers equal numpy vector algebra.
 
-The numpy reference below is that code, verbatim (``_BatchedEkf.predict`` and
-``_Batched.update`` before :mod:`bullet_cbf.perception.kernels`); both run on the
-measurements of a roundabout trial, tampered with so that tracks are gated, reset,
-slow (per-row R) and broken (a non-positive-definite P).
+The numpy reference below is the code the kernels replaced (``_BatchedEkf.predict`` and
+``_Batched.update`` before :mod:`bullet_cbf.perception.kernels`) over the CTRV model of
+``tests/ctrv_reference.py``; both run on the measurements of a roundabout trial, tampered
+with so that tracks are gated, reset, slow (per-row R) and broken (a non-positive-definite
+P).  The kernels compile the definitions of :mod:`bullet_cbf.perception.ctrv` (one source),
+which the array functions of :mod:`bullet_cbf.perception.filters` run too.
 """
 
 from __future__ import annotations
 
+import ctrv_reference as ref
 import numpy as np
 import pytest
 
@@ -15,7 +18,7 @@ from bullet_cbf import scenario
 from bullet_cbf.perception import cores, kernels
 from bullet_cbf.perception.cores import _BatchedEkf, _BatchedUkf, _cholesky, _store
 from bullet_cbf.perception.estimation import TrackerBank, fuses
-from bullet_cbf.perception.filters import GATE, ctrv_fx, ctrv_jacobian, ctrv_process_noise
+from bullet_cbf.perception.filters import GATE
 from bullet_cbf.perception.sensing import Measurements, NoiseParams, wrap_angle
 from bullet_cbf.sim import Simulation
 
@@ -41,9 +44,10 @@ def _numpy_update(self, idx, z, r):
 def _numpy_predict(self, idx, dt):
     x, p = self.x[idx], self.p[idx]
     _, ok = _cholesky(p)
-    f = ctrv_jacobian(x, dt)
-    q = ctrv_process_noise(x[:, 3], dt, self.model.params)
-    self.x[idx], self.p[idx] = ctrv_fx(x, dt), f @ p @ f.transpose(0, 2, 1) + q
+    prm = self.model.params
+    f = ref.ctrv_jacobian(x, dt)
+    q = ref.ctrv_process_noise(x[:, 3], dt, prm.accel_std**2, prm.yaw_accel_std**2)
+    self.x[idx], self.p[idx] = ref.ctrv_fx(x, dt), f @ p @ f.transpose(0, 2, 1) + q
     return ~ok
 
 
@@ -83,11 +87,11 @@ def _tampered(k: int, m: Measurements) -> Measurements:
 def test_kernels_equal_the_numpy_trackers_on_a_trial(monkeypatch, trial, kind) -> None:
     ids, noise, seen = trial
     params = NoiseParams(**{**noise.model_dump(), "filter": kind})
-    ref = _NumpyEkf if kind == "ekf" else _NumpyUkf
+    numpy_core = _NumpyEkf if kind == "ekf" else _NumpyUkf
     banks = {"numba": TrackerBank(params, ids, ids)}
-    monkeypatch.setitem(cores.CORES, (kind, "batched"), ref)
+    monkeypatch.setitem(cores.CORES, (kind, "batched"), numpy_core)
     banks["numpy"] = TrackerBank(params, ids, ids)
-    assert type(banks["numpy"].core) is ref and type(banks["numba"].core) is not ref
+    assert type(banks["numpy"].core) is numpy_core and type(banks["numba"].core) is not numpy_core
     worst = dict.fromkeys(("x", "p", *REPORTED), 0.0)
 
     def compare(key: str, u: np.ndarray, v: np.ndarray) -> None:
@@ -111,9 +115,9 @@ def test_kernels_equal_the_numpy_trackers_on_a_trial(monkeypatch, trial, kind) -
         compare("x", a.core.x[a.live], b.core.x[b.live])
         compare("p", a.core.p[a.live], b.core.p[b.live])
         x, p = b.core.x[b.live], b.core.p[b.live]  # the numpy report of the numpy tracks
-        ref = (*b.model.report(x, p), b.model.acceleration(x))
+        want = ref.ctrv_report(x, p)
         got = (fast._pos, fast._vel, fast._cov, fast._acc)
-        for key, u, v in zip(REPORTED, got, ref, strict=True):
+        for key, u, v in zip(REPORTED, got, want, strict=True):
             compare(key, u, v)
     assert a.stats == b.stats and min(a.stats["gated"], a.stats["resets"]) >= 1
     assert max(worst.values()) < 1e-12, worst
@@ -179,3 +183,40 @@ def test_the_fused_ekf_bank_step_is_the_bank_step_by_step(trial) -> None:
     assert fused.stats == stepwise.stats
     stats = fused.stats
     assert min(stats["gated"], stats["resets"], stats["nan_skipped"], stats["timeouts"]) >= 1
+
+
+def test_the_kernels_compile_the_ctrv_model_and_the_arrays_run_it() -> None:
+    """One source: the kernels' transition, Jacobian and process noise are the plain
+    functions of :mod:`bullet_cbf.perception.ctrv`; the array functions the UKF, the
+    filterpy backend and the smoother call give the vector-algebra reference's values
+    (ω = 0, the sinc series and per-row dt included)."""
+    from bullet_cbf.perception import ctrv, filters
+
+    assert kernels._transition.py_func is ctrv.transition
+    assert kernels._jacobian.py_func is ctrv.jacobian
+    assert kernels._process_noise.py_func is ctrv.process_noise
+    rng = np.random.default_rng(7)
+    s = rng.normal(scale=[20, 20, 8, 3, 0.4], size=(400, 5))
+    s[::7, 4] = 0.0
+    s[1::7, 4] = 1e-5  # |ω dt/2| < 1e-3: the series
+    prm = NoiseParams()
+    for dt in (0.05, rng.uniform(0.01, 0.3, size=400)):
+        close = dict(rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(filters.ctrv_fx(s, dt), ref.ctrv_fx(s, dt), **close)
+        np.testing.assert_allclose(filters.ctrv_jacobian(s, dt), ref.ctrv_jacobian(s, dt), **close)
+        np.testing.assert_allclose(
+            filters.ctrv_process_noise(s[:, 3], dt, prm),
+            ref.ctrv_process_noise(s[:, 3], dt, prm.accel_std**2, prm.yaw_accel_std**2),
+            **close,
+        )
+    sig = s[:44].reshape(4, 11, 5)  # the UKF's stack of sigma points
+    np.testing.assert_allclose(filters.ctrv_fx(sig, 0.05), ref.ctrv_fx(sig, 0.05), **close)
+    one = s[3].copy()  # filterpy's per-point call, and the plain function itself
+    np.testing.assert_allclose(filters.ctrv_fx(one, 0.05), ref.ctrv_fx(one, 0.05), **close)
+    ctrv.transition(one, 0.05, one)
+    np.testing.assert_allclose(one, ref.ctrv_fx(s[3], 0.05), **close)
+    a = rng.normal(size=(50, 5, 5))
+    p = a @ a.transpose(0, 2, 1)
+    got = filters.CtrvModel(prm).estimates(s[:50], p, np.arange(50))
+    for u, v in zip(got, ref.ctrv_report(s[:50], p), strict=True):
+        np.testing.assert_allclose(u, v, **close)
