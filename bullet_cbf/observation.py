@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from bullet_cbf.cbf import DEFAULT_ALPHA
+
 _ZERO2 = np.zeros(2)
 _ZERO2.flags.writeable = False
 
@@ -82,6 +84,12 @@ class LearnedAlpha:
     std: NDArray | None = None
 
 
+def _default_prior() -> NDArray:
+    prior = np.asarray(DEFAULT_ALPHA, dtype=float)
+    prior.flags.writeable = False
+    return prior
+
+
 @dataclass(frozen=True)
 class Observation:
     """Everything a controller may use at one control tick."""
@@ -109,9 +117,11 @@ class Observation:
     """Learned α of other cars (ego only; read-only)."""
     causality: Mapping[tuple[str, str], float] = field(default_factory=dict)
     """CMS index per (target, neighbour) pair (ego only; read-only)."""
-    prior_alpha: NDArray | None = None
+    prior_alpha: NDArray = field(default_factory=lambda: _default_prior())
     """The scenario's prior α of the other drivers [1/s] (``[defaults] alpha``: the α
-    of a car that states none, and where the ego's learner starts); None: not given."""
+    of a car that states none, and where the ego's learner starts); an observation made
+    without one (a test's, a benchmark's) carries ``[defaults] alpha``'s default,
+    :data:`bullet_cbf.cbf.DEFAULT_ALPHA`."""
 
 
 @dataclass(frozen=True)

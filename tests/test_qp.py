@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from cbf_reference import barrier_rate, speed_constraint_rows
 from observations import ALPHA, R, make_obs
 
 from bullet_cbf import control
-from bullet_cbf.cbf import barrier_h, kappa
+from bullet_cbf.cbf import DEFAULT_ALPHA, barrier_h, kappa
 from bullet_cbf.observation import LearnedAlpha, Observation
 from bullet_cbf.qp import (
     SOLVER_OPTIONS,
@@ -258,6 +260,13 @@ def test_impact_aware_uses_learned_alpha_only_with_samples():
     )
     np.testing.assert_array_equal(ctrl.target_alpha(obs, "a"), [3.0, 0.1])
     np.testing.assert_array_equal(ctrl.target_alpha(obs, "b"), [0.5, 0.0])
+    # without its own prior: the scenario's, which an observation always carries (one
+    # made without it carries [defaults] alpha's default, where the learner starts)
+    plain = control.create("impact_aware")
+    np.testing.assert_array_equal(plain.target_alpha(obs, "b"), DEFAULT_ALPHA)
+    given = dataclasses.replace(obs, prior_alpha=np.array([0.7, 0.2]))
+    np.testing.assert_array_equal(plain.target_alpha(given, "b"), [0.7, 0.2])
+    np.testing.assert_array_equal(plain.target_alpha(given, "a"), [3.0, 0.1])
 
 
 def test_impact_aware_acts_on_predicted_target_infeasibility():

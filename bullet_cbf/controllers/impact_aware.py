@@ -83,7 +83,6 @@ from bullet_cbf import backup, backup_kernels, cbf_kernels
 from bullet_cbf.cbf import (
     BOX_ABOVE,
     BOX_BELOW,
-    DEFAULT_ALPHA,
     DEFAULT_Q,
     HOCBF_BETA,
     HOCBF_GAMMA,
@@ -103,9 +102,6 @@ from bullet_cbf.qp import (
     padded_alpha,
     violated,
 )
-
-FALLBACK_PRIOR = DEFAULT_ALPHA
-"""ᾱ_j [1/s] for an observation that carries no prior: ``[defaults] alpha``'s default."""
 
 
 class ImpactAwareParams(Params):
@@ -190,13 +186,16 @@ class ImpactAware(Controller):
         self._previous = None
 
     def target_alpha(self, obs: Observation, j: str) -> NDArray:
-        """ᾱ_j [1/s]: the learned estimate when it has samples, else the prior."""
+        """ᾱ_j [1/s]: the learned estimate when it has samples, else the prior: this
+        controller's ``prior_alpha`` if set, else the scenario's (``obs.prior_alpha``, where
+        the learner starts too)."""
         learned = obs.learned.get(j)
-        alpha = learned.alpha if learned is not None and learned.samples > 0 else None
-        if alpha is None:
+        if learned is not None and learned.samples > 0:
+            alpha = learned.alpha
+        elif self.params.prior_alpha is not None:
             alpha = self.params.prior_alpha
-        if alpha is None:
-            alpha = FALLBACK_PRIOR if obs.prior_alpha is None else obs.prior_alpha
+        else:
+            alpha = obs.prior_alpha
         return padded_alpha(alpha, self.params.q)
 
     def _ego_speed_prediction(self, obs: Observation) -> float:

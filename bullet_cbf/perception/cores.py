@@ -31,7 +31,6 @@ if TYPE_CHECKING:
 # filterpy is imported where it is used (see bullet_cbf.perception.filters)
 
 
-
 def _cholesky(m: NDArray) -> tuple[NDArray, NDArray]:
     """Lower Cholesky factors of a stack and which ones exist (finite, positive definite)."""
     if np.isfinite(m).all():
