@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
@@ -18,6 +18,7 @@ from bullet_cbf import control
 from bullet_cbf.cbf import unreachable
 from bullet_cbf.observation import Observation, SelfState, TickArrays
 from bullet_cbf.scenario import VehicleSpec
+from bullet_cbf.sim.log import CarRecord
 from bullet_cbf.world.geometry import PathSample
 from bullet_cbf.world.lowlevel import LowLevel
 from bullet_cbf.world.track import ROUTE_END_MARGIN, Route
@@ -68,21 +69,16 @@ class Agent:
     lateral: float = 0.0
     cmd: float = 0.0
     steer: float = 0.0
+    record: CarRecord = field(default_factory=CarRecord)
+    """Its counters over the trial, held by the trial's log (:class:`TrialLog.car`), which
+    writes them; the properties below read them."""
     infeasible: bool = False
     """This tick's QP was infeasible or the controller failed (the ``infeasible`` column)."""
-    infeasible_steps: int = 0
     unreachable: bool = False
     """This tick's command is one the car cannot follow (:func:`bullet_cbf.cbf.unreachable`)."""
-    emergency_brakes: int = 0
-    override_steps: int = 0
-    """Ticks at which the ``brake`` form overrode the behaviour rows (:mod:`bullet_cbf.backup`)."""
-    certificate_violations: int = 0
-    """Ticks at which even the brake failed a ``brake`` certificate (h_c < 0)."""
     errors: int = 0
     overruns: int = 0
     """Consecutive ticks at which the controller overran its time budget."""
-    completed: float | None = None
-    off_road: bool = False
     decision: control.Decision | None = None
     """This tick's :class:`~bullet_cbf.control.Decision` (None: a bare speed, or the
     controller failed): what the loop reads of it are its typed fields."""
@@ -99,6 +95,33 @@ class Agent:
     @property
     def id(self) -> str:
         return self.spec.id
+
+    # the trial's counters of this car (read-only: the log writes them)
+    @property
+    def completed(self) -> float | None:
+        """When it reached its goal [s] (None: not yet)."""
+        return self.record.completed
+
+    @property
+    def off_road(self) -> bool:
+        return self.record.off_road
+
+    @property
+    def infeasible_steps(self) -> int:
+        return self.record.infeasible_steps
+
+    @property
+    def emergency_brakes(self) -> int:
+        """Infeasibility onsets."""
+        return self.record.emergency_brakes
+
+    @property
+    def override_steps(self) -> int:
+        return self.record.override_steps
+
+    @property
+    def certificate_violations(self) -> int:
+        return self.record.certificate_violations
 
     @property
     def cruise(self) -> float:
@@ -202,15 +225,12 @@ class Agent:
             )
             speed, infeasible, brake = 0.0, True, True
             a.decision = None
-        if infeasible:
-            a.infeasible_steps += 1
-            if not a.infeasible:
-                a.emergency_brakes += 1
-                sim.log.infeasible_onset(sim.t, a.id)
-        a.infeasible = infeasible
         d = a.decision
-        a.override_steps += d is not None and bool(d.override)
-        a.certificate_violations += d is not None and bool(d.certificate_violation)
+        sim.log.decided(
+            sim.t, a.id, infeasible, infeasible and not a.infeasible,
+            d is not None and bool(d.override), d is not None and bool(d.certificate_violation),
+        )  # fmt: skip
+        a.infeasible = infeasible
         a.cmd = min(max(speed, 0.0), sim.speed_range[1])
         a.unreachable = not infeasible and unreachable(
             a.barrier, a.state.speed, a.cmd, sim.dt, sim.lowlevel_params.decel_max

@@ -55,11 +55,12 @@ def trajectory_row(sim: Simulation, a: Agent) -> dict[str, Any]:
 
 def summary(sim: Simulation) -> dict[str, Any]:
     """Metrics of the run so far (the content of ``summary.json``)."""
-    task = [a for a in sim.agents.values() if a.spec.task]
+    cars = sim.log.cars
+    task = [cars[a.id].completed for a in sim.agents.values() if a.spec.task]
     task_time = None
-    if task and all(a.completed is not None for a in task):
-        task_time = max(a.completed for a in task)
-    completion = {a.id: a.completed for a in sim.agents.values()}
+    if task and all(t is not None for t in task):
+        task_time = max(task)
+    completion: dict[str, float | None] = {v: r.completed for v, r in cars.items()}
     completion["task"] = task_time
     return {
         "scenario": sim.scenario.spec.name,
@@ -78,8 +79,8 @@ def summary(sim: Simulation) -> dict[str, Any]:
         "min_distance": None if math.isinf(sim.log.min_distance) else sim.log.min_distance,
         "min_distance_pair": sim.log.min_distance_pair,
         "completion_time": completion,
-        "infeasible_steps": {a.id: a.infeasible_steps for a in sim.agents.values()},
-        "emergency_brakes": {a.id: a.emergency_brakes for a in sim.agents.values()},
+        "infeasible_steps": {v: r.infeasible_steps for v, r in cars.items()},
+        "emergency_brakes": {v: r.emergency_brakes for v, r in cars.items()},
         "infeasible_onsets": sim.log.infeasible_onsets,
         "barrier": {a.id: a.barrier for a in sim.agents.values()},
         **_brake_summary(sim),
@@ -97,12 +98,12 @@ def _brake_summary(sim: Simulation) -> dict[str, Any]:
     """The ``brake`` form's counters (:mod:`bullet_cbf.backup`), when a car uses it: per car,
     ticks at which the behaviour rows were overridden and ticks at which even the brake
     failed a certificate.  Absent otherwise (the other forms' outputs stay as they were)."""
-    agents = sim.agents.values()
-    if not any(a.barrier == "brake" for a in agents):
+    if not any(a.barrier == "brake" for a in sim.agents.values()):
         return {}
+    cars = sim.log.cars
     return {
-        "override_steps": {a.id: a.override_steps for a in agents},
-        "certificate_violations": {a.id: a.certificate_violations for a in agents},
+        "override_steps": {v: r.override_steps for v, r in cars.items()},
+        "certificate_violations": {v: r.certificate_violations for v, r in cars.items()},
     }
 
 
@@ -129,10 +130,9 @@ def progress(sim: Simulation) -> None:
         sim.log.distance(d[k], sim._pairs[k])
     for a in sim.agents.values():
         if a.completed is None and a.s >= a.goal_s():
-            a.completed = sim.t
+            sim.log.completed(sim.t, a.id)
         if not a.off_road and sim.scenario.track.off_road(a.state.x, a.state.y, a.lateral):
-            a.off_road = True
-            sim.log.event({"t": sim.t, "event": "off_road", "vehicle": a.id})
+            sim.log.left_road(sim.t, a.id)
 
 
 def metrics(sim: Simulation, rows: list[dict[str, Any]]) -> None:

@@ -118,6 +118,10 @@ class Simulation:
         self.dt = 1.0 / control_rate
         self.world = World(sc.track, phys.rate, control_rate, phys.solver_iterations, self.gui)
         starts = sc.starts(self.seed)
+        self.log = TrialLog()
+        """The trial's record: events, collisions, controller errors, infeasibility
+        onsets, each car's counters, the closest approach, why it stopped
+        (:mod:`bullet_cbf.sim.log`)."""
         self.agents: dict[str, Agent] = {}
         for v in spec.vehicles:
             route = sc.track.route(v.route)
@@ -138,6 +142,7 @@ class Simulation:
                 barrier=sc.resolve(v, "barrier"),
                 nominal=float(sc.resolve(v, "nominal_speed")),
                 s=starts[v.id],
+                record=self.log.car(v.id),
             )
             self.agents[v.id] = agent
         self.ids = list(self.agents)
@@ -155,9 +160,6 @@ class Simulation:
             ("sensing", "control", "learning", "lowlevel", "physics", "bookkeeping"), 0.0
         )
         """Wall time per phase of the tick [s] (for ``bullet-cbf bench``; never logged)."""
-        self.log = TrialLog()
-        """The trial's record: events, collisions, controller errors, infeasibility
-        onsets, the closest approach, why it stopped (:mod:`bullet_cbf.sim.log`)."""
         self.learned: dict[str, LearnedAlpha] = {}
         self.causality: dict[tuple[str, str], float] = {}
         ls = spec.learning

@@ -158,3 +158,33 @@ def test_a_controller_that_mutates_its_observation_changes_nothing_else(tmp_path
     assert files["Vandal"] == files["Polite"]
     rows = files["Vandal"][0].splitlines()
     assert rows[-1].split(",")[14] != ""  # est_x of s1: the ego's estimate is logged
+
+
+def test_the_trial_log_owns_every_cars_counters_and_the_summary_reads_them() -> None:
+    """One owner: the log's verbs write each car's counters (an onset only after a
+    feasible tick, a completion and a departure from the road once); the car reads them
+    and ``summary.json``'s per-car entries are the log's."""
+    from bullet_cbf.sim.log import TrialLog
+
+    log = TrialLog()
+    rec = log.car("a")
+    for t, infeasible, onset in ((0.0, True, True), (0.05, True, False), (0.1, True, True)):
+        log.decided(t, "a", infeasible, onset, override=True, violation=False)
+    log.decided(0.15, "a", False, False, override=False, violation=True)
+    assert (rec.infeasible_steps, rec.emergency_brakes) == (3, 2)
+    assert (rec.override_steps, rec.certificate_violations) == (3, 1)
+    assert log.infeasible_onsets == [{"t": 0.0, "vehicle": "a"}, {"t": 0.1, "vehicle": "a"}]
+    log.completed(2.0, "a"), log.completed(3.0, "a")
+    log.left_road(4.0, "a"), log.left_road(5.0, "a")
+    assert rec.completed == 2.0 and rec.off_road
+    assert log.events == [{"t": 4.0, "event": "off_road", "vehicle": "a"}]
+    with Simulation(scenario.load("roundabout_entry"), seed=2, duration=4.0) as sim:
+        sim.run(keep=False)
+        out = sim.summary()
+        for vid, agent in sim.agents.items():
+            assert agent.record is sim.log.cars[vid]
+            assert out["infeasible_steps"][vid] == agent.infeasible_steps
+            assert out["emergency_brakes"][vid] == agent.emergency_brakes
+            assert out["completion_time"][vid] == agent.completed
+        with pytest.raises(AttributeError):
+            sim.agents["ego"].completed = 1.0  # read-only: the log writes it
