@@ -49,6 +49,11 @@ OVERRUN_STRIKES = 3
 hiccup (the car brakes for a tick), three in a row a controller that hangs."""
 
 
+def _from_record(name: str, doc: str) -> property:
+    """A read-only view of the car's counter ``name`` in its :class:`CarRecord`."""
+    return property(lambda agent: getattr(agent.record, name), doc=doc)
+
+
 @dataclass
 class Agent:
     """A car in a running simulation: its body, route, low level and controller."""
@@ -97,31 +102,12 @@ class Agent:
         return self.spec.id
 
     # the trial's counters of this car (read-only: the log writes them)
-    @property
-    def completed(self) -> float | None:
-        """When it reached its goal [s] (None: not yet)."""
-        return self.record.completed
-
-    @property
-    def off_road(self) -> bool:
-        return self.record.off_road
-
-    @property
-    def infeasible_steps(self) -> int:
-        return self.record.infeasible_steps
-
-    @property
-    def emergency_brakes(self) -> int:
-        """Infeasibility onsets."""
-        return self.record.emergency_brakes
-
-    @property
-    def override_steps(self) -> int:
-        return self.record.override_steps
-
-    @property
-    def certificate_violations(self) -> int:
-        return self.record.certificate_violations
+    completed = _from_record("completed", "When it reached its goal [s] (None: not yet).")
+    off_road = _from_record("off_road", "It has left the road.")
+    infeasible_steps = _from_record("infeasible_steps", "Infeasible or failed ticks.")
+    emergency_brakes = _from_record("emergency_brakes", "Infeasibility onsets.")
+    override_steps = _from_record("override_steps", "Ticks the brake form overrode.")
+    certificate_violations = _from_record("certificate_violations", "h_c < 0 ticks.")
 
     @property
     def cruise(self) -> float:
