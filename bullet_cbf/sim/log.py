@@ -1,7 +1,7 @@
 """The trial's record: one owner that the car loop, the event engine and the contact check
 report to, through its verbs; ``summary.json``'s lists and per-car counters are read from
 it (:func:`bullet_cbf.sim.record.summary`).  What is computed from the states (min h,
-deadlock, TTC, PET) is :class:`bullet_cbf.metrics.TrialMetrics`'."""
+deadlock, TTC, PET) is :class:`bullet_cbf.metrics.TrialMetrics`'s."""
 
 from __future__ import annotations
 
