@@ -11,7 +11,10 @@ included, after a warm-up of :data:`WARMUP_STEPS` steps per env that is not time
 * ``async_2_default_threads`` — gymnasium's ``AsyncVectorEnv`` with 2 workers as a user
   builds it, the BLAS / OpenMP pools at their defaults (what the bench measured before);
 * ``startup_s`` — spawning the workers, importing the simulator in them and the first
-  reset (numba kernels from the disk cache, pybullet bodies), apart.
+  reset (numba kernels from the disk cache, pybullet bodies), apart;
+* ``independent_2`` — two one-envs, each in its own process, stepped at the same time
+  with no vector env between them: what the two cores give when nothing waits in
+  lockstep (``independent_2_over_one_env``).
 
 Ratios: ``async_2_over_one_env`` (target ≥ 1.7 on 2 idle cores) and
 ``async_2_over_async_1``.  CPU time per step (``cpu_ms_per_step``, a worker's
@@ -136,6 +139,23 @@ def _async(env_id: str, steps: int, workers: int, single_threaded: bool = True) 
     }
 
 
+def _independent(env_id: str, steps: int, processes: int = 2) -> dict[str, Any]:
+    """``processes`` one-envs in as many spawned processes at once (each as :func:`_one_env`,
+    after its own warm-up): their steps/s summed, and each one's share of a core (≈ 1
+    when they ran side by side on idle cores)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn")) as pool:
+        runs = list(pool.map(_one_env, [env_id] * processes, [steps] * processes))
+    return {
+        "processes": processes,
+        "steps_per_s": sum(r["steps_per_s"] for r in runs),
+        "each_steps_per_s": [r["steps_per_s"] for r in runs],
+        "cpu_share": [r["cpu_share"] for r in runs],
+    }
+
+
 def bench(quick: bool = False) -> dict[str, Any]:
     """Steps/s of each id: one env, and async vector envs of 1 and 2 workers."""
     steps = 300 if quick else 1500
@@ -146,6 +166,7 @@ def bench(quick: bool = False) -> dict[str, Any]:
         a1 = _async(env_id, steps, 1)
         a2 = _async(env_id, steps, 2)
         a2_default = _async(env_id, steps, 2, single_threaded=False)
+        free = _independent(env_id, steps)
         one.append(_one_env(env_id, steps))
         ref = statistics.mean(o["steps_per_s"] for o in one)
         out[env_id.split("/")[1]] = {
@@ -153,11 +174,13 @@ def bench(quick: bool = False) -> dict[str, Any]:
             "async_1": a1,
             "async_2": a2,
             "async_2_default_threads": a2_default,
+            "independent_2": free,
             "startup_s": {"async_1": a1["startup_s"], "async_2": a2["startup_s"]},
             "async_2_over_one_env": a2["steps_per_s"] / ref,
             "async_2_default_threads_over_one_env": a2_default["steps_per_s"] / ref,
             "async_2_over_async_1": a2["steps_per_s"] / a1["steps_per_s"],
             "async_1_over_one_env": a1["steps_per_s"] / ref,
+            "independent_2_over_one_env": free["steps_per_s"] / ref,
         }
     out["load_average_after"] = os.getloadavg()[0]
     return out

@@ -49,6 +49,23 @@ from bullet_cbf.world.lowlevel import LowLevel, LowLevelParams
 from bullet_cbf.world.track import ROUTE_END_MARGIN
 from bullet_cbf.world.world import NEAR_DISTANCE, World
 
+_heap_frozen = False
+
+
+def freeze_heap_once() -> None:
+    """Keep the process's long-lived objects (the libraries, numba's registries and
+    kernels, loaded before the first trial is built) out of the cyclic garbage
+    collector's scans, once per process: a full scan of that heap costs ~60 µs per tick
+    in the trackers and 60–85 ms per collection.  The trials' own objects are never
+    frozen, so they are collected as usual (a cycle a hook makes with its simulation
+    included), and a trial's build pays no full collection (an env reset: 69–80 → 24 ms
+    on RampMerge-v0, 120 → 58 ms on Roundabout-v0)."""
+    global _heap_frozen
+    if not _heap_frozen:
+        gc.collect()
+        gc.freeze()
+        _heap_frozen = True
+
 
 class SimulationError(RuntimeError):
     """A simulation used out of order: stepped after its trial ended or after close()."""
@@ -73,6 +90,7 @@ class Simulation:
         check_duration(scenario, duration, "duration")
         check_timeout(controller_timeout, "controller_timeout")
         warm_kernels()
+        freeze_heap_once()
         self.scenario = scenario
         self.gui = gui
         self.duration = duration if duration is not None else scenario.spec.duration
@@ -190,10 +208,6 @@ class Simulation:
         )
         """min h, deadlock, deviations, TTC and PET of this trial (:mod:`bullet_cbf.metrics`)."""
         self._read_states()
-        # Everything built so far lives for the whole trial: keep it out of the
-        # garbage collector's scans (they cost ~60 µs per tick in the trackers).
-        gc.collect()
-        gc.freeze()
 
     def set_noise(self, noise: NoiseParams | Mapping[str, float]) -> None:
         """Sense and perturb with ``noise`` from the next tick on (a scripted noise burst):
@@ -216,9 +230,6 @@ class Simulation:
         if self.world is not None:
             self.world.close()
             self.world = None
-            # give the trial's objects back to the collector (reset froze them): a hook
-            # that forms a cycle with the simulation would otherwise leak it per trial
-            gc.unfreeze()
 
     def __enter__(self) -> Simulation:
         return self
