@@ -166,10 +166,13 @@ def constant_policy(speed: float) -> Policy:
     return lambda obs, env: env.unwrapped.speed_to_action(speed)
 
 
-def sweep_constants(seeds: Iterable[int] = DEV_SEEDS, speeds=CONSTANTS) -> dict[str, Any]:
+def sweep_constants(
+    seeds: Iterable[int] = DEV_SEEDS, speeds=CONSTANTS, **env_kwargs: Any
+) -> dict[str, Any]:
     """Every constant speed on ``seeds``: {speed: summary}, and the best (highest mean
-    return; ties: fewer collisions)."""
-    env = make_env()
+    return; ties: fewer collisions).  ``env_kwargs``: to ``gymnasium.make`` (a reward
+    weight, e.g. ``collision_penalty``)."""
+    env = make_env(**env_kwargs)
     out = {}
     for v in speeds:
         out[str(v)] = summarise([episode(env, s, constant_policy(v)) for s in seeds])
@@ -178,8 +181,10 @@ def sweep_constants(seeds: Iterable[int] = DEV_SEEDS, speeds=CONSTANTS) -> dict[
     return {"by_speed": out, "best": best}
 
 
-def evaluate_policy(policy: Policy, filtered: bool, seeds: Iterable[int] = HELD_OUT) -> list:
-    env = make_env(filtered)
+def evaluate_policy(
+    policy: Policy, filtered: bool, seeds: Iterable[int] = HELD_OUT, **env_kwargs: Any
+) -> list:
+    env = make_env(filtered, **env_kwargs)
     eps = [episode(env, s, policy) for s in seeds]
     env.close()
     return eps
@@ -213,9 +218,14 @@ def ppo_policy(model, deterministic: bool = True) -> Policy:
 
 
 def train_ppo(
-    filtered: bool, steps: int = STEPS, seed: int = 0, save: Path | None = None
+    filtered: bool,
+    steps: int = STEPS,
+    seed: int = 0,
+    save: Path | None = None,
+    **env_kwargs: Any,
 ) -> tuple[Any, list, list]:
-    """(model, learning curve per rollout, training trial seeds) of one PPO run."""
+    """(model, learning curve per rollout, training trial seeds) of one PPO run;
+    ``env_kwargs``: to ``gymnasium.make``."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
@@ -254,7 +264,7 @@ def train_ppo(
             })  # fmt: skip
             self._eps = []
 
-    env = make_env(filtered)
+    env = make_env(filtered, **env_kwargs)
     model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
     curve = Curve()
     if steps > 0:
