@@ -59,7 +59,10 @@ def freeze_heap_once() -> None:
     in the trackers and 60–85 ms per collection.  The trials' own objects are never
     frozen, so they are collected as usual (a cycle a hook makes with its simulation
     included), and a trial's build pays no full collection (an env reset: 69–80 → 24 ms
-    on RampMerge-v0, 120 → 58 ms on Roundabout-v0)."""
+    on RampMerge-v0, 120 → 58 ms on Roundabout-v0).  The one exception is the process's
+    first Simulation object itself, which exists when its ``__init__`` freezes: a garbage
+    cycle through it is kept, once per process (≈ 20 MB with a world, measured), where
+    freezing every trial would have kept one per trial."""
     global _heap_frozen
     if not _heap_frozen:
         gc.collect()
