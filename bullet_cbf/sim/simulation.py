@@ -59,10 +59,8 @@ def freeze_heap_once() -> None:
     in the trackers and 60–85 ms per collection.  The trials' own objects are never
     frozen, so they are collected as usual (a cycle a hook makes with its simulation
     included), and a trial's build pays no full collection (an env reset: 69–80 → 24 ms
-    on RampMerge-v0, 120 → 58 ms on Roundabout-v0).  The one exception is the process's
-    first Simulation object itself, which exists when its ``__init__`` freezes: a garbage
-    cycle through it is kept, once per process (≈ 20 MB with a world, measured), where
-    freezing every trial would have kept one per trial."""
+    on RampMerge-v0, 120 → 58 ms on Roundabout-v0).  ``Simulation.__new__`` calls it
+    before the object exists, so no simulation is ever frozen."""
     global _heap_frozen
     if not _heap_frozen:
         gc.collect()
@@ -76,6 +74,12 @@ class SimulationError(RuntimeError):
 
 class Simulation:
     """A scenario running in its own pybullet client; ``step()`` advances one control tick."""
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> Simulation:
+        # before the object exists: the heap frozen once per process does not hold it
+        warm_kernels()
+        freeze_heap_once()
+        return super().__new__(cls)
 
     def __init__(
         self,
@@ -92,8 +96,6 @@ class Simulation:
             scenario = scenario.with_controllers(controllers)
         check_duration(scenario, duration, "duration")
         check_timeout(controller_timeout, "controller_timeout")
-        warm_kernels()
-        freeze_heap_once()
         self.scenario = scenario
         self.gui = gui
         self.duration = duration if duration is not None else scenario.spec.duration
