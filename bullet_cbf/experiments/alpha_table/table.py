@@ -96,8 +96,8 @@ def batch_task(spec: dict[str, Any]) -> dict[str, Any]:
     base = from_text(spec["scenario_text"], spec["scenario_source"])
     row, extra = trial_row(base, spec["trial_seed"], spec["duration"], spec["index"])
     # run_trial detaches the recorder (whose hook and controller proxy made sim ↔ recorder
-    # a cycle: 15 MB per 6 s trial, 1.5 GB per worker after 70 trials) and the closed
-    # Simulation unfroze its objects; as a safety net, collect between trials.
+    # a cycle: 15 MB per 6 s trial, 1.5 GB per worker after 70 trials), and a trial's
+    # objects are never frozen (freeze_heap_once); as a safety net, collect between trials.
     gc.collect()
     return {"row": row, "perf": worker_perf(spec["index"], t0) | extra}
 
