@@ -23,7 +23,7 @@ EXPERIMENTS = {
     "causality": "bullet_cbf.experiments.causality_report:reproduce_causality",
     "falsification": "bullet_cbf.experiments.falsification:reproduce_falsification",
     "safety": "bullet_cbf.experiments.safety:reproduce_safety",
-    "rl": "bullet_cbf.experiments.rl:reproduce_rl",
+    "rl": "bullet_cbf.experiments.rl_report:reproduce_rl",
 }
 """``bullet-cbf reproduce NAME`` → ``module:function`` that runs it and writes its report
 (paper Sec. IV-B; paper Table I, α-estimation accuracy; the CMS labels of Fig. 1 scored

@@ -380,31 +380,3 @@ def run_benchmark(
         for bar in bars
     }
     return results
-
-
-def reproduce_rl(out: Path, options: Any = None, **kwargs: Any) -> dict[str, Path]:
-    """``bullet-cbf reproduce rl``: the benchmark into ``out`` (resumed if it holds an
-    earlier run's stages).  ``options.trials`` (if given) is the number of held-out
-    trials; ``kwargs``: those of :func:`run_benchmark` (``steps``, ``train_seeds``)."""
-    from bullet_cbf.batch import BatchError
-    from bullet_cbf.sim import output
-
-    def foreign(folder: Path) -> str | None:
-        for entry in sorted(Path(folder).iterdir()):
-            if entry.name not in LAYOUT and not entry.name.startswith("."):
-                return entry.name
-        return None
-
-    if kwargs.pop("forms", None) is not None:
-        raise BatchError("--barrier: not an option of 'reproduce rl' (the filter's is brake)")
-    from bullet_cbf.experiments.rl_report import write_report
-
-    trials = getattr(options, "trials", None)
-    if trials is not None:
-        kwargs["held_out"] = range(HELD_OUT.start, HELD_OUT.start + trials)
-    try:
-        with output.writing(Path(out), foreign, "a 'reproduce rl' folder") as held:
-            results = run_benchmark(held, **kwargs)
-            return write_report(held, results)
-    except output.FolderError as exc:
-        raise BatchError(str(exc)) from None

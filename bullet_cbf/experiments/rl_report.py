@@ -1,5 +1,7 @@
 """The report of the RL benchmark (:mod:`bullet_cbf.experiments.rl`): the Markdown table,
-the per-seed rows, the constant sweeps and the learning-curve figure."""
+the per-seed rows, the constant sweeps and the learning-curve figure; and
+``bullet-cbf reproduce rl`` (:func:`reproduce_rl`), which runs the benchmark into a folder
+and writes them."""
 
 from __future__ import annotations
 
@@ -9,6 +11,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from bullet_cbf.experiments.rl import HELD_OUT, LAYOUT, run_benchmark
 
 METHODS = (
     "best constant",
@@ -154,3 +158,29 @@ def write_report(out: Path, results: Mapping[str, Any]) -> dict[str, Path]:
     paths["json"].write_text(json.dumps({"meta": {"experiment": "rl"}, **results}, indent=1))
     plot_curves(results, paths["png"])
     return paths
+
+
+def reproduce_rl(out: Path, options: Any = None, **kwargs: Any) -> dict[str, Path]:
+    """``bullet-cbf reproduce rl``: the benchmark into ``out`` (resumed if it holds an
+    earlier run's stages).  ``options.trials`` (if given) is the number of held-out
+    trials; ``kwargs``: those of :func:`run_benchmark` (``steps``, ``train_seeds``)."""
+    from bullet_cbf.batch import BatchError
+    from bullet_cbf.sim import output
+
+    def foreign(folder: Path) -> str | None:
+        for entry in sorted(Path(folder).iterdir()):
+            if entry.name not in LAYOUT and not entry.name.startswith("."):
+                return entry.name
+        return None
+
+    if kwargs.pop("forms", None) is not None:
+        raise BatchError("--barrier: not an option of 'reproduce rl' (the filter's is brake)")
+    trials = getattr(options, "trials", None)
+    if trials is not None:
+        kwargs["held_out"] = range(HELD_OUT.start, HELD_OUT.start + trials)
+    try:
+        with output.writing(Path(out), foreign, "a 'reproduce rl' folder") as held:
+            results = run_benchmark(held, **kwargs)
+            return write_report(held, results)
+    except output.FolderError as exc:
+        raise BatchError(str(exc)) from None

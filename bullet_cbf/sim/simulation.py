@@ -18,7 +18,6 @@ One control tick (``step``):
 
 from __future__ import annotations
 
-import gc
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -41,31 +40,13 @@ from bullet_cbf.scenario import (
 )
 from bullet_cbf.sim import record
 from bullet_cbf.sim.agent import Agent, Hook, Tick, decide_batches, tick_arrays
-from bullet_cbf.sim.compiled import warm_kernels
+from bullet_cbf.sim.compiled import freeze_heap_once, warm_kernels
 from bullet_cbf.sim.events import EventEngine, burst_noise
 from bullet_cbf.sim.log import TrialLog
 from bullet_cbf.sim.online import OnlineLearning
 from bullet_cbf.world.lowlevel import LowLevel, LowLevelParams
 from bullet_cbf.world.track import ROUTE_END_MARGIN
 from bullet_cbf.world.world import NEAR_DISTANCE, World
-
-_heap_frozen = False
-
-
-def freeze_heap_once() -> None:
-    """Keep the process's long-lived objects (the libraries, numba's registries and
-    kernels, loaded before the first trial is built) out of the cyclic garbage
-    collector's scans, once per process: a full scan of that heap costs ~60 µs per tick
-    in the trackers and 60–85 ms per collection.  The trials' own objects are never
-    frozen, so they are collected as usual (a cycle a hook makes with its simulation
-    included), and a trial's build pays no full collection (an env reset: 69–80 → 24 ms
-    on RampMerge-v0, 120 → 58 ms on Roundabout-v0).  ``Simulation.__new__`` calls it
-    before the object exists, so no simulation is ever frozen."""
-    global _heap_frozen
-    if not _heap_frozen:
-        gc.collect()
-        gc.freeze()
-        _heap_frozen = True
 
 
 class SimulationError(RuntimeError):
