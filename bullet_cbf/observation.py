@@ -117,11 +117,15 @@ class Observation:
     """Learned α of other cars (ego only; read-only)."""
     causality: Mapping[tuple[str, str], float] = field(default_factory=dict)
     """CMS index per (target, neighbour) pair (ego only; read-only)."""
-    prior_alpha: NDArray = field(default_factory=lambda: _default_prior())
+    prior_alpha: NDArray = field(default_factory=_default_prior)
     """The scenario's prior α of the other drivers [1/s] (``[defaults] alpha``: the α
     of a car that states none, and where the ego's learner starts); an observation made
-    without one (a test's, a benchmark's) carries ``[defaults] alpha``'s default,
-    :data:`bullet_cbf.cbf.DEFAULT_ALPHA`."""
+    without one (a test's, a benchmark's; ``None``, as the earlier protocol allowed)
+    carries ``[defaults] alpha``'s default, :data:`bullet_cbf.cbf.DEFAULT_ALPHA`."""
+
+    def __post_init__(self) -> None:
+        if self.prior_alpha is None:
+            object.__setattr__(self, "prior_alpha", _default_prior())
 
 
 @dataclass(frozen=True)

@@ -264,6 +264,8 @@ def test_impact_aware_uses_learned_alpha_only_with_samples():
     # made without it carries [defaults] alpha's default, where the learner starts)
     plain = control.create("impact_aware")
     np.testing.assert_array_equal(plain.target_alpha(obs, "b"), DEFAULT_ALPHA)
+    unset = dataclasses.replace(obs, prior_alpha=None)  # the earlier protocol's "not given"
+    np.testing.assert_array_equal(plain.target_alpha(unset, "b"), DEFAULT_ALPHA)
     given = dataclasses.replace(obs, prior_alpha=np.array([0.7, 0.2]))
     np.testing.assert_array_equal(plain.target_alpha(given, "b"), [0.7, 0.2])
     np.testing.assert_array_equal(plain.target_alpha(given, "a"), [3.0, 0.1])
