@@ -12,14 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from bullet_cbf import backup, cbf_kernels
-from bullet_cbf.cbf_kernels import (
-    _behind,
-    _verdict,
-    command_box,
-    interval,
-    target_rows,
-    target_states,
-)
+from bullet_cbf.cbf_kernels import _behind, _target_problems, _verdict, command_box, interval
 from bullet_cbf.jit import kernel
 
 _pair = kernel(backup.pair_bound)
@@ -120,13 +113,12 @@ def lookahead(
     the target's problem predicted to need an override (its behaviour rows, hocbf, against
     its certificate set [0, U_j] at t_f: empty); and the ego's deficit d_j [1/s] (its
     behaviour row's shortfall at the target's best speed without the ego's rows)."""
+    m, p_j, t_j, speed, known, a, c = _target_problems(
+        True, pos, vel, acc, col, alphas, rr, min_speed, cos_limit, beta, gamma, gain
+    )
     n_j, n = col.shape[0], pos.shape[0]
     flagged = np.zeros(n_j, dtype=np.bool_)
     deficit = np.zeros(n_j)
-    m, p_j, t_j, speed, curv, known = target_states(pos, vel, acc, col, alphas, rr, min_speed)
-    a, c = target_rows(
-        True, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, rr, cos_limit, beta, gamma, gain
-    )
     for j in range(n_j):
         bound, rest = s_max, s_max  # the certificate set, with and without the ego (node 0)
         for k in range(n):

@@ -111,6 +111,19 @@ def target_states(pos, vel, acc, col, alphas, rr, min_speed):
 
 
 @kernel
+def _target_problems(
+    hocbf, pos, vel, acc, col, alphas, rr, min_speed, cos_limit, beta, gamma, gain
+):  # fmt: skip
+    """Both lookaheads' start: :func:`target_states` of targets at nodes col (J,) and the
+    rows (a, c), (J, N), of their predicted problems (:func:`target_rows`)."""
+    m, p_j, t_j, speed, curv, known = target_states(pos, vel, acc, col, alphas, rr, min_speed)
+    a, c = target_rows(
+        hocbf, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, rr, cos_limit, beta, gamma, gain
+    )
+    return m, p_j, t_j, speed, known, a, c
+
+
+@kernel
 def lookahead(
     hocbf, pos, vel, acc, col, alphas, rr, min_speed, s_max, cos_limit, beta, gamma, gain,
     down, up,
@@ -118,13 +131,12 @@ def lookahead(
     """The impact-aware lookahead (``ImpactAware.lookahead``) of targets at nodes col (J,):
     nodes at t_f, pos, vel, acc (N, 2), the ego first; ᾱ_j (J, q).  Returns m_j [1/s], the
     target's QP predicted infeasible, and the ego's deficit d_j [1/s], (J,) each."""
+    m, _, _, speed, known, a, c = _target_problems(
+        hocbf, pos, vel, acc, col, alphas, rr, min_speed, cos_limit, beta, gamma, gain
+    )
     n_j = col.shape[0]
     infeasible = np.zeros(n_j, dtype=np.bool_)
     deficit = np.zeros(n_j)
-    m, p_j, t_j, speed, curv, known = target_states(pos, vel, acc, col, alphas, rr, min_speed)
-    a, c = target_rows(
-        hocbf, p_j, t_j, speed, curv, col, pos, vel, acc, alphas, rr, cos_limit, beta, gamma, gain
-    )
     for j in range(n_j):
         lbx, ubx = command_box(hocbf, speed[j], 0.0, s_max, down, up)
         infeasible[j], deficit[j] = _verdict(a[j], c[j], lbx, ubx, ubx, ubx, known[j])
