@@ -233,18 +233,18 @@ class ImpactAware(Controller):
         # cbf.command_box and the feasible intervals.
         acc = np.array([np.zeros(2)] + [obs.others[k].acceleration for k in ids], dtype=float)
         s_max = float(par.target_max_speed or obs.speed_range[1])
-        if self.target_barrier(obs) == backup.BRAKE:
+        col, alphas = cbf_kernels.c_array(col, np.int64), cbf_kernels.c_array(alphas)
+        form = self.target_barrier(obs)
+        if form == backup.BRAKE:
             return backup_kernels.lookahead(
-                pos, vel, acc, cbf_kernels.c_array(col, np.int64), cbf_kernels.c_array(alphas),
-                float(r) ** 2, float(r), float(par.min_target_speed), s_max, BEHIND_COS,
-                HOCBF_BETA, HOCBF_GAMMA, SPEED_LOOP_GAIN, BOX_BELOW, BOX_ABOVE, float(obs.dt),
-                *backup.constants(),
+                pos, vel, acc, col, alphas, float(r) ** 2, float(r),
+                float(par.min_target_speed), s_max, BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA,
+                SPEED_LOOP_GAIN, BOX_BELOW, BOX_ABOVE, float(obs.dt), *backup.constants(),
             )  # fmt: skip
         return cbf_kernels.lookahead(
-            self.target_barrier(obs) != "paper", pos, vel, acc, cbf_kernels.c_array(col, np.int64),
-            cbf_kernels.c_array(alphas), float(r) ** 2, float(par.min_target_speed),
-            float(par.target_max_speed or obs.speed_range[1]), BEHIND_COS, HOCBF_BETA,
-            HOCBF_GAMMA, SPEED_LOOP_GAIN, BOX_BELOW, BOX_ABOVE,
+            form != "paper", pos, vel, acc, col, alphas, float(r) ** 2,
+            float(par.min_target_speed), s_max, BEHIND_COS, HOCBF_BETA, HOCBF_GAMMA,
+            SPEED_LOOP_GAIN, BOX_BELOW, BOX_ABOVE,
         )  # fmt: skip
 
     def target_barrier(self, obs: Observation) -> str:

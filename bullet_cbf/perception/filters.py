@@ -69,12 +69,15 @@ UKF_POINTS = dict(n=5, alpha=1.0, beta=2.0, kappa=0.0)
 # --- CTRV model on arrays (the formulas: bullet_cbf.perception.ctrv) ------------------
 
 
+def _per_row(dt: float | NDArray, shape: tuple[int, ...]) -> NDArray:
+    """dt (a scalar, or one per state of ``shape``) as a contiguous (m,) array."""
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(dt, float), shape).ravel())
+
+
 def _rows(s: NDArray, dt: float | NDArray) -> tuple[NDArray, NDArray]:
     """States (..., 5) as contiguous rows (m, 5) and dt (a scalar, or one per state) as (m,)."""
     s = np.asarray(s, dtype=float)
-    rows = np.ascontiguousarray(s.reshape(-1, 5))
-    dts = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, float), s.shape[:-1]).ravel())
-    return rows, dts
+    return np.ascontiguousarray(s.reshape(-1, 5)), _per_row(dt, s.shape[:-1])
 
 
 def ctrv_fx(s: NDArray, dt: float | NDArray) -> NDArray:
@@ -99,9 +102,10 @@ def ctrv_process_noise(psi: NDArray, dt: float | NDArray, params: NoiseParams) -
     """Q of prior headings psi (m,) over dt [s] (scalar or (m,)), (m, 5, 5)
     (:func:`bullet_cbf.perception.ctrv.process_noise`)."""
     psi = np.ascontiguousarray(psi, dtype=float)
-    dts = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, float), psi.shape))
     out = np.empty((len(psi), 5, 5))
-    kernels.ctrv_noise_rows(psi, dts, params.accel_std**2, params.yaw_accel_std**2, out)
+    kernels.ctrv_noise_rows(
+        psi, _per_row(dt, psi.shape), params.accel_std**2, params.yaw_accel_std**2, out
+    )
     return out
 
 
