@@ -28,7 +28,11 @@ import numpy as np
 from bullet_cbf import learning, scenario
 from bullet_cbf.experiments.alpha_table.layout import LAYOUT, trial_scenario
 from bullet_cbf.experiments.alpha_table.table import table_scenario
-from bullet_cbf.experiments.alpha_table.trial import TrialRecorder
+from bullet_cbf.experiments.alpha_table.trial import (
+    TrialRecorder,
+    algorithm2_params,
+    pooled_algorithm2,
+)
 from bullet_cbf.learning.algorithm2 import SequentialAlphaEstimator
 from bullet_cbf.sim import Simulation
 
@@ -51,35 +55,26 @@ def trial(barrier: str, seed: int) -> dict[str, Any]:
         series = rec.pair_series()
         ticks = sim.ticks
         rec.detach()
-    params = {
-        k: getattr(sc.spec.learning, k) for k in ("ridge", "delta_c", "delta_f", "delta_rmse")
-    }
+    params = algorithm2_params(sc)
     override = np.array([overridden.get(k, False) for k in range(ticks)])
-    accepted, pooled = [], {"cms": [], "cms_without_overrides": [], "truth": []}
+    accepted = []  # Algorithm 2 on the CMS mask, each accepted estimate labelled
     for s in series.values():
-        masks = {
-            "cms": s["causal"],
-            "cms_without_overrides": s["causal"] & ~override,
-            "truth": s["truth"],
-        }
-        for name, mask in masks.items():
-            est = SequentialAlphaEstimator(**params)
-            for k, (h, h_dot, on) in enumerate(zip(s["h"], s["h_dot"], mask, strict=True)):
-                update = est.update(h, h_dot, bool(on))
-                if update.accepted:
-                    pooled[name].append(update.alpha)
-                    if name == "cms":
-                        accepted.append(
-                            {
-                                "active": bool(s["truth"][k]),
-                                "override": bool(override[k]),
-                                "se": float(learning.mse(update.alpha, alpha)),
-                            }
-                        )
-    mse = {
-        name: None if not a else float(learning.mse(np.mean(a, axis=0), alpha))
-        for name, a in pooled.items()
-    }
+        s["cms_without_overrides"] = s["causal"] & ~override
+        est = SequentialAlphaEstimator(**params)
+        for k, (h, h_dot, on) in enumerate(zip(s["h"], s["h_dot"], s["causal"], strict=True)):
+            update = est.update(h, h_dot, bool(on))
+            if update.accepted:
+                accepted.append(
+                    {
+                        "active": bool(s["truth"][k]),
+                        "override": bool(override[k]),
+                        "se": float(learning.mse(update.alpha, alpha)),
+                    }
+                )
+    mse = {}  # Ours' error per mask, pooled as the α table's
+    for name, key in (("cms", "causal"), ("cms_without_overrides",) * 2, ("truth", "truth")):
+        a, _ = pooled_algorithm2(series, key, params)
+        mse[name] = None if a is None else float(learning.mse(a, alpha))
     return {"seed": seed, "accepted": accepted, "mse": mse, "truth_ticks": int(sum(
         s["truth"].sum() for s in series.values()))}  # fmt: skip
 

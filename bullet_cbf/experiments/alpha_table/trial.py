@@ -207,7 +207,12 @@ class TrialRecorder:
 # -- the estimates ---------------------------------------------------------------------------
 
 
-def _pooled_algorithm2(
+def algorithm2_params(sc: Any) -> dict[str, Any]:
+    """The scenario's ``[learning]`` entries that Algorithm 2 takes (its gates and ridge)."""
+    return {k: getattr(sc.spec.learning, k) for k in ("ridge", "delta_c", "delta_f", "delta_rmse")}
+
+
+def pooled_algorithm2(
     series: dict[str, dict[str, NDArray]], mask_key: str, params: dict[str, Any]
 ) -> tuple[NDArray | None, int]:
     """Algorithm 2 per pair on ``mask_key`` samples, ᾱ = mean of the pooled D; and |D|."""
@@ -228,10 +233,10 @@ def estimate_all(
     h_dot = np.concatenate([s["h_dot"] for s in series.values()])
     causal = np.concatenate([s["causal"] for s in series.values()])
     out: dict[str, NDArray | None] = {}
-    ours, n_accepted = _pooled_algorithm2(series, "causal", params)
+    ours, n_accepted = pooled_algorithm2(series, "causal", params)
     for name, fn in learning.METHODS.items():
         out[METHOD_KEYS[name]] = ours if name == "Ours w/CMS" else fn(h, h_dot, causal)
-    out["oracle"], n_oracle = _pooled_algorithm2(series, "truth", params)
+    out["oracle"], n_oracle = pooled_algorithm2(series, "truth", params)
     return out, {"accepted": n_accepted, "accepted_oracle": n_oracle}
 
 
@@ -269,10 +274,7 @@ def run_trial(
         sim.run(keep=False)
         rec.finish()
         series = rec.pair_series()
-        params = {
-            k: getattr(sc.spec.learning, k) for k in ("ridge", "delta_c", "delta_f", "delta_rmse")
-        }
-        est, counts = estimate_all(series, params)
+        est, counts = estimate_all(series, algorithm2_params(sc))
         online = sim.online.summary()["alpha_estimate"]
         est["online"] = None if online is None else np.asarray(online)
         summary = sim.summary()
