@@ -10,7 +10,7 @@ One control tick (``step``):
    raises, returns NaN/inf or overruns is logged and its car brakes (and
    :data:`~bullet_cbf.sim.agent.OVERRUN_STRIKES` overruns in a row end the trial);
    infeasible safety QPs brake too (flagged; :meth:`~bullet_cbf.sim.Agent.decide`);
-4. motion noise N(0, σ_m) perturbs each driver's command (the paper's uncertainty);
+4. motion noise N(0, σ_m), truncated to ±command, perturbs each driver's command (the paper's uncertainty);
 5. the low level turns speeds into steering and wheel-motor commands;
 6. physics substeps; contacts become collisions; off-road and completion checks;
 7. hooks run with the tick's record.
@@ -30,7 +30,7 @@ from bullet_cbf.cbf import command_gain
 from bullet_cbf.metrics import TrialMetrics
 from bullet_cbf.observation import Estimate, LearnedAlpha, Observation, TickArrays
 from bullet_cbf.perception.estimation import TrackerBank
-from bullet_cbf.perception.sensing import NoiseParams, Sensor
+from bullet_cbf.perception.sensing import NoiseParams, Sensor, perturbed_speed
 from bullet_cbf.scenario import (
     Scenario,
     ScenarioError,
@@ -292,7 +292,7 @@ class Simulation:
         for k, a in enumerate(self.agents.values()):
             st = a.state
             exact = a.hard_brake or a.override is not None  # scripted speeds: no motion noise
-            cmd = a.cmd if exact else max(a.cmd + noise[k], 0.0)
+            cmd = a.cmd if exact else perturbed_speed(a.cmd, noise[k])
             if a.s >= a.route.length - ROUTE_END_MARGIN:
                 cmd = a.cmd = 0.0  # end of the route: pull up and stay (never drive off it)
             a.steer = a.low.steering(st, a.s)

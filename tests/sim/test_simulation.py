@@ -15,10 +15,13 @@ import gc
 import math
 
 import pytest
-from cli_helpers import ramp_text
+from cli_helpers import edit, ramp_text
+from hypothesis import given
+from hypothesis import strategies as st
 
 import bullet_cbf
 from bullet_cbf import scenario
+from bullet_cbf.perception.sensing import perturbed_speed
 from bullet_cbf.scenario import ScenarioError
 from bullet_cbf.sim import Simulation, output
 from bullet_cbf.sim.simulation import SimulationError
@@ -188,3 +191,30 @@ def test_the_trial_log_owns_every_cars_counters_and_the_summary_reads_them() -> 
             assert out["completion_time"][vid] == agent.completed
         with pytest.raises(AttributeError):
             sim.agents["ego"].completed = 1.0  # read-only: the log writes it
+
+
+# -- motion noise (issue 26's trace of the entry's min h) ------------------------------------
+@given(cmd=st.floats(0.0, 40.0), draw=st.floats(-10.0, 10.0))
+def test_the_motion_perturbation_is_symmetric_about_the_command(cmd: float, draw: float) -> None:
+    """Zero-mean at every commanded speed (the paper's ε ~ N(0, σ)): a draw and its
+    negative move the command by opposite amounts, and the command stays in [0, 2 cmd]."""
+    up, down = perturbed_speed(cmd, draw), perturbed_speed(cmd, -draw)
+    assert up - cmd == pytest.approx(-(down - cmd), abs=1e-12)
+    assert 0.0 <= up <= 2 * cmd + 1e-12
+
+
+def test_a_car_commanded_to_stand_stands_under_motion_noise() -> None:
+    """s1 brakes to a stop and is held at 0 m/s with the scenario's N(0, 1) m/s motion
+    noise on: it must not creep.  Rectified noise (max(cmd + ε, 0)) moved it forward at
+    ≈ 0.4 m/s, a drift no filter can answer because no car can command reverse."""
+    s1 = 'id = "s1"\n'
+    text = edit(ramp_text(), s1, s1 + 'controller = "scripted"\nparams = { speeds = [0.0] }\n')
+    sc = scenario.loads(text, "ramp_merge.toml")
+    assert sc.noise.motion_std == 1.0
+    with Simulation(sc, seed=3, duration=12.0) as sim:
+        sim.run(until=6.0)
+        car = sim.agents["s1"]
+        assert car.state.speed < 0.05, "s1 should stand by t = 6 s"
+        s_stop = car.s
+        sim.run()
+        assert car.s - s_stop == pytest.approx(0.0, abs=0.02)
