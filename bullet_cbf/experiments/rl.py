@@ -21,26 +21,30 @@ env's default reward (``"time"``, :mod:`bullet_cbf.envs.seats`) and its cost sig
 4. **PPO with CbfSafetyFilter** — the same, trained and evaluated through
    :class:`~bullet_cbf.envs.CbfSafetyFilter` in the ``brake`` form (the braking-distance
    certificate of :mod:`bullet_cbf.backup`, never infeasible).
+5. **SAC** — Stable-Baselines3's SAC with its default hyperparameters (``MlpPolicy``
+   256×256, buffer 10⁶, batch 256, lr 3e-4, one gradient step per env step, learning
+   from step 100, automatic entropy), the same steps and seeds, unfiltered.  Its policy
+   is a tanh-squashed Gaussian, so its mean action cannot leave the action box; PPO's
+   Gaussian is clipped by SB3 instead, and with these rewards its mean runs past the end
+   of the box (full speed), where the clipped samples carry no gradient back (the
+   "saturated actions" column; ``docs/rl.md``).
 
 Every policy is evaluated deterministically on the held-out trials :data:`HELD_OUT`
 (seeds nobody looked at while choosing the reward weights or the budget).  Reported per
 method: mean return ± std, success rate, episodes with a collision, mean episode cost,
 completion time ± std (successful episodes), and the filter's interventions per episode
 (ticks at which it changed the action; overrides of the behaviour rows among them).
-The learning curves (mean training-episode return and cost per PPO rollout, mean and
+The learning curves (mean training-episode return and cost per 2048 env steps, mean and
 min–max over the training seeds) are ``learning_curves.png``.
 
-Outputs in ``DIR`` (:mod:`.rl_report` writes the first three): ``rl.json`` (everything,
+Outputs in ``DIR`` (:mod:`.rl_report` runs the stages and writes them): ``rl.json`` (everything,
 per episode), ``rl.md`` (the tables), ``learning_curves.png``, and ``stages/`` (each
 finished stage and the trained models: a rerun into the same folder resumes).
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -58,8 +62,17 @@ HELD_OUT = range(10_000, 10_020)
 TRAIN_SEEDS = (0, 1, 2)
 """PPO seeds (network initialisation, exploration and the training trials)."""
 STEPS = 30_000
-"""Env steps per PPO training run (15 rollouts of 2048; ≈ 250–400 episodes; ≈ 5 min on
-one core of the 2-core reference machine)."""
+"""Env steps per training run (PPO: 15 rollouts of 2048; ≈ 250–400 episodes; ≈ 5 min on
+one core of the 2-core reference machine; SAC, one gradient step per env step: ≈ 9 min)."""
+CURVE_STEPS = 2048
+"""A learning-curve row per this many env steps (PPO's rollout length)."""
+LEARNERS: dict[str, tuple[str, bool]] = {
+    "PPO": ("PPO", False),
+    "PPO + CbfSafetyFilter (brake)": ("PPO", True),
+    "SAC": ("SAC", False),
+}
+"""The learned rows of the table: name → (SB3 algorithm, trained and evaluated through
+the filter)."""
 FILTER_OPTIONS: dict[str, Any] = {"barrier": "brake"}
 """The :class:`~bullet_cbf.envs.CbfSafetyFilter` of the filtered PPO."""
 DRIVERS = ("cbf_qp", "impact_aware")
@@ -197,9 +210,10 @@ def evaluate_driver(spec: str, seeds: Iterable[int] = HELD_OUT) -> list:
     return eps
 
 
-class PpoPolicy:
-    """A PPO model as a :data:`Policy`; ``mean`` is the Gaussian's mean action of the last
-    call before SB3 clips it to [−1, 1] (|mean| ≥ 1: the action is saturated)."""
+class LearnedPolicy:
+    """An SB3 model as a :data:`Policy`; ``mean`` is the policy's mean action of the last
+    call: PPO's Gaussian mean before SB3 clips it to [−1, 1] (|mean| ≥ 1: the action is
+    saturated), SAC's squashed mean tanh(μ) (inside the box)."""
 
     def __init__(self, model, deterministic: bool = True) -> None:
         self.model, self.deterministic, self.mean = model, deterministic, 0.0
@@ -209,12 +223,17 @@ class PpoPolicy:
 
         with torch.no_grad():
             t = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
-            self.mean = float(self.model.policy.get_distribution(t).distribution.mean[0, 0])
+            policy = self.model.policy
+            if hasattr(policy, "get_distribution"):  # PPO: a clipped Gaussian
+                self.mean = float(policy.get_distribution(t).distribution.mean[0, 0])
+            else:  # SAC: the actor's deterministic action is the squashed mean
+                self.mean = float(policy.actor(t, deterministic=True)[0, 0])
         return self.model.predict(obs, deterministic=self.deterministic)[0]
 
 
 def ppo_policy(model, deterministic: bool = True) -> Policy:
-    return PpoPolicy(model, deterministic)
+    """The :data:`Policy` of a trained SB3 model (PPO or SAC)."""
+    return LearnedPolicy(model, deterministic)
 
 
 def train_ppo(
@@ -224,11 +243,27 @@ def train_ppo(
     save: Path | None = None,
     **env_kwargs: Any,
 ) -> tuple[Any, list, list]:
-    """(model, learning curve per rollout, training trial seeds) of one PPO run;
-    ``env_kwargs``: to ``gymnasium.make``."""
+    """:func:`train_agent` with PPO."""
+    return train_agent("PPO", filtered, steps, seed, save, **env_kwargs)
+
+
+def train_agent(
+    algorithm: str,
+    filtered: bool,
+    steps: int = STEPS,
+    seed: int = 0,
+    save: Path | None = None,
+    **env_kwargs: Any,
+) -> tuple[Any, list, list]:
+    """(model, learning curve per :data:`CURVE_STEPS` env steps, training trial seeds) of
+    one run of SB3's ``algorithm`` (``"PPO"`` or ``"SAC"``) with its default
+    hyperparameters; ``env_kwargs``: to ``gymnasium.make``."""
+    import stable_baselines3
     import torch
-    from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
+
+    if algorithm not in ("PPO", "SAC"):
+        raise ValueError(f"algorithm: 'PPO' or 'SAC', got {algorithm!r}")
 
     torch.set_num_threads(1)
 
@@ -251,9 +286,11 @@ def train_ppo(
                     "collision": info["collision"]["count"] > 0,
                 })  # fmt: skip
                 self._ret = 0.0
+            if self.num_timesteps % CURVE_STEPS == 0:
+                self._row()
             return True
 
-        def _on_rollout_end(self) -> None:
+        def _row(self) -> None:
             eps = self._eps
             self.rows.append({
                 "timesteps": self.num_timesteps, "episodes": len(eps),
@@ -265,7 +302,9 @@ def train_ppo(
             self._eps = []
 
     env = make_env(filtered, **env_kwargs)
-    model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
+    model = getattr(stable_baselines3, algorithm)(
+        "MlpPolicy", env, seed=seed, device="cpu", verbose=0
+    )
     curve = Curve()
     if steps > 0:
         model.learn(total_timesteps=steps, callback=curve)
@@ -283,100 +322,3 @@ def beats_constant(ppo: dict, constant: dict) -> bool:
     return ppo["return"]["mean"] > constant["return"]["mean"] and (
         rate <= constant["collisions"] / constant.get("episodes", 1)
     )
-
-
-def _stage(out: Path, name: str, run: Callable[[], Any]) -> Any:
-    """A stage's result, from ``out/stages/name.json`` if a run already wrote it."""
-    path = out / "stages" / f"{name}.json"
-    if path.exists():
-        return json.loads(path.read_text())
-    t0 = time.perf_counter()
-    value = run()
-    print(f"[rl] {name}: {time.perf_counter() - t0:.0f} s", flush=True)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(value, indent=1))
-    tmp.replace(path)
-    return value
-
-
-def run_benchmark(
-    out: Path,
-    *,
-    steps: int = STEPS,
-    train_seeds: Iterable[int] = TRAIN_SEEDS,
-    held_out: Iterable[int] = HELD_OUT,
-    dev_seeds: Iterable[int] = DEV_SEEDS,
-) -> dict[str, Any]:
-    """Every stage (resumed from ``out/stages``), the table and the figure."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    held_out, dev_seeds, train_seeds = list(held_out), list(dev_seeds), list(train_seeds)
-    results: dict[str, Any] = {
-        "env": ENV_ID,
-        "reward": "time",
-        "budget": {"steps": steps, "train_seeds": train_seeds, "algorithm": "SB3 PPO defaults"},
-        "dev_seeds": dev_seeds,
-        "held_out_seeds": held_out,
-        "held_out": {},
-        "episodes": {},
-        "training": {},
-    }
-    sweep = _stage(out, "constants", lambda: sweep_constants(dev_seeds))
-    results["constants"] = sweep
-    best = sweep["best"]
-    # the same sweep on the held-out trials: the best constant in hindsight (an oracle,
-    # beside the development choice, which is the baseline)
-    oracle = _stage(out, "constants_held_out", lambda: sweep_constants(held_out))
-    results["constants_held_out"] = oracle
-    results["held_out"]["best constant, chosen on the held-out trials"] = oracle["by_speed"][
-        str(oracle["best"])
-    ]
-    evals = {
-        "best constant": lambda: evaluate_policy(constant_policy(best), False, held_out),
-        **{d: (lambda d=d: evaluate_driver(d, held_out)) for d in DRIVERS},
-    }
-    for name, run in evals.items():
-        results["episodes"][name] = _stage(out, name.replace(" ", "_"), run)
-    for name, filtered in (("PPO", False), ("PPO + CbfSafetyFilter (brake)", True)):
-        runs, eps = [], []
-        for seed in train_seeds:
-            key = f"{'ppo_filter' if filtered else 'ppo'}_seed{seed}"
-
-            def run(filtered=filtered, seed=seed, key=key) -> dict:
-                t0 = time.perf_counter()
-                model, curve, trials = train_ppo(
-                    filtered, steps, seed, save=out / "stages" / f"{key}.zip"
-                )
-                wall = time.perf_counter() - t0
-                leaked = sorted(set(trials) & (set(held_out) | set(dev_seeds)))
-                if leaked:
-                    raise RuntimeError(f"training drew held-out or development trials {leaked}")
-                deterministic = evaluate_policy(ppo_policy(model), filtered, held_out)
-                model.set_random_seed(seed)  # the stochastic evaluation's draws
-                sampled = evaluate_policy(ppo_policy(model, False), filtered, held_out)
-                return {"seed": seed, "wall_s": wall, "curve": curve, "training_episodes":
-                        len(trials), "held_out": deterministic,
-                        "held_out_stochastic": sampled}  # fmt: skip
-
-            r = _stage(out, key, run)
-            runs.append(r)
-            eps += r["held_out"]
-        results["training"][name] = [
-            {k: v for k, v in r.items() if not k.startswith("held_out")} for r in runs
-        ]
-        results["episodes"][name] = eps
-        sampled = [e for r in runs for e in r.get("held_out_stochastic", [])]
-        if sampled:
-            results["episodes"][f"{name}, stochastic policy"] = sampled
-        results["per_seed"] = results.get("per_seed", {})
-        results["per_seed"][name] = [summarise(r["held_out"]) for r in runs]
-    for name, eps in results["episodes"].items():
-        results["held_out"][name] = summarise(eps)
-    bars = ("best constant", "best constant, chosen on the held-out trials")
-    results["ppo_beats_best_constant"] = {
-        f"{name} vs {bar}": beats_constant(results["held_out"][name], results["held_out"][bar])
-        for name in ("PPO", "PPO + CbfSafetyFilter (brake)")
-        for bar in bars
-    }
-    return results

@@ -10,7 +10,7 @@ One control tick (``step``):
    raises, returns NaN/inf or overruns is logged and its car brakes (and
    :data:`~bullet_cbf.sim.agent.OVERRUN_STRIKES` overruns in a row end the trial);
    infeasible safety QPs brake too (flagged; :meth:`~bullet_cbf.sim.Agent.decide`);
-4. motion noise N(0, σ_m), truncated to ±command, perturbs each driver's command (the paper's uncertainty);
+4. motion noise N(0, σ_m), truncated to ±cmd, perturbs each driver's command (the paper's ε);
 5. the low level turns speeds into steering and wheel-motor commands;
 6. physics substeps; contacts become collisions; off-road and completion checks;
 7. hooks run with the tick's record.
