@@ -65,7 +65,8 @@ STEPS = 30_000
 """Env steps per training run (PPO: 15 rollouts of 2048; ≈ 250–400 episodes; ≈ 5 min on
 one core of the 2-core reference machine; SAC, one gradient step per env step: ≈ 9 min)."""
 CURVE_STEPS = 2048
-"""A learning-curve row per this many env steps (PPO's rollout length)."""
+"""A learning-curve row per this many env steps (PPO's rollout length; SAC's last
+30 000 − 14·2048 = 1328 steps fall in no row)."""
 LEARNERS: dict[str, tuple[str, bool]] = {
     "PPO": ("PPO", False),
     "PPO + CbfSafetyFilter (brake)": ("PPO", True),

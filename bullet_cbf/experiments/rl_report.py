@@ -201,7 +201,7 @@ def plot_curves(results: Mapping[str, Any], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 5.0))
     colours = {"PPO": "tab:blue", "PPO + CbfSafetyFilter (brake)": "tab:green",
                "SAC": "tab:orange"}  # fmt: skip
     for name, colour in colours.items():
@@ -235,8 +235,7 @@ def plot_curves(results: Mapping[str, Any], path: Path) -> Path:
     ax_c.set(
         xlabel="env steps", ylabel="mean episode cost", title="cost (collision, disc, off road)"
     )
-    ax_r.legend(fontsize=7, loc="lower right")
-    ax_c.legend(*ax_r.get_legend_handles_labels(), fontsize=7, loc="upper right")
+    fig.legend(*ax_r.get_legend_handles_labels(), fontsize=7, loc="lower center", ncol=4)
     for ax in (ax_r, ax_c):
         ax.grid(alpha=0.3)
     fig.suptitle(
@@ -245,7 +244,7 @@ def plot_curves(results: Mapping[str, Any], path: Path) -> Path:
         "×: each seed's deterministic policy on the held-out trials",
         fontsize=9,
     )
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.12, 1, 1))  # the legend below both panels
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
@@ -257,11 +256,11 @@ def _span(seeds: list[int]) -> str:
 
 def write_report(out: Path, results: Mapping[str, Any]) -> dict[str, Path]:
     md = [
-        "# RL benchmark on " + results["env"] + ' (reward "time")\n',
+        "# RL benchmark on " + results["env"] + ' (reward "time")\n\n',
         f"Held-out trials: {_span(results['held_out_seeds'])}; the best constant chosen on "
         f"the development trials {_span(results['dev_seeds'])}; PPO and SAC: SB3 defaults, "
         f"{results['budget']['steps']} steps × seeds {results['budget']['train_seeds']}, "
-        "deterministic policy; their rows pool the training seeds.\n",
+        "deterministic policy; their rows pool the training seeds.\n\n",
         table(results),
         *(
             f"\nConstant sweep ({where} trials): "
