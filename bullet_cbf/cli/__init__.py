@@ -229,8 +229,8 @@ def _add_batch_commands(sub: argparse._SubParsersAction) -> None:
         "and cmaes searches of a space, --trials evaluations each, --searches seeds from "
         "--seed: falsification.*, one falsify folder per search), safety (every shipped "
         "scenario noise-free, with its own and a cbf_qp ego, in every barrier form: safety.*), "
-        "rl (PPO beside constant and CBF drivers on RampMergeCautious-v0, --trials held-out "
-        "trials, default 20: rl.*).",
+        "rl (PPO and SAC beside constant and CBF drivers on RampMergeCautious-v0, --trials "
+        "held-out trials, default 20: rl.*).",
     )
     rep.add_argument(
         "experiment",
