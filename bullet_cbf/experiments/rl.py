@@ -60,10 +60,11 @@ DEV_SEEDS = range(100, 120)
 HELD_OUT = range(10_000, 10_020)
 """Held-out trials: every number of the table."""
 TRAIN_SEEDS = (0, 1, 2)
-"""PPO seeds (network initialisation, exploration and the training trials)."""
+"""Training seeds of every learned row (network initialisation, exploration and the
+training trials)."""
 STEPS = 30_000
 """Env steps per training run (PPO: 15 rollouts of 2048; ≈ 250–400 episodes; ≈ 5 min on
-one core of the 2-core reference machine; SAC, one gradient step per env step: ≈ 9 min)."""
+one core of the 2-core reference machine; SAC, one gradient step per env step: ≈ 11 min)."""
 CURVE_STEPS = 2048
 """A learning-curve row per this many env steps (PPO's rollout length; SAC's last
 30 000 − 14·2048 = 1328 steps fall in no row)."""
