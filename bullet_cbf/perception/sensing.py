@@ -110,10 +110,11 @@ def perturbed_speed(cmd: float, draw: float) -> float:
     The truncation keeps the perturbation zero-mean at every commanded speed (the paper's
     ε ~ N(0, σ) is zero-mean) and keeps the command ≥ 0, and a car commanded to stand
     stands.  Rectifying instead (``max(cmd + draw, 0)``, before issue 26's trace) gave a
-    car commanded to 0 m/s a forward creep of E[max(N(0, 1), 0)] ≈ 0.40 m/s that no
-    filter can answer (it cannot command reverse): in a standoff at the roundabout entry
-    two waiting cars crept into each other's disc for as long as they waited.  Above
-    cmd = 3σ the two rules differ in fewer than 3 draws in 1000.
+    car commanded to 0 m/s a forward command of E[max(N(0, 1), 0)] ≈ 0.40 m/s on average,
+    a creep no filter can answer (it cannot command reverse): in a standoff at the
+    roundabout entry two waiting cars crept into each other's disc for as long as they
+    waited.  The two rules differ only for draws above cmd: at cmd ≥ 3σ, fewer than 2
+    draws in 1000.
     """
     return cmd + min(max(draw, -cmd), cmd)
 

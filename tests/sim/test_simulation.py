@@ -205,8 +205,9 @@ def test_the_motion_perturbation_is_symmetric_about_the_command(cmd: float, draw
 
 def test_a_car_commanded_to_stand_stands_under_motion_noise() -> None:
     """s1 brakes to a stop and is held at 0 m/s with the scenario's N(0, 1) m/s motion
-    noise on: it must not creep.  Rectified noise (max(cmd + ε, 0)) moved it forward at
-    ≈ 0.4 m/s, a drift no filter can answer because no car can command reverse."""
+    noise on: it must not creep.  Rectified noise (max(cmd + ε, 0), a mean forward command
+    of ≈ 0.4 m/s) moved it 0.42 m in 6 s, a drift no filter can answer because no car can
+    command reverse."""
     s1 = 'id = "s1"\n'
     text = edit(ramp_text(), s1, s1 + 'controller = "scripted"\nparams = { speeds = [0.0] }\n')
     sc = scenario.loads(text, "ramp_merge.toml")
