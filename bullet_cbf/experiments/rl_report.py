@@ -181,9 +181,10 @@ def table(results: Mapping[str, Any]) -> str:
                 f"best constant ({results['constants_held_out']['best']:g} m/s, held-out oracle)"
             )
         filt = sat = "–"
-        if " + CbfSafetyFilter" in name:
+        learned = LEARNERS.get(name.removesuffix(", stochastic policy"))
+        if learned is not None and learned[1]:  # trained and evaluated through the filter
             filt = f"{s['interventions']['mean']:.1f} ({s['overrides']['mean']:.1f})"
-        if name.startswith(("PPO", "SAC")) and s["saturated_share"]["mean"] is not None:
+        if learned is not None and s["saturated_share"]["mean"] is not None:
             sat = f"{s['saturated_share']['mean']:.0%}"
         rows.append(
             f"| {label} | {s['episodes']} | {_pm(s['return'])} | {s['success_rate']:.0%} | "
@@ -202,8 +203,7 @@ def plot_curves(results: Mapping[str, Any], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 5.0))
-    colours = {"PPO": "tab:blue", "PPO + CbfSafetyFilter (brake)": "tab:green",
-               "SAC": "tab:orange"}  # fmt: skip
+    colours = dict(zip(LEARNERS, ("tab:blue", "tab:green", "tab:orange"), strict=True))
     for name, colour in colours.items():
         runs = results["training"].get(name)
         if not runs:

@@ -36,9 +36,10 @@ def freeze_heap_once() -> None:
     collector's scans, once per process: a full scan of that heap costs ~60 µs per tick
     in the trackers and 60–85 ms per collection.  The trials' own objects are never
     frozen, so they are collected as usual (a cycle a hook makes with its simulation
-    included), and a trial's build pays no full collection (an env reset: 69–80 → 24 ms
-    on RampMerge-v0, 120 → 58 ms on Roundabout-v0).  ``Simulation.__new__`` calls it
-    before the object exists, so no simulation is ever frozen."""
+    included), and a trial's build pays no full collection (an env reset on idle cores:
+    90 → 35 ms on RampMerge-v0, 116 → 52 ms on Roundabout-v0; ``docs/benchmarks.md``).
+    ``Simulation.__new__`` calls it before the object exists, so no simulation is ever
+    frozen."""
     global _heap_frozen
     if not _heap_frozen:
         gc.collect()
